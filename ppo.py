@@ -1,0 +1,689 @@
+"""Proximal Policy Optimization (clipped), discrete and continuous actions.
+
+The base every other script in this project copies: `diff ppo.py <script>.py` shows that
+script's algorithm and nothing else.
+
+    python ppo.py --env-id CartPole-v1
+    python ppo.py --env-id Hopper-v4 --save-model --eval-variants
+    python ppo.py --env-id Hopper-v4 --load-model runs/<run>/ppo.model --eval-variants
+"""
+
+import json
+import os
+import random
+import time
+from dataclasses import asdict, dataclass
+from typing import Optional
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.optim as optim
+import tyro
+from gymnasium.envs.classic_control.cartpole import CartPoleEnv
+from torch.distributions.categorical import Categorical
+from torch.distributions.normal import Normal
+from torch.utils.tensorboard import SummaryWriter
+
+SCRIPT = "ppo"
+
+
+@dataclass
+class Args:
+    exp_name: str = SCRIPT
+    """the name of this experiment, part of the run folder's name"""
+    seed: int = 1
+    """seed of the experiment"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    cuda: bool = False
+    """if toggled, train on CUDA (an error if none is available)"""
+    num_threads: int = 1
+    """torch CPU threads; one is fastest for these small networks"""
+    capture_video: bool = False
+    """if toggled, record videos of the first env to `videos/<run_name>`"""
+    save_model: bool = False
+    """if toggled, save weights, observation statistics and args to `runs/<run_name>/<script>.model`"""
+    load_model: Optional[str] = None
+    """skip training: load this model file and only evaluate it"""
+
+    # Environment
+    env_id: str = "CartPole-v1"
+    """the id of the environment"""
+    total_timesteps: Optional[int] = None
+    """total timesteps of training (family default: 500k classic control, 1M MuJoCo)"""
+    num_envs: int = 1
+    """the number of parallel environments"""
+    paper_obs_noise: bool = False
+    """if toggled, add the paper's Gaussian observation noise for this env (appendix G.2)"""
+    obs_noise_var: Optional[tuple[float, ...]] = None
+    """explicit per-dimension variances of Gaussian observation noise (one value applies to all)"""
+
+    # PPO
+    num_steps: Optional[int] = None
+    """steps per env per rollout (family default: 2000 classic control, 2048 MuJoCo)"""
+    learning_rate_actor: float = 3e-4
+    """the actor's learning rate"""
+    learning_rate_critic: Optional[float] = None
+    """the critic's learning rate (family default: 1e-3 classic control, 3e-4 MuJoCo)"""
+    anneal_lr: bool = True
+    """if toggled, anneal both learning rates linearly to zero"""
+    gamma: float = 0.99
+    """the discount factor"""
+    gae_lambda: float = 0.95
+    """the lambda of generalised advantage estimation"""
+    num_minibatches: Optional[int] = None
+    """minibatches per epoch (family default: 4 classic control, 32 MuJoCo)"""
+    update_epochs: Optional[int] = None
+    """epochs per update (family default: 80 classic control, 10 MuJoCo)"""
+    norm_adv: bool = True
+    """if toggled, normalise advantages per minibatch"""
+    clip_coef: float = 0.2
+    """the surrogate clipping coefficient"""
+    clip_vloss: bool = True
+    """if toggled, clip the value loss as the surrogate is clipped"""
+    ent_coef: Optional[float] = None
+    """the entropy coefficient (family default: 0.01 classic control, 0.0 MuJoCo)"""
+    vf_coef: float = 0.5
+    """the value-loss coefficient"""
+    max_grad_norm: float = 0.5
+    """the maximum norm for gradient clipping"""
+    target_kl: Optional[float] = None
+    """stop an update's epochs early once the approximate KL exceeds this"""
+    norm_obs: Optional[bool] = None
+    """normalise observations with running statistics (family default: off classic control, on MuJoCo)"""
+
+    # Evaluation
+    eval_episodes: int = 10
+    """episodes of evaluation after training (0: none)"""
+    eval_variants: bool = False
+    """if toggled, also evaluate on each of the paper's environment variants (appendix G.3)"""
+
+
+FAMILY_DEFAULTS = {
+    # The paper's Table 2 (classic control), CleanRL's values where the paper is silent.
+    "classic": dict(
+        total_timesteps=500_000, num_steps=2000, learning_rate_critic=1e-3,
+        num_minibatches=4, update_epochs=80, ent_coef=0.01, norm_obs=False,
+    ),
+    # The paper's Table 3 (MuJoCo), CleanRL's values where the paper is silent.
+    "mujoco": dict(
+        total_timesteps=1_000_000, num_steps=2048, learning_rate_critic=3e-4,
+        num_minibatches=32, update_epochs=10, ent_coef=0.0, norm_obs=True,
+    ),
+}
+
+# Diagonal noise covariances of the paper's appendix G.2, by env family.
+PAPER_OBS_NOISE = {
+    "CartPole": [1.0, 1.0, 1.0, 1.0],
+    "Acrobot": [0.5, 0.5, 0.5, 0.5, 10.0, 15.0],
+    "Hopper": 0.1,
+    "Walker2d": 0.1,
+    "Humanoid": 0.1,
+    "HalfCheetah": 2.0,
+}
+
+
+def env_family(env_id: str) -> str:
+    return env_id.split("/")[-1].split("-")[0]
+
+
+def resolve_args(args: Args) -> Args:
+    """Fill every `None` default from the env's family and check the input, before any training."""
+    if args.env_id not in gym.registry:
+        raise SystemExit(f"error: unknown env id '{args.env_id}' (see gymnasium.registry for the ids)")
+    probe = gym.make(args.env_id)
+    obs_space, act_space = probe.observation_space, probe.action_space
+    probe.close()
+    if not (isinstance(obs_space, gym.spaces.Box) and len(obs_space.shape) == 1):
+        raise SystemExit(f"error: {args.env_id} has observation space {obs_space}; only a flat Box is supported")
+    if isinstance(act_space, gym.spaces.Box) and len(act_space.shape) == 1:
+        family = "mujoco"
+    elif isinstance(act_space, gym.spaces.Discrete):
+        family = "classic"
+    else:
+        raise SystemExit(f"error: {args.env_id} has action space {act_space}; only Discrete or a flat Box is supported")
+    for name, value in FAMILY_DEFAULTS[family].items():
+        if getattr(args, name) is None:
+            setattr(args, name, value)
+
+    for name in ("total_timesteps", "num_envs", "num_steps", "num_minibatches", "update_epochs", "num_threads"):
+        if getattr(args, name) <= 0:
+            raise SystemExit(f"error: --{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    for name in ("learning_rate_actor", "learning_rate_critic", "max_grad_norm", "clip_coef"):
+        if not getattr(args, name) > 0:
+            raise SystemExit(f"error: --{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    if not (0 < args.gamma <= 1 and 0 <= args.gae_lambda <= 1):
+        raise SystemExit(f"error: need 0 < gamma <= 1 and 0 <= gae-lambda <= 1, got {args.gamma}, {args.gae_lambda}")
+    if args.eval_episodes < 0:
+        raise SystemExit(f"error: --eval-episodes must be >= 0, got {args.eval_episodes}")
+    batch_size = args.num_envs * args.num_steps
+    if batch_size % args.num_minibatches != 0:
+        raise SystemExit(
+            f"error: a batch of {batch_size} steps (num-envs x num-steps) does not split into "
+            f"{args.num_minibatches} minibatches"
+        )
+    if args.cuda and not torch.cuda.is_available():
+        raise SystemExit("error: --cuda was given but no CUDA device is available")
+    obs_noise_variances(args, obs_space.shape[0])  # fails early on bad noise flags
+    return args
+
+
+def obs_noise_variances(args: Args, obs_dim: int) -> Optional[np.ndarray]:
+    """The per-dimension variances of the observation noise the flags ask for, or None."""
+    if args.paper_obs_noise and args.obs_noise_var is not None:
+        raise SystemExit("error: give either --paper-obs-noise or --obs-noise-var, not both")
+    if args.paper_obs_noise:
+        family = env_family(args.env_id)
+        if family not in PAPER_OBS_NOISE:
+            raise SystemExit(f"error: the paper gives no observation noise for {args.env_id}; use --obs-noise-var")
+        var = PAPER_OBS_NOISE[family]
+    elif args.obs_noise_var is not None:
+        var = list(args.obs_noise_var)
+    else:
+        return None
+    var = np.broadcast_to(np.asarray(var, dtype=np.float64), (obs_dim,)) if np.size(var) == 1 else np.asarray(var)
+    if var.shape != (obs_dim,):
+        raise SystemExit(f"error: {len(var)} noise variances given for a {obs_dim}-dimensional observation")
+    if np.any(var < 0) or not np.all(np.isfinite(var)):
+        raise SystemExit(f"error: noise variances must be finite and >= 0, got {var.tolist()}")
+    return var.copy()
+
+
+# ----------------------------------------------------------------------------------------------
+# Environments: observation noise (Section 5.3) and the paper's variants (Section 5.4)
+# ----------------------------------------------------------------------------------------------
+class GaussianObsNoise(gym.ObservationWrapper):
+    """Adds N(0, diag(var)) to every observation the agent sees (paper appendix G.2)."""
+
+    def __init__(self, env: gym.Env, var: np.ndarray, seed: int):
+        super().__init__(env)
+        self.std = np.sqrt(var).astype(np.float32)
+        self.rng = np.random.default_rng(seed)
+
+    def observation(self, obs):
+        return (obs + self.std * self.rng.standard_normal(obs.shape)).astype(np.float32)
+
+
+class CartPoleVariant(CartPoleEnv):
+    """CartPole whose step() uses theta_dot**4 where the original has theta_dot**2, and gravity
+    9.8 + x (paper appendix G.3). Everything else is gymnasium's CartPoleEnv.step."""
+
+    def __init__(self, gravity_offset: float, **kwargs):
+        super().__init__(**kwargs)
+        self.gravity = 9.8 + gravity_offset
+
+    def step(self, action):
+        assert self.action_space.contains(action), f"{action!r} ({type(action)}) invalid"
+        assert self.state is not None, "Call reset before using step method."
+        x, x_dot, theta, theta_dot = self.state
+        force = self.force_mag if action == 1 else -self.force_mag
+        costheta = np.cos(theta)
+        sintheta = np.sin(theta)
+        temp = (force + self.polemass_length * theta_dot**4 * sintheta) / self.total_mass
+        thetaacc = (self.gravity * sintheta - costheta * temp) / (
+            self.length * (4.0 / 3.0 - self.masspole * np.square(costheta) / self.total_mass)
+        )
+        xacc = temp - self.polemass_length * thetaacc * costheta / self.total_mass
+        if self.kinematics_integrator == "euler":
+            x = x + self.tau * x_dot
+            x_dot = x_dot + self.tau * xacc
+            theta = theta + self.tau * theta_dot
+            theta_dot = theta_dot + self.tau * thetaacc
+        else:
+            x_dot = x_dot + self.tau * xacc
+            x = x + self.tau * x_dot
+            theta_dot = theta_dot + self.tau * thetaacc
+            theta = theta + self.tau * theta_dot
+        self.state = np.array((x, x_dot, theta, theta_dot), dtype=np.float64)
+        terminated = bool(
+            x < -self.x_threshold
+            or x > self.x_threshold
+            or theta < -self.theta_threshold_radians
+            or theta > self.theta_threshold_radians
+        )
+        if not terminated:
+            reward = 1.0
+        elif self.steps_beyond_terminated is None:
+            self.steps_beyond_terminated = 0
+            reward = 1.0
+        else:
+            self.steps_beyond_terminated += 1
+            reward = 0.0
+        if self.render_mode == "human":
+            self.render()
+        return np.array(self.state, dtype=np.float32), reward, terminated, False, {}
+
+
+# The paper's environment variants (appendix G.3): a name and the env's constructor arguments.
+VARIANTS = {
+    "CartPole": [(f"theta_dot^4, gravity 9.8+{x}", dict(gravity_offset=x)) for x in (5, 10, 15, 20, 25)],
+    "Hopper": [(f"ctrl_cost_weight={x}", dict(ctrl_cost_weight=x)) for x in (1e-3, 1e-2, 0.1, 0.0)],
+    "Humanoid": [
+        (f"forward_reward_weight={x}, ctrl_cost_weight={y}", dict(forward_reward_weight=x, ctrl_cost_weight=y))
+        for x, y in zip((3.25, 5.25, 7.25, 9.25), (0.01, 0.001, 0.001, 0.001))
+    ],
+    "Walker2d": [
+        (f"healthy_reward={x}, ctrl_cost_weight={y}", dict(healthy_reward=x, ctrl_cost_weight=y))
+        for x, y in zip((1.0, 2.0, 3.0, 4.0), (1e-3, 1e-2, 1e-1, 0.05))
+    ],
+    "HalfCheetah": [(f"ctrl_cost_weight={x}", dict(ctrl_cost_weight=x)) for x in (0.1, 0.15, 0.01, 0.2)],
+}
+
+
+def make_base_env(env_id: str, variant: Optional[dict] = None, render_mode: Optional[str] = None) -> gym.Env:
+    """The env itself, or one of its paper variants."""
+    if variant is not None and env_family(env_id) == "CartPole":
+        spec = gym.spec(env_id)
+        env = CartPoleVariant(render_mode=render_mode, **variant)
+        return gym.wrappers.TimeLimit(env, spec.max_episode_steps)
+    return gym.make(env_id, render_mode=render_mode, **(variant or {}))
+
+
+def make_env(env_id, idx, capture_video, run_name, gamma, noise_var, seed, variant=None, train=True):
+    def thunk():
+        if capture_video and idx == 0:
+            env = make_base_env(env_id, variant, render_mode="rgb_array")
+            env = gym.wrappers.RecordVideo(env, f"videos/{run_name}")
+        else:
+            env = make_base_env(env_id, variant)
+        if noise_var is not None:
+            env = GaussianObsNoise(env, noise_var, seed)
+        env = gym.wrappers.RecordEpisodeStatistics(env)
+        if isinstance(env.action_space, gym.spaces.Box):
+            env = gym.wrappers.ClipAction(env)
+            if train:
+                env = gym.wrappers.NormalizeReward(env, gamma=gamma)
+                env = gym.wrappers.TransformReward(env, lambda reward: np.clip(reward, -10, 10))
+        env.action_space.seed(seed)
+        return env
+
+    return thunk
+
+
+def make_vec_env(args: Args, run_name: str, seed: int, num_envs: int, variant=None, train=True):
+    obs_dim = gym.make(args.env_id).observation_space.shape[0]
+    noise_var = obs_noise_variances(args, obs_dim)
+    return gym.vector.SyncVectorEnv(
+        [
+            make_env(args.env_id, i, args.capture_video and train, run_name, args.gamma, noise_var, seed + i, variant, train)
+            for i in range(num_envs)
+        ],
+        autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# Networks
+# ----------------------------------------------------------------------------------------------
+def layer_init(layer, std=np.sqrt(2), bias_const=0.0):
+    torch.nn.init.orthogonal_(layer.weight, std)
+    torch.nn.init.constant_(layer.bias, bias_const)
+    return layer
+
+
+class ObsNormalizer(nn.Module):
+    """Running mean and variance of observations (as gymnasium's NormalizeObservation), kept in the
+    model so that a saved policy carries its statistics and evaluates with them frozen."""
+
+    def __init__(self, obs_dim: int, enabled: bool, clip: float = 10.0, eps: float = 1e-8):
+        super().__init__()
+        self.enabled, self.clip, self.eps = enabled, clip, eps
+        self.register_buffer("mean", torch.zeros(obs_dim, dtype=torch.float64))
+        self.register_buffer("var", torch.ones(obs_dim, dtype=torch.float64))
+        self.register_buffer("count", torch.tensor(1e-4, dtype=torch.float64))
+
+    def update(self, x: torch.Tensor):
+        """Chan et al.'s parallel update of the running moments with a batch of observations."""
+        if not self.enabled:
+            return
+        x = x.to(torch.float64)
+        count, n = self.count.item(), x.shape[0]
+        total = count + n
+        delta = x.mean(0) - self.mean
+        self.mean.add_(delta, alpha=n / total)
+        self.var.mul_(count / total).add_(x.var(0, unbiased=False), alpha=n / total)
+        self.var.add_(delta.square(), alpha=count * n / total**2)
+        self.count.fill_(total)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not self.enabled:
+            return x
+        x = (x - self.mean) / torch.sqrt(self.var + self.eps)
+        return torch.clamp(x, -self.clip, self.clip).to(torch.float32)
+
+
+class Agent(nn.Module):
+    def __init__(self, obs_dim: int, action_space: gym.Space, norm_obs: bool):
+        super().__init__()
+        self.continuous = isinstance(action_space, gym.spaces.Box)
+        act_dim = action_space.shape[0] if self.continuous else action_space.n
+        self.obs_normalizer = ObsNormalizer(obs_dim, norm_obs)
+        self.critic = nn.Sequential(
+            layer_init(nn.Linear(obs_dim, 64)), nn.Tanh(),
+            layer_init(nn.Linear(64, 64)), nn.Tanh(),
+            layer_init(nn.Linear(64, 1), std=1.0),
+        )
+        self.actor = nn.Sequential(
+            layer_init(nn.Linear(obs_dim, 64)), nn.Tanh(),
+            layer_init(nn.Linear(64, 64)), nn.Tanh(),
+            layer_init(nn.Linear(64, act_dim), std=0.01),
+        )
+        if self.continuous:
+            self.actor_logstd = nn.Parameter(torch.zeros(1, act_dim))
+
+    def actor_parameters(self):
+        return [p for name, p in self.named_parameters() if name.startswith("actor")]
+
+    def critic_parameters(self):
+        return list(self.critic.parameters())
+
+    def get_value(self, x):
+        """x: observations already normalised."""
+        return self.critic(x)
+
+    def distribution(self, x):
+        out = self.actor(x)
+        if self.continuous:
+            return Normal(out, self.actor_logstd.expand_as(out).exp())
+        return Categorical(logits=out)
+
+    def get_action_and_value(self, x, action=None):
+        dist = self.distribution(x)
+        if action is None:
+            action = dist.sample()
+        if self.continuous:
+            return action, dist.log_prob(action).sum(-1), dist.entropy().sum(-1), self.critic(x)
+        return action, dist.log_prob(action), dist.entropy(), self.critic(x)
+
+
+# ----------------------------------------------------------------------------------------------
+# Algorithm
+# ----------------------------------------------------------------------------------------------
+def compute_gae(rewards, values, terminations, truncations, final_values, next_value, gamma, gae_lambda):
+    """Generalised advantage estimation (Schulman et al. 2016) over a rollout of shape [T, num_envs].
+
+    Step t's transition ends an episode if terminated or truncated. A truncation (time limit) is
+    bootstrapped with the value of the true final observation, `final_values[t]`; a termination
+    is not. `next_value` is the value of the observation after the rollout's last step."""
+    dones = torch.maximum(terminations, truncations)
+    rewards = rewards + gamma * truncations * (1 - terminations) * final_values
+    advantages = torch.zeros_like(rewards)
+    lastgaelam = 0
+    num_steps = rewards.shape[0]
+    for t in reversed(range(num_steps)):
+        nextvalues = next_value if t == num_steps - 1 else values[t + 1]
+        nextnonterminal = 1.0 - dones[t]
+        delta = rewards[t] + gamma * nextvalues * nextnonterminal - values[t]
+        advantages[t] = lastgaelam = delta + gamma * gae_lambda * nextnonterminal * lastgaelam
+    return advantages, advantages + values
+
+
+def ppo_loss(agent, obs, actions, logprobs, advantages, returns, values, args):
+    """The clipped PPO loss (Schulman et al. 2017, eq. 7) with clipped value loss and entropy bonus,
+    on one minibatch of normalised observations. Returns the loss and its logged terms."""
+    _, newlogprob, entropy, newvalue = agent.get_action_and_value(obs, actions)
+    logratio = newlogprob - logprobs
+    ratio = logratio.exp()
+    with torch.no_grad():
+        old_approx_kl = (-logratio).mean()
+        approx_kl = ((ratio - 1) - logratio).mean()
+        clipfrac = ((ratio - 1.0).abs() > args.clip_coef).float().mean()
+    if args.norm_adv and advantages.numel() > 1:
+        advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+    pg_loss = torch.max(-advantages * ratio, -advantages * torch.clamp(ratio, 1 - args.clip_coef, 1 + args.clip_coef)).mean()
+    newvalue = newvalue.view(-1)
+    if args.clip_vloss:
+        v_clipped = values + torch.clamp(newvalue - values, -args.clip_coef, args.clip_coef)
+        v_loss = 0.5 * torch.max((newvalue - returns) ** 2, (v_clipped - returns) ** 2).mean()
+    else:
+        v_loss = 0.5 * ((newvalue - returns) ** 2).mean()
+    entropy_loss = entropy.mean()
+    loss = pg_loss - args.ent_coef * entropy_loss + args.vf_coef * v_loss
+    terms = dict(policy_loss=pg_loss, value_loss=v_loss, entropy=entropy_loss)
+    return loss, terms, dict(old_approx_kl=old_approx_kl, approx_kl=approx_kl, clipfrac=clipfrac)
+
+
+# ----------------------------------------------------------------------------------------------
+# Saving, loading, evaluation
+# ----------------------------------------------------------------------------------------------
+def save_model(path: str, agent: Agent, args: Args):
+    torch.save({"script": SCRIPT, "env_id": args.env_id, "args": asdict(args), "model": agent.state_dict()}, path)
+    print(f"model saved to {path}")
+
+
+def load_model(path: str, args: Args, obs_dim: int, action_space: gym.Space, device) -> Agent:
+    """An agent from a model file written by this script for this env; a one-line error otherwise."""
+    if not os.path.isfile(path):
+        raise SystemExit(f"error: no model file at {path}")
+    try:
+        ckpt = torch.load(path, map_location=device, weights_only=False)
+    except Exception as e:  # a file torch cannot read is a user error, not a crash
+        raise SystemExit(f"error: {path} is not a model file ({type(e).__name__})")
+    if not isinstance(ckpt, dict) or ckpt.get("script") != SCRIPT:
+        raise SystemExit(f"error: {path} was written by {ckpt.get('script') if isinstance(ckpt, dict) else 'something else'}.py, not {SCRIPT}.py")
+    if ckpt["env_id"] != args.env_id:
+        raise SystemExit(f"error: {path} was trained on {ckpt['env_id']}, not {args.env_id}")
+    agent = Agent(obs_dim, action_space, ckpt["args"]["norm_obs"]).to(device)
+    agent.load_state_dict(ckpt["model"])
+    return agent
+
+
+def evaluate(agent: Agent, args: Args, episodes: int, device, variant: Optional[dict] = None, seed: int = 0):
+    """Episodic returns of the policy, acting as in training, with the observation statistics frozen."""
+    envs = make_vec_env(args, "eval", seed, 1, variant, train=False)
+    obs, _ = envs.reset(seed=seed)
+    returns = []
+    while len(returns) < episodes:
+        with torch.no_grad():
+            action, _, _, _ = agent.get_action_and_value(agent.obs_normalizer(torch.tensor(obs, device=device)))
+        obs, _, _, _, infos = envs.step(action.cpu().numpy())
+        if "final_info" in infos and "episode" in infos["final_info"]:
+            returns += [float(r) for r in infos["final_info"]["episode"]["r"][infos["final_info"]["_episode"]]]
+    envs.close()
+    return np.array(returns[:episodes])
+
+
+def evaluate_all(agent: Agent, args: Args, writer: SummaryWriter, run_dir: str, device, global_step: int):
+    """Evaluation on the env, then on each paper variant if asked; to tensorboard and eval.json."""
+    results = {}
+    if args.eval_episodes > 0:
+        r = evaluate(agent, args, args.eval_episodes, device, seed=args.seed + 10_000)
+        results["original"] = dict(mean=float(r.mean()), std=float(r.std()), returns=r.tolist())
+        writer.add_scalar("eval/episodic_return_mean", r.mean(), global_step)
+        writer.add_scalar("eval/episodic_return_std", r.std(), global_step)
+        print(f"eval {args.env_id}: {r.mean():.1f} ± {r.std():.1f} over {len(r)} episodes")
+    if args.eval_variants:
+        family = env_family(args.env_id)
+        if family not in VARIANTS:
+            print(f"{args.env_id} has no variants in the paper; none evaluated")
+        for i, (name, variant) in enumerate(VARIANTS.get(family, [])):
+            r = evaluate(agent, args, max(args.eval_episodes, 1), device, variant, seed=args.seed + 20_000 + i)
+            results[name] = dict(variant=variant, mean=float(r.mean()), std=float(r.std()), returns=r.tolist())
+            writer.add_scalar("eval_variants/episodic_return_mean", r.mean(), i + 1)
+            writer.add_scalar("eval_variants/episodic_return_std", r.std(), i + 1)
+            print(f"eval variant {i + 1} ({name}): {r.mean():.1f} ± {r.std():.1f}")
+    if results:
+        with open(os.path.join(run_dir, "eval.json"), "w") as f:
+            json.dump(results, f, indent=2)
+    return results
+
+
+# ----------------------------------------------------------------------------------------------
+# Main
+# ----------------------------------------------------------------------------------------------
+def main(args: Args):
+    args = resolve_args(args)
+    # Argument checks on every distribution built in the hot loops cost more than the networks.
+    torch.distributions.Distribution.set_default_validate_args(False)
+    run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run_dir = os.path.join("runs", run_name)
+    writer = SummaryWriter(run_dir)
+    writer.add_text(
+        "hyperparameters",
+        "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{key}|{value}|" for key, value in asdict(args).items()])),
+    )
+    print(f"{SCRIPT}.py on {args.env_id}: " + ", ".join(f"{k}={v}" for k, v in asdict(args).items()))
+
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    torch.set_num_threads(args.num_threads)
+    device = torch.device("cuda" if args.cuda else "cpu")
+
+    envs = make_vec_env(args, run_name, args.seed, args.num_envs)
+    obs_dim = envs.single_observation_space.shape[0]
+    if args.load_model:
+        agent = load_model(args.load_model, args, obs_dim, envs.single_action_space, device)
+        evaluate_all(agent, args, writer, run_dir, device, 0)
+        envs.close()
+        writer.close()
+        return agent
+
+    agent = Agent(obs_dim, envs.single_action_space, args.norm_obs).to(device)
+    optimizer = optim.Adam(
+        [
+            dict(params=agent.actor_parameters(), lr=args.learning_rate_actor),
+            dict(params=agent.critic_parameters(), lr=args.learning_rate_critic),
+        ],
+        eps=1e-5,
+        fused=True,
+    )
+    base_lrs = [args.learning_rate_actor, args.learning_rate_critic]
+    model_path = os.path.join(run_dir, f"{SCRIPT}.model")
+
+    batch_size = args.num_envs * args.num_steps
+    minibatch_size = batch_size // args.num_minibatches
+    num_iterations = max(1, args.total_timesteps // batch_size)
+    T, E = args.num_steps, args.num_envs
+    obs = torch.zeros((T, E, obs_dim), device=device)
+    actions = torch.zeros((T, E) + envs.single_action_space.shape, device=device)
+    logprobs = torch.zeros((T, E), device=device)
+    # What the env returns stays in numpy until the rollout ends: one conversion, not one a step.
+    rewards = np.zeros((T, E), dtype=np.float32)
+    terminations = np.zeros((T, E), dtype=np.float32)
+    truncations = np.zeros((T, E), dtype=np.float32)
+    final_values = torch.zeros((T, E), device=device)
+    values = torch.zeros((T, E), device=device)
+
+    global_step = 0
+    start_time = last_print = time.time()
+    recent_returns = []
+    next_obs_raw, _ = envs.reset(seed=args.seed)
+    next_obs_raw = torch.tensor(next_obs_raw, device=device)
+    try:
+        for iteration in range(1, num_iterations + 1):
+            if args.anneal_lr:
+                frac = 1.0 - (iteration - 1.0) / num_iterations
+                for group, lr in zip(optimizer.param_groups, base_lrs):
+                    group["lr"] = frac * lr
+
+            # Rollout
+            for step in range(T):
+                global_step += E
+                agent.obs_normalizer.update(next_obs_raw)
+                next_obs = agent.obs_normalizer(next_obs_raw)
+                obs[step] = next_obs
+                with torch.no_grad():
+                    action, logprob, _, value = agent.get_action_and_value(next_obs)
+                values[step] = value.flatten()
+                actions[step] = action
+                logprobs[step] = logprob
+
+                next_obs_np, reward, terminated, truncated, infos = envs.step(action.cpu().numpy())
+                rewards[step], terminations[step], truncations[step] = reward, terminated, truncated
+                final_values[step] = 0.0
+                if "final_obs" in infos:
+                    ended = truncated & ~terminated
+                    if ended.any():
+                        final_obs = torch.tensor(np.stack(infos["final_obs"][ended]), device=device, dtype=torch.float32)
+                        with torch.no_grad():
+                            final_values[step, torch.tensor(ended, device=device)] = agent.get_value(agent.obs_normalizer(final_obs)).flatten()
+                    episode = infos["final_info"].get("episode")
+                    if episode is not None:
+                        for r, l in zip(episode["r"][infos["final_info"]["_episode"]], episode["l"][infos["final_info"]["_episode"]]):
+                            writer.add_scalar("charts/episodic_return", r, global_step)
+                            writer.add_scalar("charts/episodic_length", l, global_step)
+                            recent_returns = (recent_returns + [float(r)])[-20:]
+                next_obs_raw = torch.tensor(next_obs_np, device=device, dtype=torch.float32)
+
+            with torch.no_grad():
+                next_value = agent.get_value(agent.obs_normalizer(next_obs_raw)).reshape(1, -1)
+                advantages, returns = compute_gae(
+                    torch.tensor(rewards, device=device), values, torch.tensor(terminations, device=device),
+                    torch.tensor(truncations, device=device), final_values, next_value, args.gamma, args.gae_lambda,
+                )
+
+            # Update
+            b_obs = obs.reshape((-1, obs_dim))
+            b_logprobs = logprobs.reshape(-1)
+            b_actions = actions.reshape((-1,) + envs.single_action_space.shape)
+            b_advantages = advantages.reshape(-1)
+            b_returns = returns.reshape(-1)
+            b_values = values.reshape(-1)
+            b_inds = np.arange(batch_size)
+            clipfracs = []
+            for epoch in range(args.update_epochs):
+                np.random.shuffle(b_inds)
+                for start in range(0, batch_size, minibatch_size):
+                    mb = b_inds[start : start + minibatch_size]
+                    loss, terms, stats = ppo_loss(
+                        agent, b_obs[mb], b_actions[mb], b_logprobs[mb], b_advantages[mb], b_returns[mb], b_values[mb], args
+                    )
+                    for name, value in terms.items():
+                        if not torch.isfinite(value):
+                            save_model(model_path, agent, args)
+                            raise SystemExit(
+                                f"error: non-finite {name} at step {global_step}; the last good model is in {model_path}"
+                            )
+                    clipfracs.append(stats["clipfrac"].item())
+                    optimizer.zero_grad()
+                    loss.backward()
+                    nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
+                    optimizer.step()
+                if args.target_kl is not None and stats["approx_kl"] > args.target_kl:
+                    break
+
+            y_pred, y_true = b_values.cpu().numpy(), b_returns.cpu().numpy()
+            var_y = np.var(y_true)
+            explained_var = np.nan if var_y == 0 else 1 - np.var(y_true - y_pred) / var_y
+
+            sps = int(global_step / (time.time() - start_time))
+            writer.add_scalar("charts/learning_rate_actor", optimizer.param_groups[0]["lr"], global_step)
+            writer.add_scalar("charts/learning_rate_critic", optimizer.param_groups[1]["lr"], global_step)
+            for name, value in terms.items():
+                writer.add_scalar(f"losses/{name}", value.item(), global_step)
+            writer.add_scalar("losses/old_approx_kl", stats["old_approx_kl"].item(), global_step)
+            writer.add_scalar("losses/approx_kl", stats["approx_kl"].item(), global_step)
+            writer.add_scalar("losses/clipfrac", np.mean(clipfracs), global_step)
+            writer.add_scalar("losses/explained_variance", explained_var, global_step)
+            writer.add_scalar("charts/SPS", sps, global_step)
+            if time.time() - last_print > 10 or iteration == num_iterations:
+                last_print = time.time()
+                eta = (args.total_timesteps - global_step) / max(sps, 1)
+                recent = f"{np.mean(recent_returns):.1f}" if recent_returns else "n/a"
+                print(
+                    f"step {global_step}/{args.total_timesteps} ({100 * global_step / args.total_timesteps:.0f}%) "
+                    f"| SPS {sps} | return (last 20) {recent} | ETA {eta / 60:.1f} min",
+                    flush=True,
+                )
+    except KeyboardInterrupt:
+        print(f"interrupted at step {global_step}")
+        if args.save_model:
+            save_model(model_path, agent, args)
+        writer.close()
+        envs.close()
+        raise
+
+    if args.save_model:
+        save_model(model_path, agent, args)
+    evaluate_all(agent, args, writer, run_dir, device, global_step)
+    envs.close()
+    writer.close()
+    return agent
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))
