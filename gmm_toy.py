@@ -39,7 +39,7 @@ class Args:
     """second initial mean of q (Figure 1b); the default lies in the basin of the (20, 20) mode"""
     seed: int = 1
     """seed of torch; every run is reseeded with it, so runs do not depend on their order"""
-    steps: int = 400
+    steps: int = 600
     """optimisation steps of mu, the same for both losses"""
     learning_rate: float = 0.1
     """Adam learning rate of mu, the same for both losses"""
@@ -89,7 +89,7 @@ def sample_q(mu: torch.Tensor, n: int, generator: torch.Generator) -> torch.Tens
 def kl_loss(mu: torch.Tensor, num_samples: int, generator: torch.Generator) -> torch.Tensor:
     """KL[q||p] = -H(q) - E_q[log p(x)] (appendix A), the expectation by reparameterised
     Monte Carlo; H(q) is closed form and does not depend on mu."""
-    entropy = 0.5 * 2 * (1.0 + math.log(2 * math.pi * Q_VARIANCE))
+    entropy = 0.5 * mu.numel() * (1.0 + math.log(2 * math.pi * Q_VARIANCE))
     return -entropy - mixture_log_prob(sample_q(mu, num_samples, generator)).mean()
 
 
@@ -116,6 +116,19 @@ def gradient_penalty(
     return ((grad.norm(dim=1) - 1) ** 2).mean()
 
 
+def w1_estimate(
+    critic: nn.Module, q_samples: torch.Tensor, p_samples: torch.Tensor, generator: torch.Generator
+) -> float:
+    """W1 by eq. (7) from a gradient-penalised critic, rescaled by the critic's mean gradient
+    norm on interpolates. The soft penalty lets phi's slope exceed 1 (by W1 / (2 * gp_coef)
+    between two shifted Gaussians), which inflates the raw dual by the same factor."""
+    t = torch.rand(q_samples.shape[0], 1, generator=generator)
+    x_hat = (t * p_samples + (1 - t) * q_samples).requires_grad_(True)
+    (grad,) = torch.autograd.grad(critic(x_hat).sum(), x_hat)
+    with torch.no_grad():
+        return (dual_objective(critic, q_samples, p_samples) / grad.norm(dim=1).mean()).item()
+
+
 def critic_step(
     critic: nn.Module,
     optimizer: torch.optim.Optimizer,
@@ -123,15 +136,13 @@ def critic_step(
     p_samples: torch.Tensor,
     gp_coef: float,
     generator: torch.Generator,
-) -> float:
-    """One ascent step of eq. (7) over phi, penalised towards 1-Lipschitz; returns the
-    dual estimate of W1 before the step."""
-    estimate = dual_objective(critic, q_samples, p_samples)
-    loss = -estimate + gp_coef * gradient_penalty(critic, p_samples, q_samples, generator)
+) -> None:
+    """One ascent step of eq. (7) over phi, penalised towards 1-Lipschitz."""
+    loss = -dual_objective(critic, q_samples, p_samples)
+    loss = loss + gp_coef * gradient_penalty(critic, p_samples, q_samples, generator)
     optimizer.zero_grad()
     loss.backward()
     optimizer.step()
-    return estimate.item()
 
 
 def fit_kl(start: Tuple[float, float], args: Args, label: str) -> list:
@@ -168,7 +179,7 @@ def fit_w1(start: Tuple[float, float], args: Args, label: str) -> list:
         for _ in range(args.critic_steps):
             q_samples = sample_q(mu.detach(), args.num_samples, generator)
             p_samples = sample_mixture(args.num_samples, generator)
-            estimate = critic_step(critic, critic_optimizer, q_samples, p_samples, args.gp_coef, generator)
+            critic_step(critic, critic_optimizer, q_samples, p_samples, args.gp_coef, generator)
         # E_p[phi] does not depend on mu; only E_q[phi] carries mu's gradient.
         loss = critic(sample_q(mu, args.num_samples, generator)).mean()
         optimizer.zero_grad()
@@ -176,6 +187,7 @@ def fit_w1(start: Tuple[float, float], args: Args, label: str) -> list:
         optimizer.step()
         path.append(mu.tolist())
         if step % max(1, args.steps // 5) == 0 or step == args.steps:
+            estimate = w1_estimate(critic, q_samples, p_samples, generator)
             print(f"[{label}] step {step:4d}  W1 {estimate:10.3f}  mu ({mu[0]:7.2f}, {mu[1]:7.2f})")
     return path
 
@@ -193,8 +205,9 @@ def plot(runs: list, path: str) -> None:
     grid = np.linspace(-25.0, 35.0, 300)
     xx, yy = np.meshgrid(grid, grid)
     points = torch.tensor(np.stack([xx.ravel(), yy.ravel()], axis=1), dtype=torch.float32)
-    # Far from the modes log p falls quadratically; a floor keeps the modes' levels legible.
-    log_p = mixture_log_prob(points).numpy().reshape(xx.shape).clip(min=-60.0)
+    # Far from the modes log p falls quadratically; a floor spends the colours near the modes,
+    # where the heavy mode shows as the darkest.
+    log_p = mixture_log_prob(points).numpy().reshape(xx.shape).clip(min=-20.0)
 
     by_key = {(run["loss"], run["start_name"]): run for run in runs}
     panels = [
@@ -215,7 +228,8 @@ def plot(runs: list, path: str) -> None:
             trajectory = np.asarray(trajectory)
             ax.plot(trajectory[:, 0], trajectory[:, 1], color="black", linewidth=1.2, label="path of mu")
             ax.plot(*trajectory[0], "ko", markersize=4)
-        ax.set_title(f"{title}: mu = ({mu[0]:.1f}, {mu[1]:.1f})")
+        # Adding 0.0 turns a rounded -0.0 into 0.0.
+        ax.set_title(f"{title}: mu = ({round(mu[0], 1) + 0.0}, {round(mu[1], 1) + 0.0})")
         ax.set_aspect("equal")
     axes[1, 1].legend(loc="lower right")
     fig.suptitle("N(mu, 5I) fitted to the mixture of eq. (13) by W1[q, p] and by KL[q||p]")

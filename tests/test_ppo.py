@@ -1,0 +1,285 @@
+import glob
+import os
+import subprocess
+import sys
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from gymnasium.envs.classic_control.cartpole import CartPoleEnv
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+import ppo
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+TINY = dict(num_steps=128, num_minibatches=2, update_epochs=2, eval_episodes=2)
+
+
+def scalars(run_dir, tag):
+    acc = EventAccumulator(run_dir, size_guidance={"scalars": 0})
+    acc.Reload()
+    return [e.value for e in acc.Scalars(tag)] if tag in acc.Tags()["scalars"] else []
+
+
+def only_run_dir():
+    (run_dir,) = glob.glob("runs/*")
+    return run_dir
+
+
+class NanRewardCartPole(CartPoleEnv):
+    def step(self, action):
+        obs, _, terminated, truncated, info = super().step(action)
+        return obs, float("nan"), terminated, truncated, info
+
+
+class MultiDiscreteActions(gym.Env):
+    observation_space = gym.spaces.Box(-1, 1, (3,))
+    action_space = gym.spaces.MultiDiscrete([2, 2])
+
+
+class DictObservations(gym.Env):
+    observation_space = gym.spaces.Dict({"x": gym.spaces.Box(-1, 1, (3,))})
+    action_space = gym.spaces.Discrete(2)
+
+
+gym.register("TestNanReward-v0", entry_point=NanRewardCartPole, max_episode_steps=500)
+gym.register("TestMultiDiscrete-v0", entry_point=MultiDiscreteActions)
+gym.register("TestDictObs-v0", entry_point=DictObservations)
+
+
+# ------------------------------------------------------------------------------------------------
+# Smoke trainings
+# ------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("env_id", ["CartPole-v1", "Hopper-v4"])
+def test_smoke_training_logs_and_saves_a_model_that_evaluates_in_a_fresh_process(env_id, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    ppo.main(ppo.Args(env_id=env_id, total_timesteps=512, save_model=True, **TINY))
+    run_dir = only_run_dir()
+    assert len(scalars(run_dir, "charts/episodic_return")) > 0
+    for tag in ("losses/policy_loss", "losses/value_loss", "losses/entropy", "losses/approx_kl",
+                "losses/clipfrac", "losses/explained_variance", "charts/SPS", "eval/episodic_return_mean"):
+        assert len(scalars(run_dir, tag)) > 0, tag
+    model = os.path.join(run_dir, "ppo.model")
+    ckpt = torch.load(model, weights_only=False)
+    assert ckpt["script"] == "ppo" and ckpt["env_id"] == env_id
+    if env_id == "Hopper-v4":  # the observation statistics travel with the model
+        assert ckpt["model"]["obs_normalizer.count"] > 500
+    out = subprocess.run(
+        [sys.executable, os.path.join(ROOT, "ppo.py"), "--env-id", env_id, "--load-model", model, "--eval-episodes", "2"],
+        capture_output=True, text=True, cwd=tmp_path, env=dict(os.environ, OMP_NUM_THREADS="1"),
+    )
+    assert out.returncode == 0, out.stderr
+    assert f"eval {env_id}:" in out.stdout
+
+
+def test_loaded_model_freezes_observation_statistics(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    ppo.main(ppo.Args(env_id="Hopper-v4", total_timesteps=256, save_model=True, **TINY))
+    model = os.path.join(only_run_dir(), "ppo.model")
+    args = ppo.resolve_args(ppo.Args(env_id="Hopper-v4"))
+    agent = ppo.load_model(model, args, 11, gym.make("Hopper-v4").action_space, torch.device("cpu"))
+    before = {k: v.clone() for k, v in agent.obs_normalizer.state_dict().items()}
+    ppo.evaluate(agent, args, 2, torch.device("cpu"))
+    for k, v in agent.obs_normalizer.state_dict().items():
+        assert torch.equal(v, before[k]), k
+
+
+def test_same_seed_gives_identical_losses(tmp_path, monkeypatch):
+    losses = []
+    for i in range(2):
+        (tmp_path / str(i)).mkdir()
+        monkeypatch.chdir(tmp_path / str(i))
+        ppo.main(ppo.Args(env_id="CartPole-v1", total_timesteps=384, seed=7, **{**TINY, "eval_episodes": 0}))
+        run_dir = only_run_dir()
+        losses.append([scalars(run_dir, t) for t in ("losses/policy_loss", "losses/value_loss", "losses/approx_kl")])
+    assert len(losses[0][0]) == 3
+    assert losses[0] == losses[1]
+
+
+def test_eval_variants_writes_json_for_each_paper_variant(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    ppo.main(ppo.Args(env_id="CartPole-v1", total_timesteps=256, eval_variants=True, **{**TINY, "eval_episodes": 1}))
+    import json
+
+    with open(os.path.join(only_run_dir(), "eval.json")) as f:
+        results = json.load(f)
+    assert list(results)[0] == "original"
+    assert [v["variant"]["gravity_offset"] for k, v in results.items() if k != "original"] == [5, 10, 15, 20, 25]
+
+
+def test_env_without_paper_variants_says_so(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    ppo.main(ppo.Args(env_id="MountainCar-v0", total_timesteps=256, eval_variants=True, **{**TINY, "eval_episodes": 0}))
+    assert "MountainCar-v0 has no variants in the paper" in capsys.readouterr().out
+
+
+# ------------------------------------------------------------------------------------------------
+# GAE
+# ------------------------------------------------------------------------------------------------
+def test_gae_matches_hand_computation_with_truncation_bootstrap():
+    g, lam = 0.9, 0.5
+    # one env, 4 steps: step 1 is truncated (time limit), step 3 terminates
+    r = torch.tensor([[1.0], [2.0], [3.0], [4.0]])
+    v = torch.tensor([[0.5], [1.0], [1.5], [2.0]])
+    term = torch.tensor([[0.0], [0.0], [0.0], [1.0]])
+    trunc = torch.tensor([[0.0], [1.0], [0.0], [0.0]])
+    final_v = torch.tensor([[0.0], [10.0], [0.0], [0.0]])  # V(final_obs) of the truncated episode
+    next_v = torch.tensor([[7.0]])  # ignored: the last step terminated
+    adv, ret = ppo.compute_gae(r, v, term, trunc, final_v, next_v, g, lam)
+    d3 = 4.0 - 2.0  # termination: no bootstrap
+    d2 = 3.0 + g * 2.0 - 1.5
+    d1 = 2.0 + g * 10.0 - 1.0  # truncation: bootstrapped from the final observation, episode ends
+    d0 = 1.0 + g * 1.0 - 0.5
+    a3, a2, a1 = d3, d2 + g * lam * d3, d1
+    a0 = d0 + g * lam * a1
+    expected = torch.tensor([[a0], [a1], [a2], [a3]])
+    assert torch.allclose(adv, expected)
+    assert torch.allclose(ret, expected + v)
+
+
+def test_gae_bootstraps_the_rollout_end_with_next_value():
+    adv, _ = ppo.compute_gae(
+        torch.tensor([[1.0]]), torch.tensor([[0.0]]), torch.zeros(1, 1), torch.zeros(1, 1), torch.zeros(1, 1),
+        torch.tensor([[5.0]]), 0.9, 0.95,
+    )
+    assert torch.allclose(adv, torch.tensor([[1.0 + 0.9 * 5.0]]))
+
+
+# ------------------------------------------------------------------------------------------------
+# Robustness experiments
+# ------------------------------------------------------------------------------------------------
+def test_noise_wrapper_variance_matches_flag():
+    var = np.array([0.5, 1.0, 2.0, 0.0])
+    env = ppo.GaussianObsNoise(gym.make("CartPole-v1"), var, seed=0)
+    samples = np.stack([env.observation(np.zeros(4, dtype=np.float32)) for _ in range(20000)])
+    assert np.allclose(samples.var(0), var, rtol=0.05, atol=1e-8)
+    assert np.allclose(samples.mean(0), 0, atol=0.05)
+
+
+def test_noise_flags_give_paper_and_explicit_variances():
+    assert ppo.obs_noise_variances(ppo.Args(env_id="CartPole-v1", paper_obs_noise=True), 4).tolist() == [1, 1, 1, 1]
+    assert ppo.obs_noise_variances(ppo.Args(env_id="Acrobot-v1", paper_obs_noise=True), 6).tolist() == [0.5] * 4 + [10, 15]
+    assert ppo.obs_noise_variances(ppo.Args(env_id="Hopper-v4", paper_obs_noise=True), 11).tolist() == [0.1] * 11
+    assert ppo.obs_noise_variances(ppo.Args(env_id="HalfCheetah-v4", paper_obs_noise=True), 17).tolist() == [2.0] * 17
+    assert ppo.obs_noise_variances(ppo.Args(env_id="Hopper-v4", obs_noise_var=(0.3,)), 11).tolist() == [0.3] * 11
+    assert ppo.obs_noise_variances(ppo.Args(env_id="Hopper-v4"), 11) is None
+
+
+def test_training_env_adds_the_noise(tmp_path):
+    args = ppo.resolve_args(ppo.Args(env_id="CartPole-v1", obs_noise_var=(4.0,)))
+    noisy, clean = ppo.make_vec_env(args, "t", 0, 1), gym.make("CartPole-v1")
+    o_noisy, _ = noisy.reset(seed=3)
+    o_clean, _ = clean.reset(seed=3)
+    assert np.abs(o_noisy[0] - o_clean).mean() > 0.5  # clean states are within ±0.05 of zero
+
+
+def cartpole_step(env, state, action):
+    env.reset(seed=0)
+    env.state = np.array(state, dtype=np.float64)
+    return env.step(action)[0]
+
+
+def test_cartpole_variant_differs_in_exactly_theta_dot_term_and_gravity():
+    x = 10
+    variant = ppo.CartPoleVariant(gravity_offset=x)
+    original = CartPoleEnv()
+    assert variant.gravity == pytest.approx(9.8 + x) and original.gravity == pytest.approx(9.8)
+    original.gravity = 9.8 + x
+    # |theta_dot| = 1: theta_dot**4 == theta_dot**2, so the two agree once gravity agrees
+    for state in ([0.1, -0.2, 0.05, 1.0], [0.0, 0.3, -0.1, -1.0]):
+        for action in (0, 1):
+            assert np.allclose(cartpole_step(variant, state, action), cartpole_step(original, state, action))
+    # theta_dot = 2: the variant's temp term is polemass_length * 2**4 * sin(theta)
+    state = np.array([0.0, 0.0, 0.1, 2.0])
+    changed = cartpole_step(variant, state, 1)
+    assert not np.allclose(changed, cartpole_step(original, state, 1))
+    e = variant
+    temp = (e.force_mag + e.polemass_length * 2.0**4 * np.sin(0.1)) / e.total_mass
+    thetaacc = (e.gravity * np.sin(0.1) - np.cos(0.1) * temp) / (
+        e.length * (4.0 / 3.0 - e.masspole * np.cos(0.1) ** 2 / e.total_mass)
+    )
+    xacc = temp - e.polemass_length * thetaacc * np.cos(0.1) / e.total_mass
+    # gymnasium's default Euler step: positions advance with the old velocities
+    expected = [0.0, e.tau * xacc, 0.1 + e.tau * 2.0, 2.0 + e.tau * thetaacc]
+    assert np.allclose(changed, expected, atol=1e-6)
+
+
+def test_cartpole_variant_keeps_time_limit():
+    env = ppo.make_base_env("CartPole-v1", dict(gravity_offset=5))
+    assert isinstance(env, gym.wrappers.TimeLimit) and env._max_episode_steps == 500
+
+
+@pytest.mark.parametrize(
+    "env_id,attrs",
+    [
+        ("Hopper-v4", [dict(_ctrl_cost_weight=x) for x in (1e-3, 1e-2, 0.1, 0.0)]),
+        ("HalfCheetah-v4", [dict(_ctrl_cost_weight=x) for x in (0.1, 0.15, 0.01, 0.2)]),
+        ("Walker2d-v4", [dict(_healthy_reward=x, _ctrl_cost_weight=y) for x, y in zip((1, 2, 3, 4), (1e-3, 1e-2, 1e-1, 0.05))]),
+        ("Humanoid-v4", [dict(_forward_reward_weight=x, _ctrl_cost_weight=y)
+                         for x, y in zip((3.25, 5.25, 7.25, 9.25), (0.01, 0.001, 0.001, 0.001))]),
+    ],
+)
+def test_mujoco_variants_set_the_documented_weights(env_id, attrs):
+    variants = ppo.VARIANTS[ppo.env_family(env_id)]
+    assert len(variants) == len(attrs)
+    for (_, kwargs), expected in zip(variants, attrs):
+        env = ppo.make_base_env(env_id, kwargs).unwrapped
+        for name, value in expected.items():
+            assert getattr(env, name) == pytest.approx(value), (env_id, name)
+        env.close()
+
+
+# ------------------------------------------------------------------------------------------------
+# Bad input
+# ------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "kwargs,message",
+    [
+        (dict(env_id="NoSuchEnv-v9"), "unknown env id 'NoSuchEnv-v9'"),
+        (dict(env_id="TestDictObs-v0"), "only a flat Box is supported"),
+        (dict(env_id="TestMultiDiscrete-v0"), "only Discrete or a flat Box is supported"),
+        (dict(total_timesteps=0), "--total-timesteps must be positive"),
+        (dict(num_envs=-1), "--num-envs must be positive"),
+        (dict(num_steps=0), "--num-steps must be positive"),
+        (dict(num_minibatches=0), "--num-minibatches must be positive"),
+        (dict(update_epochs=0), "--update-epochs must be positive"),
+        (dict(learning_rate_actor=-1e-3), "--learning-rate-actor must be positive"),
+        (dict(num_steps=100, num_minibatches=3), "does not split into 3 minibatches"),
+        (dict(gamma=1.5), "0 < gamma <= 1"),
+        (dict(eval_episodes=-1), "--eval-episodes must be >= 0"),
+        (dict(paper_obs_noise=True, obs_noise_var=(1.0,)), "not both"),
+        (dict(obs_noise_var=(1.0, 2.0)), "2 noise variances given for a 4-dimensional observation"),
+        (dict(obs_noise_var=(-1.0,)), "must be finite and >= 0"),
+        (dict(env_id="MountainCar-v0", paper_obs_noise=True), "gives no observation noise for MountainCar-v0"),
+    ],
+)
+def test_bad_input_gets_a_one_line_error(kwargs, message):
+    with pytest.raises(SystemExit) as e:
+        ppo.resolve_args(ppo.Args(**kwargs))
+    assert message in str(e.value) and "\n" not in str(e.value)
+
+
+def test_model_from_another_script_or_env_is_refused(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    ppo.main(ppo.Args(env_id="CartPole-v1", total_timesteps=128, save_model=True, **{**TINY, "eval_episodes": 0}))
+    model = os.path.join(only_run_dir(), "ppo.model")
+    with pytest.raises(SystemExit, match="was trained on CartPole-v1, not Acrobot-v1"):
+        ppo.main(ppo.Args(env_id="Acrobot-v1", load_model=model))
+    ckpt = torch.load(model, weights_only=False)
+    ckpt["script"] = "fwvpo_ppo"
+    torch.save(ckpt, "other.model")
+    with pytest.raises(SystemExit, match="written by fwvpo_ppo.py, not ppo.py"):
+        ppo.main(ppo.Args(env_id="CartPole-v1", load_model="other.model"))
+    (tmp_path / "junk.model").write_text("not a model")
+    with pytest.raises(SystemExit, match="is not a model file"):
+        ppo.main(ppo.Args(env_id="CartPole-v1", load_model="junk.model"))
+
+
+def test_non_finite_loss_stops_naming_the_term_and_keeps_the_last_good_model(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit, match="non-finite policy_loss at step 128") as e:
+        ppo.main(ppo.Args(env_id="TestNanReward-v0", total_timesteps=512, **TINY))
+    model = str(e.value).split("the last good model is in ")[1]
+    ckpt = torch.load(model, weights_only=False)
+    assert all(torch.isfinite(v).all() for v in ckpt["model"].values())
