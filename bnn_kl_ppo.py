@@ -10,6 +10,7 @@ weight space towards the prior N(0, sigma_p^2) by `--divergence`:
 
     python bnn_kl_ppo.py --env-id CartPole-v1 --divergence w2
     python bnn_kl_ppo.py --env-id Hopper-v4 --divergence kl --save-model --eval-variants
+    python bnn_kl_ppo.py --env-id Hopper-v4 --load-model runs/<run>/bnn_kl_ppo.model --eval-variants
 """
 
 import json
@@ -111,7 +112,7 @@ class Args:
     """weight-space divergence to the prior: none (BNN-PPO), kl (BNN-KL-PPO), w2 (BNN-W-PPO)"""
     prior_sigma: float = 1.0
     """standard deviation of the weight prior N(0, prior_sigma^2)"""
-    div_coef: float = 1e-3
+    div_coef: float = 1e-2
     """coefficient of the divergence, which is averaged per Bayesian weight"""
 
     # Evaluation
@@ -181,9 +182,9 @@ def resolve_args(args: Args) -> Args:
     if args.num_function_samples <= 0:
         raise SystemExit(f"error: --num-function-samples must be positive, got {args.num_function_samples}")
     for name in ("sigma_init", "prior_sigma"):
-        if not getattr(args, name) > 0:
-            raise SystemExit(f"error: --{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
-    if args.div_coef < 0:
+        if not 0 < getattr(args, name) < math.inf:
+            raise SystemExit(f"error: --{name.replace('_', '-')} must be positive and finite, got {getattr(args, name)}")
+    if not args.div_coef >= 0:
         raise SystemExit(f"error: --div-coef must be >= 0, got {args.div_coef}")
     if args.eval_episodes < 0:
         raise SystemExit(f"error: --eval-episodes must be >= 0, got {args.eval_episodes}")
@@ -396,11 +397,15 @@ class BayesianLinear(nn.Module):
         self.weight_rho = nn.Parameter(torch.full_like(self.weight_mu, rho))
         self.bias_rho = nn.Parameter(torch.full_like(self.bias_mu, rho))
 
+    def mu_sigma(self):
+        """(mu, sigma) of the weight and of the bias, sigma = softplus(rho)."""
+        return [(self.weight_mu, F.softplus(self.weight_rho)), (self.bias_mu, F.softplus(self.bias_rho))]
+
     def forward(self, x: torch.Tensor, num_draws: int) -> torch.Tensor:
         """x: [B, in] (shared by all draws) or [N, B, in]; returns [N, B, out]."""
-        weight_sigma, bias_sigma = F.softplus(self.weight_rho), F.softplus(self.bias_rho)
-        weight = self.weight_mu + weight_sigma * torch.randn((num_draws,) + self.weight_mu.shape, device=x.device)
-        bias = self.bias_mu + bias_sigma * torch.randn((num_draws, 1) + self.bias_mu.shape, device=x.device)
+        (weight_mu, weight_sigma), (bias_mu, bias_sigma) = self.mu_sigma()
+        weight = torch.addcmul(weight_mu, weight_sigma, torch.randn((num_draws,) + weight_mu.shape, device=x.device))
+        bias = torch.addcmul(bias_mu, bias_sigma, torch.randn((num_draws, 1) + bias_mu.shape, device=x.device))
         if x.dim() == 2:
             x = x.expand(num_draws, *x.shape)
         return torch.baddbmm(bias, x, weight)
@@ -462,14 +467,11 @@ class Agent(nn.Module):
             return Normal(out, self.actor_logstd.expand_as(out).exp())
         return Categorical(logits=out)
 
-    def get_action_and_value(self, x, action=None):
-        """Acting from the mixture policy: draw theta ~ q, then a ~ varpi(.|s; theta)."""
-        dist = self.distribution(x)
-        if action is None:
-            action = dist.sample()
-        if self.continuous:
-            return action[0], dist.log_prob(action).sum(-1)[0], dist.entropy().sum(-1)[0], self.critic(x)
-        return action[0], dist.log_prob(action)[0], dist.entropy()[0], self.critic(x)
+    def get_action_and_value(self, x):
+        """An action from the mixture policy, theta ~ q then a ~ varpi(.|s; theta), and V(s). One draw
+        serves the batch; each row's action is still a draw from pi(.|s). The log-probability
+        of the mixture is not the drawn varpi's: `mixture_log_prob` estimates it."""
+        return self.distribution(x).sample()[0], self.critic(x)
 
     def draw_log_probs(self, x, action, num_draws):
         """log varpi(a|s; theta_i) and the entropy of varpi(.|s; theta_i), each [num_draws, B]."""
@@ -507,12 +509,12 @@ def mixture_log_prob(agent, obs, actions, num_draws):
     return torch.logsumexp(logp, 0) - math.log(num_draws)
 
 
-def gaussian_kl(mu, sigma, prior_sigma):
+def gaussian_kl(mu, sigma, prior_sigma: float):
     """Closed-form KL[N(mu, sigma^2) || N(0, prior_sigma^2)] per weight (Blundell et al. 2015)."""
-    return torch.log(prior_sigma / sigma) + (sigma**2 + mu**2) / (2 * prior_sigma**2) - 0.5
+    return math.log(prior_sigma) - torch.log(sigma) + (sigma**2 + mu**2) / (2 * prior_sigma**2) - 0.5
 
 
-def gaussian_w2(mu, sigma, prior_sigma):
+def gaussian_w2(mu, sigma, prior_sigma: float):
     """Closed-form squared 2-Wasserstein distance between N(mu, sigma^2) and N(0, prior_sigma^2) per
     weight: for diagonal Gaussians |mu_x - mu_y|^2 + tr(S_x + S_y - 2 (S_x S_y)^(1/2)) of appendix G.1
     is a sum over weights of (mu - 0)^2 + (sigma - prior_sigma)^2."""
@@ -523,11 +525,8 @@ def weight_divergence(actor: BNNActor, kind: str, prior_sigma: float) -> torch.T
     """The divergence between q(theta) and the prior over all Bayesian weights, averaged per weight
     so that its coefficient does not scale with the network's size."""
     divergence = {"kl": gaussian_kl, "w2": gaussian_w2}[kind]
-    per_weight = []
-    for layer in actor.bayesian_layers():
-        for mu, rho in ((layer.weight_mu, layer.weight_rho), (layer.bias_mu, layer.bias_rho)):
-            per_weight.append(divergence(mu, F.softplus(rho), torch.tensor(prior_sigma)).flatten())
-    return torch.cat(per_weight).mean()
+    per_weight = [divergence(mu, sigma, prior_sigma) for layer in actor.bayesian_layers() for mu, sigma in layer.mu_sigma()]
+    return torch.cat([d.flatten() for d in per_weight]).mean()
 
 
 def ppo_loss(agent, obs, actions, logprobs, advantages, returns, values, args):
@@ -561,10 +560,15 @@ def ppo_loss(agent, obs, actions, logprobs, advantages, returns, values, args):
     return loss, terms, dict(old_approx_kl=old_approx_kl, approx_kl=approx_kl, clipfrac=clipfrac)
 
 
-def function_spread(agent, obs, num_draws) -> float:
+def function_spread(agent, obs, num_draws: int) -> float:
     """What the BNN is uncertain about: the std across function draws of the logits or action means,
     averaged over states and outputs."""
     return agent.actor(obs, num_draws).std(0).mean().item()
+
+
+def mean_weight_sigma(actor: BNNActor) -> float:
+    """The mean sigma over all Bayesian weights and biases."""
+    return torch.cat([sigma.flatten() for layer in actor.bayesian_layers() for _, sigma in layer.mu_sigma()]).mean().item()
 
 
 # ----------------------------------------------------------------------------------------------
@@ -575,7 +579,7 @@ def save_model(path: str, agent: Agent, args: Args):
     print(f"model saved to {path}")
 
 
-def load_model(path: str, args: Args, obs_dim: int, action_space: gym.Space, device) -> Agent:
+def load_model(path: str, args: Args, device) -> Agent:
     """An agent from a model file written by this script for this env; a one-line error otherwise."""
     if not os.path.isfile(path):
         raise SystemExit(f"error: no model file at {path}")
@@ -587,6 +591,9 @@ def load_model(path: str, args: Args, obs_dim: int, action_space: gym.Space, dev
         raise SystemExit(f"error: {path} was written by {ckpt.get('script') if isinstance(ckpt, dict) else 'something else'}.py, not {SCRIPT}.py")
     if ckpt["env_id"] != args.env_id:
         raise SystemExit(f"error: {path} was trained on {ckpt['env_id']}, not {args.env_id}")
+    probe = gym.make(args.env_id)
+    obs_dim, action_space = probe.observation_space.shape[0], probe.action_space
+    probe.close()
     a = ckpt["args"]
     agent = Agent(obs_dim, action_space, a["norm_obs"], a["bnn_layers"], a["sigma_init"]).to(device)
     agent.load_state_dict(ckpt["model"])
@@ -594,13 +601,15 @@ def load_model(path: str, args: Args, obs_dim: int, action_space: gym.Space, dev
 
 
 def evaluate(agent: Agent, args: Args, episodes: int, device, variant: Optional[dict] = None, seed: int = 0):
-    """Episodic returns of the policy, acting as in training, with the observation statistics frozen."""
+    """Episodic returns of the policy, acting as in training, with the observation statistics frozen.
+    Weights are drawn afresh at every step, as in training: that is the mixture policy pi(a|s) the
+    surrogate's ratios are taken against; a draw held for a whole episode would be another policy."""
     envs = make_vec_env(args, "eval", seed, 1, variant, train=False)
     obs, _ = envs.reset(seed=seed)
     returns = []
     while len(returns) < episodes:
         with torch.no_grad():
-            action, _, _, _ = agent.get_action_and_value(agent.obs_normalizer(torch.tensor(obs, device=device)))
+            action, _ = agent.get_action_and_value(agent.obs_normalizer(torch.tensor(obs, device=device)))
         obs, _, _, _, infos = envs.step(action.cpu().numpy())
         if "final_info" in infos and "episode" in infos["final_info"]:
             returns += [float(r) for r in infos["final_info"]["episode"]["r"][infos["final_info"]["_episode"]]]
@@ -642,11 +651,6 @@ def main(args: Args):
     torch.distributions.Distribution.set_default_validate_args(False)
     run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
     run_dir = os.path.join("runs", run_name)
-    writer = SummaryWriter(run_dir)
-    writer.add_text(
-        "hyperparameters",
-        "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{key}|{value}|" for key, value in asdict(args).items()])),
-    )
     print(f"{SCRIPT}.py on {args.env_id}: " + ", ".join(f"{k}={v}" for k, v in asdict(args).items()))
 
     random.seed(args.seed)
@@ -656,15 +660,20 @@ def main(args: Args):
     torch.set_num_threads(args.num_threads)
     device = torch.device("cuda" if args.cuda else "cpu")
 
+    # A model that cannot be loaded is refused before anything is written.
+    loaded = load_model(args.load_model, args, device) if args.load_model else None
+    writer = SummaryWriter(run_dir)
+    writer.add_text(
+        "hyperparameters",
+        "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{key}|{value}|" for key, value in asdict(args).items()])),
+    )
+    if loaded is not None:
+        evaluate_all(loaded, args, writer, run_dir, device, 0)
+        writer.close()
+        return loaded
+
     envs = make_vec_env(args, run_name, args.seed, args.num_envs)
     obs_dim = envs.single_observation_space.shape[0]
-    if args.load_model:
-        agent = load_model(args.load_model, args, obs_dim, envs.single_action_space, device)
-        evaluate_all(agent, args, writer, run_dir, device, 0)
-        envs.close()
-        writer.close()
-        return agent
-
     agent = Agent(obs_dim, envs.single_action_space, args.norm_obs, args.bnn_layers, args.sigma_init).to(device)
     optimizer = optim.Adam(
         [
@@ -709,7 +718,7 @@ def main(args: Args):
                 next_obs = agent.obs_normalizer(next_obs_raw)
                 obs[step] = next_obs
                 with torch.no_grad():
-                    action, _, _, value = agent.get_action_and_value(next_obs)
+                    action, value = agent.get_action_and_value(next_obs)
                 values[step] = value.flatten()
                 actions[step] = action
 
@@ -783,9 +792,10 @@ def main(args: Args):
             writer.add_scalar("losses/explained_variance", explained_var, global_step)
             writer.add_scalar("charts/SPS", sps, global_step)
             with torch.no_grad():
-                sigmas = [F.softplus(p) for layer in agent.actor.bayesian_layers() for p in (layer.weight_rho, layer.bias_rho)]
-                writer.add_scalar("charts/mean_weight_sigma", torch.cat([s.flatten() for s in sigmas]).mean().item(), global_step)
-                writer.add_scalar("charts/function_spread", function_spread(agent, b_obs[:256], args.num_function_samples), global_step)
+                writer.add_scalar("charts/mean_weight_sigma", mean_weight_sigma(agent.actor), global_step)
+                # a spread needs two draws, whatever --num-function-samples is
+                spread = function_spread(agent, b_obs, max(2, args.num_function_samples))
+                writer.add_scalar("charts/function_spread", spread, global_step)
             if time.time() - last_print > 10 or iteration == num_iterations:
                 last_print = time.time()
                 eta = (args.total_timesteps - global_step) / max(sps, 1)

@@ -453,7 +453,7 @@ def save_model(path: str, agent: Agent, args: Args):
     print(f"model saved to {path}")
 
 
-def load_model(path: str, args: Args, obs_dim: int, action_space: gym.Space, device) -> Agent:
+def load_model(path: str, args: Args, device) -> Agent:
     """An agent from a model file written by this script for this env; a one-line error otherwise."""
     if not os.path.isfile(path):
         raise SystemExit(f"error: no model file at {path}")
@@ -465,6 +465,9 @@ def load_model(path: str, args: Args, obs_dim: int, action_space: gym.Space, dev
         raise SystemExit(f"error: {path} was written by {ckpt.get('script') if isinstance(ckpt, dict) else 'something else'}.py, not {SCRIPT}.py")
     if ckpt["env_id"] != args.env_id:
         raise SystemExit(f"error: {path} was trained on {ckpt['env_id']}, not {args.env_id}")
+    probe = gym.make(args.env_id)
+    obs_dim, action_space = probe.observation_space.shape[0], probe.action_space
+    probe.close()
     agent = Agent(obs_dim, action_space, ckpt["args"]["norm_obs"]).to(device)
     agent.load_state_dict(ckpt["model"])
     return agent
@@ -519,11 +522,6 @@ def main(args: Args):
     torch.distributions.Distribution.set_default_validate_args(False)
     run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
     run_dir = os.path.join("runs", run_name)
-    writer = SummaryWriter(run_dir)
-    writer.add_text(
-        "hyperparameters",
-        "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{key}|{value}|" for key, value in asdict(args).items()])),
-    )
     print(f"{SCRIPT}.py on {args.env_id}: " + ", ".join(f"{k}={v}" for k, v in asdict(args).items()))
 
     random.seed(args.seed)
@@ -533,15 +531,20 @@ def main(args: Args):
     torch.set_num_threads(args.num_threads)
     device = torch.device("cuda" if args.cuda else "cpu")
 
+    # A model that cannot be loaded is refused before anything is written.
+    loaded = load_model(args.load_model, args, device) if args.load_model else None
+    writer = SummaryWriter(run_dir)
+    writer.add_text(
+        "hyperparameters",
+        "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{key}|{value}|" for key, value in asdict(args).items()])),
+    )
+    if loaded is not None:
+        evaluate_all(loaded, args, writer, run_dir, device, 0)
+        writer.close()
+        return loaded
+
     envs = make_vec_env(args, run_name, args.seed, args.num_envs)
     obs_dim = envs.single_observation_space.shape[0]
-    if args.load_model:
-        agent = load_model(args.load_model, args, obs_dim, envs.single_action_space, device)
-        evaluate_all(agent, args, writer, run_dir, device, 0)
-        envs.close()
-        writer.close()
-        return agent
-
     agent = Agent(obs_dim, envs.single_action_space, args.norm_obs).to(device)
     optimizer = optim.Adam(
         [

@@ -78,7 +78,7 @@ def test_loaded_model_freezes_observation_statistics(tmp_path, monkeypatch):
     ppo.main(ppo.Args(env_id="Hopper-v4", total_timesteps=256, save_model=True, **TINY))
     model = os.path.join(only_run_dir(), "ppo.model")
     args = ppo.resolve_args(ppo.Args(env_id="Hopper-v4"))
-    agent = ppo.load_model(model, args, 11, gym.make("Hopper-v4").action_space, torch.device("cpu"))
+    agent = ppo.load_model(model, args, torch.device("cpu"))
     before = {k: v.clone() for k, v in agent.obs_normalizer.state_dict().items()}
     ppo.evaluate(agent, args, 2, torch.device("cpu"))
     for k, v in agent.obs_normalizer.state_dict().items():
@@ -276,6 +276,7 @@ def test_model_from_another_script_or_env_is_refused(tmp_path, monkeypatch):
         ppo.main(ppo.Args(env_id="CartPole-v1", load_model="junk.model"))
 
 
+@pytest.mark.filterwarnings("ignore:.*reward is a NaN value")
 def test_non_finite_loss_stops_naming_the_term_and_keeps_the_last_good_model(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     with pytest.raises(SystemExit, match="non-finite policy_loss at step 128") as e:
