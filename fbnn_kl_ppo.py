@@ -1,0 +1,960 @@
+"""Functional-KL variational PPO: fBNN-KL-PPO, or FKVPO (paper eq. 4, Section 5.1, appendix G.1).
+
+The actor's last `--bnn-layers` linear layers are mean-field Gaussian, w = mu + softplus(rho) * eps,
+and the weight distribution induces a distribution q(f) over functions from states to logits or
+action means. The policy is the mixture over function draws, pi(a|s) = E_q[varpi(a|s; f)] (paper
+eq. 17); the surrogate is PPO's clipped objective averaged over reparameterised draws (eq. 18),
+regularised in function space by KL[q(f) || p0(f)] to a zero-mean RBF Gaussian-process prior p0 (eq. 4),
+evaluated on random measurement sets S as grid functional VI does (Ma and Hernandez-Lobato 2021): the
+score of q(f(S)) is estimated from the draws by the spectral Stein gradient estimator (Shi, Sun and
+Zhu 2018), the prior's score is analytic.
+
+    python fbnn_kl_ppo.py --env-id CartPole-v1
+    python fbnn_kl_ppo.py --env-id Hopper-v4 --save-model --eval-variants
+    python fbnn_kl_ppo.py --env-id Hopper-v4 --load-model runs/<run>/fbnn_kl_ppo.model --eval-variants
+"""
+
+import json
+import math
+import os
+import random
+import time
+from dataclasses import asdict, dataclass
+from typing import Optional
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+import torch.optim as optim
+import tyro
+from gymnasium.envs.classic_control.cartpole import CartPoleEnv
+from torch.distributions.categorical import Categorical
+from torch.distributions.normal import Normal
+from torch.utils.tensorboard import SummaryWriter
+
+SCRIPT = "fbnn_kl_ppo"
+
+
+@dataclass
+class Args:
+    exp_name: str = SCRIPT
+    """the name of this experiment, part of the run folder's name"""
+    seed: int = 1
+    """seed of the experiment"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    cuda: bool = False
+    """if toggled, train on CUDA (an error if none is available)"""
+    num_threads: int = 1
+    """torch CPU threads; one is fastest for these small networks"""
+    capture_video: bool = False
+    """if toggled, record videos of the first env to `videos/<run_name>`"""
+    save_model: bool = False
+    """if toggled, save weights, observation statistics and args to `runs/<run_name>/<script>.model`"""
+    load_model: Optional[str] = None
+    """skip training: load this model file and only evaluate it"""
+
+    # Environment
+    env_id: str = "CartPole-v1"
+    """the id of the environment"""
+    total_timesteps: Optional[int] = None
+    """total timesteps of training (family default: 500k classic control, 1M MuJoCo)"""
+    num_envs: int = 1
+    """the number of parallel environments"""
+    paper_obs_noise: bool = False
+    """if toggled, add the paper's Gaussian observation noise for this env (appendix G.2)"""
+    obs_noise_var: Optional[tuple[float, ...]] = None
+    """explicit per-dimension variances of Gaussian observation noise (one value applies to all)"""
+
+    # PPO
+    num_steps: Optional[int] = None
+    """steps per env per rollout (family default: 2000 classic control, 2048 MuJoCo)"""
+    learning_rate_actor: float = 3e-4
+    """the actor's learning rate"""
+    learning_rate_critic: Optional[float] = None
+    """the critic's learning rate (family default: 1e-3 classic control, 3e-4 MuJoCo)"""
+    anneal_lr: bool = True
+    """if toggled, anneal both learning rates linearly to zero"""
+    gamma: float = 0.99
+    """the discount factor"""
+    gae_lambda: float = 0.95
+    """the lambda of generalised advantage estimation"""
+    num_minibatches: Optional[int] = None
+    """minibatches per epoch (family default: 4 classic control, 32 MuJoCo)"""
+    update_epochs: Optional[int] = None
+    """epochs per update (family default: 80 classic control, 10 MuJoCo)"""
+    norm_adv: bool = True
+    """if toggled, normalise advantages per minibatch"""
+    clip_coef: float = 0.2
+    """the surrogate clipping coefficient"""
+    clip_vloss: bool = True
+    """if toggled, clip the value loss as the surrogate is clipped"""
+    ent_coef: Optional[float] = None
+    """the entropy coefficient (family default: 0.01 classic control, 0.0 MuJoCo)"""
+    vf_coef: float = 0.5
+    """the value-loss coefficient"""
+    max_grad_norm: float = 0.5
+    """the maximum norm for gradient clipping"""
+    target_kl: Optional[float] = None
+    """stop an update's epochs early once the approximate KL exceeds this"""
+    norm_obs: Optional[bool] = None
+    """normalise observations with running statistics (family default: off classic control, on MuJoCo)"""
+
+    # Bayesian actor
+    bnn_layers: Optional[int] = None
+    """how many of the actor's last linear layers are Bayesian, 1 to 3 (family default: 3 classic control, 2 MuJoCo)"""
+    num_function_samples: int = 10
+    """function draws per minibatch for the surrogate, for log pi_old and for the functional KL's score estimate"""
+    sigma_init: float = 1e-2
+    """initial standard deviation of every Bayesian weight"""
+
+    # Functional KL to a GP prior
+    kl_coef: float = 1e-4
+    """coefficient of KL[q(f(S)) || p0(f(S))] on each minibatch's measurement set S (0: BNN-PPO)"""
+    gp_lengthscale: float = 1.0
+    """lengthscale of the GP prior's RBF kernel, on the states as the agent sees them"""
+    gp_variance: float = 1.0
+    """variance of the GP prior's RBF kernel, the same for every output (logit or action mean)"""
+    gp_jitter: float = 1e-4
+    """added to the diagonal of the GP prior's covariance on S before the Cholesky"""
+    measurement_geom_p: float = 0.03
+    """parameter of the geometric distribution of the measurement-set size, in (0, 1]"""
+    measurement_min: int = 32
+    """the smallest measurement set: |S| = measurement-min - 1 + Geometric(measurement-geom-p)"""
+    measurement_max: int = 256
+    """the largest measurement set (larger draws are capped), and the size of the diagnostic's set"""
+    ssge_num_eigs: Optional[int] = None
+    """how many eigenpairs, the largest, SSGE keeps (default: as many as --ssge-eig-ratio asks)"""
+    ssge_eig_ratio: float = 0.99
+    """SSGE keeps the fewest largest eigenpairs whose eigenvalues reach this fraction of their sum"""
+
+    # Evaluation
+    eval_episodes: int = 10
+    """episodes of evaluation after training (0: none)"""
+    eval_variants: bool = False
+    """if toggled, also evaluate on each of the paper's environment variants (appendix G.3)"""
+
+
+FAMILY_DEFAULTS = {
+    # The paper's Table 2 (classic control), CleanRL's values where the paper is silent.
+    "classic": dict(
+        total_timesteps=500_000, num_steps=2000, learning_rate_critic=1e-3,
+        num_minibatches=4, update_epochs=80, ent_coef=0.01, norm_obs=False, bnn_layers=3,
+    ),
+    # The paper's Table 3 (MuJoCo), CleanRL's values where the paper is silent.
+    "mujoco": dict(
+        total_timesteps=1_000_000, num_steps=2048, learning_rate_critic=3e-4,
+        num_minibatches=32, update_epochs=10, ent_coef=0.0, norm_obs=True, bnn_layers=2,
+    ),
+}
+
+# Diagonal noise covariances of the paper's appendix G.2, by env family.
+PAPER_OBS_NOISE = {
+    "CartPole": [1.0, 1.0, 1.0, 1.0],
+    "Acrobot": [0.5, 0.5, 0.5, 0.5, 10.0, 15.0],
+    "Hopper": 0.1,
+    "Walker2d": 0.1,
+    "Humanoid": 0.1,
+    "HalfCheetah": 2.0,
+}
+
+
+def env_family(env_id: str) -> str:
+    return env_id.split("/")[-1].split("-")[0]
+
+
+def resolve_args(args: Args) -> Args:
+    """Fill every `None` default from the env's family and check the input, before any training."""
+    if args.env_id not in gym.registry:
+        raise SystemExit(f"error: unknown env id '{args.env_id}' (see gymnasium.registry for the ids)")
+    probe = gym.make(args.env_id)
+    obs_space, act_space = probe.observation_space, probe.action_space
+    probe.close()
+    if not (isinstance(obs_space, gym.spaces.Box) and len(obs_space.shape) == 1):
+        raise SystemExit(f"error: {args.env_id} has observation space {obs_space}; only a flat Box is supported")
+    if isinstance(act_space, gym.spaces.Box) and len(act_space.shape) == 1:
+        family = "mujoco"
+    elif isinstance(act_space, gym.spaces.Discrete):
+        family = "classic"
+    else:
+        raise SystemExit(f"error: {args.env_id} has action space {act_space}; only Discrete or a flat Box is supported")
+    for name, value in FAMILY_DEFAULTS[family].items():
+        if getattr(args, name) is None:
+            setattr(args, name, value)
+
+    for name in ("total_timesteps", "num_envs", "num_steps", "num_minibatches", "update_epochs", "num_threads"):
+        if getattr(args, name) <= 0:
+            raise SystemExit(f"error: --{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    for name in ("learning_rate_actor", "learning_rate_critic", "max_grad_norm", "clip_coef"):
+        if not getattr(args, name) > 0:
+            raise SystemExit(f"error: --{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    if not (0 < args.gamma <= 1 and 0 <= args.gae_lambda <= 1):
+        raise SystemExit(f"error: need 0 < gamma <= 1 and 0 <= gae-lambda <= 1, got {args.gamma}, {args.gae_lambda}")
+    if not 1 <= args.bnn_layers <= 3:
+        raise SystemExit(f"error: --bnn-layers must be 1, 2 or 3, got {args.bnn_layers}")
+    if args.num_function_samples <= 0:
+        raise SystemExit(f"error: --num-function-samples must be positive, got {args.num_function_samples}")
+    for name in ("sigma_init", "gp_lengthscale", "gp_variance", "gp_jitter"):
+        if not 0 < getattr(args, name) < math.inf:
+            raise SystemExit(f"error: --{name.replace('_', '-')} must be positive and finite, got {getattr(args, name)}")
+    if not 0 <= args.kl_coef < math.inf:
+        raise SystemExit(f"error: --kl-coef must be >= 0 and finite, got {args.kl_coef}")
+    if args.kl_coef > 0 and args.num_function_samples < 2:
+        raise SystemExit("error: the functional KL's score estimate needs --num-function-samples >= 2")
+    if not 0 < args.measurement_geom_p <= 1:
+        raise SystemExit(f"error: --measurement-geom-p must be in (0, 1], got {args.measurement_geom_p}")
+    if args.ssge_num_eigs is not None and not 1 <= args.ssge_num_eigs <= args.num_function_samples:
+        raise SystemExit(
+            f"error: --ssge-num-eigs must be between 1 and --num-function-samples ({args.num_function_samples}), "
+            f"got {args.ssge_num_eigs}"
+        )
+    if not 0 < args.ssge_eig_ratio <= 1:
+        raise SystemExit(f"error: --ssge-eig-ratio must be in (0, 1], got {args.ssge_eig_ratio}")
+    if args.eval_episodes < 0:
+        raise SystemExit(f"error: --eval-episodes must be >= 0, got {args.eval_episodes}")
+    batch_size = args.num_envs * args.num_steps
+    if batch_size % args.num_minibatches != 0:
+        raise SystemExit(
+            f"error: a batch of {batch_size} steps (num-envs x num-steps) does not split into "
+            f"{args.num_minibatches} minibatches"
+        )
+    if not 1 <= args.measurement_min <= args.measurement_max <= batch_size:
+        raise SystemExit(
+            f"error: need 1 <= --measurement-min <= --measurement-max <= the batch size ({batch_size}), "
+            f"got {args.measurement_min} and {args.measurement_max}"
+        )
+    if args.cuda and not torch.cuda.is_available():
+        raise SystemExit("error: --cuda was given but no CUDA device is available")
+    obs_noise_variances(args, obs_space.shape[0])  # fails early on bad noise flags
+    return args
+
+
+def obs_noise_variances(args: Args, obs_dim: int) -> Optional[np.ndarray]:
+    """The per-dimension variances of the observation noise the flags ask for, or None."""
+    if args.paper_obs_noise and args.obs_noise_var is not None:
+        raise SystemExit("error: give either --paper-obs-noise or --obs-noise-var, not both")
+    if args.paper_obs_noise:
+        family = env_family(args.env_id)
+        if family not in PAPER_OBS_NOISE:
+            raise SystemExit(f"error: the paper gives no observation noise for {args.env_id}; use --obs-noise-var")
+        var = PAPER_OBS_NOISE[family]
+    elif args.obs_noise_var is not None:
+        var = list(args.obs_noise_var)
+    else:
+        return None
+    var = np.broadcast_to(np.asarray(var, dtype=np.float64), (obs_dim,)) if np.size(var) == 1 else np.asarray(var)
+    if var.shape != (obs_dim,):
+        raise SystemExit(f"error: {len(var)} noise variances given for a {obs_dim}-dimensional observation")
+    if np.any(var < 0) or not np.all(np.isfinite(var)):
+        raise SystemExit(f"error: noise variances must be finite and >= 0, got {var.tolist()}")
+    return var.copy()
+
+
+# ----------------------------------------------------------------------------------------------
+# Environments: observation noise (Section 5.3) and the paper's variants (Section 5.4)
+# ----------------------------------------------------------------------------------------------
+class GaussianObsNoise(gym.ObservationWrapper):
+    """Adds N(0, diag(var)) to every observation the agent sees (paper appendix G.2)."""
+
+    def __init__(self, env: gym.Env, var: np.ndarray, seed: int):
+        super().__init__(env)
+        self.std = np.sqrt(var).astype(np.float32)
+        self.rng = np.random.default_rng(seed)
+
+    def observation(self, obs):
+        return (obs + self.std * self.rng.standard_normal(obs.shape)).astype(np.float32)
+
+
+class CartPoleVariant(CartPoleEnv):
+    """CartPole whose step() uses theta_dot**4 where the original has theta_dot**2, and gravity
+    9.8 + x (paper appendix G.3). Everything else is gymnasium's CartPoleEnv.step."""
+
+    def __init__(self, gravity_offset: float, **kwargs):
+        super().__init__(**kwargs)
+        self.gravity = 9.8 + gravity_offset
+
+    def step(self, action):
+        assert self.action_space.contains(action), f"{action!r} ({type(action)}) invalid"
+        assert self.state is not None, "Call reset before using step method."
+        x, x_dot, theta, theta_dot = self.state
+        force = self.force_mag if action == 1 else -self.force_mag
+        costheta = np.cos(theta)
+        sintheta = np.sin(theta)
+        temp = (force + self.polemass_length * theta_dot**4 * sintheta) / self.total_mass
+        thetaacc = (self.gravity * sintheta - costheta * temp) / (
+            self.length * (4.0 / 3.0 - self.masspole * np.square(costheta) / self.total_mass)
+        )
+        xacc = temp - self.polemass_length * thetaacc * costheta / self.total_mass
+        if self.kinematics_integrator == "euler":
+            x = x + self.tau * x_dot
+            x_dot = x_dot + self.tau * xacc
+            theta = theta + self.tau * theta_dot
+            theta_dot = theta_dot + self.tau * thetaacc
+        else:
+            x_dot = x_dot + self.tau * xacc
+            x = x + self.tau * x_dot
+            theta_dot = theta_dot + self.tau * thetaacc
+            theta = theta + self.tau * theta_dot
+        self.state = np.array((x, x_dot, theta, theta_dot), dtype=np.float64)
+        terminated = bool(
+            x < -self.x_threshold
+            or x > self.x_threshold
+            or theta < -self.theta_threshold_radians
+            or theta > self.theta_threshold_radians
+        )
+        if not terminated:
+            reward = 1.0
+        elif self.steps_beyond_terminated is None:
+            self.steps_beyond_terminated = 0
+            reward = 1.0
+        else:
+            self.steps_beyond_terminated += 1
+            reward = 0.0
+        if self.render_mode == "human":
+            self.render()
+        return np.array(self.state, dtype=np.float32), reward, terminated, False, {}
+
+
+# The paper's environment variants (appendix G.3): a name and the env's constructor arguments.
+VARIANTS = {
+    "CartPole": [(f"theta_dot^4, gravity 9.8+{x}", dict(gravity_offset=x)) for x in (5, 10, 15, 20, 25)],
+    "Hopper": [(f"ctrl_cost_weight={x}", dict(ctrl_cost_weight=x)) for x in (1e-3, 1e-2, 0.1, 0.0)],
+    "Humanoid": [
+        (f"forward_reward_weight={x}, ctrl_cost_weight={y}", dict(forward_reward_weight=x, ctrl_cost_weight=y))
+        for x, y in zip((3.25, 5.25, 7.25, 9.25), (0.01, 0.001, 0.001, 0.001))
+    ],
+    "Walker2d": [
+        (f"healthy_reward={x}, ctrl_cost_weight={y}", dict(healthy_reward=x, ctrl_cost_weight=y))
+        for x, y in zip((1.0, 2.0, 3.0, 4.0), (1e-3, 1e-2, 1e-1, 0.05))
+    ],
+    "HalfCheetah": [(f"ctrl_cost_weight={x}", dict(ctrl_cost_weight=x)) for x in (0.1, 0.15, 0.01, 0.2)],
+}
+
+
+def make_base_env(env_id: str, variant: Optional[dict] = None, render_mode: Optional[str] = None) -> gym.Env:
+    """The env itself, or one of its paper variants."""
+    if variant is not None and env_family(env_id) == "CartPole":
+        spec = gym.spec(env_id)
+        env = CartPoleVariant(render_mode=render_mode, **variant)
+        return gym.wrappers.TimeLimit(env, spec.max_episode_steps)
+    return gym.make(env_id, render_mode=render_mode, **(variant or {}))
+
+
+def make_env(env_id, idx, capture_video, run_name, gamma, noise_var, seed, variant=None, train=True):
+    def thunk():
+        if capture_video and idx == 0:
+            env = make_base_env(env_id, variant, render_mode="rgb_array")
+            env = gym.wrappers.RecordVideo(env, f"videos/{run_name}")
+        else:
+            env = make_base_env(env_id, variant)
+        if noise_var is not None:
+            env = GaussianObsNoise(env, noise_var, seed)
+        env = gym.wrappers.RecordEpisodeStatistics(env)
+        if isinstance(env.action_space, gym.spaces.Box):
+            env = gym.wrappers.ClipAction(env)
+            if train:
+                env = gym.wrappers.NormalizeReward(env, gamma=gamma)
+                env = gym.wrappers.TransformReward(env, lambda reward: np.clip(reward, -10, 10))
+        env.action_space.seed(seed)
+        return env
+
+    return thunk
+
+
+def make_vec_env(args: Args, run_name: str, seed: int, num_envs: int, variant=None, train=True):
+    obs_dim = gym.make(args.env_id).observation_space.shape[0]
+    noise_var = obs_noise_variances(args, obs_dim)
+    return gym.vector.SyncVectorEnv(
+        [
+            make_env(args.env_id, i, args.capture_video and train, run_name, args.gamma, noise_var, seed + i, variant, train)
+            for i in range(num_envs)
+        ],
+        autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# Networks
+# ----------------------------------------------------------------------------------------------
+def layer_init(layer, std=np.sqrt(2), bias_const=0.0):
+    torch.nn.init.orthogonal_(layer.weight, std)
+    torch.nn.init.constant_(layer.bias, bias_const)
+    return layer
+
+
+class ObsNormalizer(nn.Module):
+    """Running mean and variance of observations (as gymnasium's NormalizeObservation), kept in the
+    model so that a saved policy carries its statistics and evaluates with them frozen."""
+
+    def __init__(self, obs_dim: int, enabled: bool, clip: float = 10.0, eps: float = 1e-8):
+        super().__init__()
+        self.enabled, self.clip, self.eps = enabled, clip, eps
+        self.register_buffer("mean", torch.zeros(obs_dim, dtype=torch.float64))
+        self.register_buffer("var", torch.ones(obs_dim, dtype=torch.float64))
+        self.register_buffer("count", torch.tensor(1e-4, dtype=torch.float64))
+
+    def update(self, x: torch.Tensor):
+        """Chan et al.'s parallel update of the running moments with a batch of observations."""
+        if not self.enabled:
+            return
+        x = x.to(torch.float64)
+        count, n = self.count.item(), x.shape[0]
+        total = count + n
+        delta = x.mean(0) - self.mean
+        self.mean.add_(delta, alpha=n / total)
+        self.var.mul_(count / total).add_(x.var(0, unbiased=False), alpha=n / total)
+        self.var.add_(delta.square(), alpha=count * n / total**2)
+        self.count.fill_(total)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not self.enabled:
+            return x
+        x = (x - self.mean) / torch.sqrt(self.var + self.eps)
+        return torch.clamp(x, -self.clip, self.clip).to(torch.float32)
+
+
+class BayesianLinear(nn.Module):
+    """Mean-field Gaussian linear layer, w = mu + softplus(rho) * eps (Blundell et al. 2015), applied
+    to N weight draws at once: weights [N, in, out], one batched matrix product, no Python loop."""
+
+    def __init__(self, in_features: int, out_features: int, std: float, sigma_init: float):
+        super().__init__()
+        init = layer_init(nn.Linear(in_features, out_features), std)
+        self.weight_mu = nn.Parameter(init.weight.detach().t().clone())
+        self.bias_mu = nn.Parameter(init.bias.detach().clone())
+        rho = math.log(math.expm1(sigma_init))  # softplus(rho) = sigma_init
+        self.weight_rho = nn.Parameter(torch.full_like(self.weight_mu, rho))
+        self.bias_rho = nn.Parameter(torch.full_like(self.bias_mu, rho))
+
+    def mu_sigma(self):
+        """(mu, sigma) of the weight and of the bias, sigma = softplus(rho)."""
+        return [(self.weight_mu, F.softplus(self.weight_rho)), (self.bias_mu, F.softplus(self.bias_rho))]
+
+    def forward(self, x: torch.Tensor, num_draws: int) -> torch.Tensor:
+        """x: [B, in] (shared by all draws) or [N, B, in]; returns [N, B, out]."""
+        (weight_mu, weight_sigma), (bias_mu, bias_sigma) = self.mu_sigma()
+        weight = torch.addcmul(weight_mu, weight_sigma, torch.randn((num_draws,) + weight_mu.shape, device=x.device))
+        bias = torch.addcmul(bias_mu, bias_sigma, torch.randn((num_draws, 1) + bias_mu.shape, device=x.device))
+        if x.dim() == 2:
+            x = x.expand(num_draws, *x.shape)
+        return torch.baddbmm(bias, x, weight)
+
+
+class BNNActor(nn.Module):
+    """The 64-64 tanh actor whose last `bnn_layers` linear layers are Bayesian. One function
+    f ~ q(f) is one draw of all Bayesian weights; f(s) gives logits or action means."""
+
+    def __init__(self, obs_dim: int, out_dim: int, bnn_layers: int, sigma_init: float):
+        super().__init__()
+        shapes = [(obs_dim, 64, np.sqrt(2)), (64, 64, np.sqrt(2)), (64, out_dim, 0.01)]
+        self.layers = nn.ModuleList(
+            BayesianLinear(i, o, std, sigma_init) if k >= len(shapes) - bnn_layers else layer_init(nn.Linear(i, o), std)
+            for k, (i, o, std) in enumerate(shapes)
+        )
+
+    def forward(self, x: torch.Tensor, num_draws: int) -> torch.Tensor:
+        """f(x) for `num_draws` functions f ~ q(f): [num_draws, B, out]."""
+        for k, layer in enumerate(self.layers):
+            x = layer(x, num_draws) if isinstance(layer, BayesianLinear) else layer(x)
+            if k < len(self.layers) - 1:
+                x = torch.tanh(x)
+        return x
+
+    def bayesian_layers(self):
+        return [layer for layer in self.layers if isinstance(layer, BayesianLinear)]
+
+
+class Agent(nn.Module):
+    def __init__(self, obs_dim: int, action_space: gym.Space, norm_obs: bool, bnn_layers: int, sigma_init: float):
+        super().__init__()
+        self.continuous = isinstance(action_space, gym.spaces.Box)
+        act_dim = action_space.shape[0] if self.continuous else action_space.n
+        self.obs_normalizer = ObsNormalizer(obs_dim, norm_obs)
+        self.critic = nn.Sequential(
+            layer_init(nn.Linear(obs_dim, 64)), nn.Tanh(),
+            layer_init(nn.Linear(64, 64)), nn.Tanh(),
+            layer_init(nn.Linear(64, 1), std=1.0),
+        )
+        self.actor = BNNActor(obs_dim, act_dim, bnn_layers, sigma_init)
+        if self.continuous:
+            self.actor_logstd = nn.Parameter(torch.zeros(1, act_dim))
+
+    def actor_parameters(self):
+        return [p for name, p in self.named_parameters() if name.startswith("actor")]
+
+    def critic_parameters(self):
+        return list(self.critic.parameters())
+
+    def get_value(self, x):
+        """x: observations already normalised."""
+        return self.critic(x)
+
+    def distribution(self, x, num_draws=1):
+        """varpi(a|s; theta_i) for `num_draws` weight draws theta_i ~ q, batch shape [num_draws, B]."""
+        return self.varpi(self.actor(x, num_draws))
+
+    def varpi(self, out):
+        """varpi(a|f(s)), the action distribution given the actor's outputs f(s), logits or action means."""
+        if self.continuous:
+            return Normal(out, self.actor_logstd.expand_as(out).exp())
+        return Categorical(logits=out)
+
+    def get_action_and_value(self, x):
+        """An action from the mixture policy, theta ~ q then a ~ varpi(.|s; theta), and V(s). One draw
+        serves the batch; each row's action is still a draw from pi(.|s). The log-probability
+        of the mixture is not the drawn varpi's: `mixture_log_prob` estimates it."""
+        return self.distribution(x).sample()[0], self.critic(x)
+
+    def draw_log_probs(self, x, action, num_draws, measurement_obs=None):
+        """log varpi(a|s; theta_i) and the entropy of varpi(.|s; theta_i), each [num_draws, B]; given
+        `measurement_obs`, also the same draws' outputs there, f_i(S) [num_draws, |S|, out] (else None):
+        one pass of the actor serves the surrogate and the functional KL."""
+        if measurement_obs is None:
+            out, f = self.actor(x, num_draws), None
+        else:
+            out, f = self.actor(torch.cat([x, measurement_obs]), num_draws).split([len(x), len(measurement_obs)], 1)
+        dist = self.varpi(out)
+        if self.continuous:
+            return dist.log_prob(action).sum(-1), dist.entropy().sum(-1), f
+        return dist.log_prob(action), dist.entropy(), f
+
+
+# ----------------------------------------------------------------------------------------------
+# Algorithm
+# ----------------------------------------------------------------------------------------------
+def compute_gae(rewards, values, terminations, truncations, final_values, next_value, gamma, gae_lambda):
+    """Generalised advantage estimation (Schulman et al. 2016) over a rollout of shape [T, num_envs].
+
+    Step t's transition ends an episode if terminated or truncated. A truncation (time limit) is
+    bootstrapped with the value of the true final observation, `final_values[t]`; a termination
+    is not. `next_value` is the value of the observation after the rollout's last step."""
+    dones = torch.maximum(terminations, truncations)
+    rewards = rewards + gamma * truncations * (1 - terminations) * final_values
+    advantages = torch.zeros_like(rewards)
+    lastgaelam = 0
+    num_steps = rewards.shape[0]
+    for t in reversed(range(num_steps)):
+        nextvalues = next_value if t == num_steps - 1 else values[t + 1]
+        nextnonterminal = 1.0 - dones[t]
+        delta = rewards[t] + gamma * nextvalues * nextnonterminal - values[t]
+        advantages[t] = lastgaelam = delta + gamma * gae_lambda * nextnonterminal * lastgaelam
+    return advantages, advantages + values
+
+
+def mixture_log_prob(agent, obs, actions, num_draws):
+    """log pi(a|s) = log E_q[varpi(a|s; theta)] (paper eq. 16), a log-mean-exp over `num_draws` draws."""
+    logp, _, _ = agent.draw_log_probs(obs, actions, num_draws)
+    return torch.logsumexp(logp, 0) - math.log(num_draws)
+
+
+def draw_measurement_set(num_states: int, args: Args) -> np.ndarray:
+    """Indices of a measurement set S as grid functional VI draws one (Ma and Hernandez-Lobato 2021;
+    paper appendix G.1): |S| = measurement_min - 1 + G with G ~ Geometric(measurement_geom_p) on
+    {1, 2, ...}, capped at measurement_max; the points uniform from the rollout, without replacement."""
+    size = min(args.measurement_min - 1 + int(np.random.geometric(args.measurement_geom_p)), args.measurement_max)
+    return np.random.choice(num_states, size, replace=False)
+
+
+def squared_distances(x1: torch.Tensor, x2: torch.Tensor) -> torch.Tensor:
+    """|x1_i - x2_j|^2 for x1 [..., n1, d] and x2 [..., n2, d]: [..., n1, n2], by matrix products."""
+    sq = x1.square().sum(-1)[..., :, None] + x2.square().sum(-1)[..., None, :] - 2 * x1 @ x2.mT
+    return sq.clamp_min(0)
+
+
+def gp_prior_cholesky(states: torch.Tensor, lengthscale: float, variance: float, jitter: float) -> torch.Tensor:
+    """The Cholesky factor L (float64) of the GP prior's covariance on the measurement set,
+    K = variance * exp(-|s - s'|^2 / (2 lengthscale^2)) + jitter * I. Every output (logit or action
+    mean) has an independent zero-mean GP prior with this kernel, so one factor serves them all."""
+    s = states.to(torch.float64)
+    K = variance * torch.exp(-squared_distances(s, s) / (2 * lengthscale**2))
+    K.diagonal().add_(jitter)
+    return torch.linalg.cholesky(K)
+
+
+def ssge_score(samples: torch.Tensor, points: Optional[torch.Tensor] = None, num_eigs: Optional[int] = None,
+               eig_ratio: float = 0.99) -> tuple[torch.Tensor, torch.Tensor]:
+    """The spectral Stein gradient estimate of grad_x log q(x) (Shi, Sun and Zhu 2018), from
+    `samples` [..., N, d] of q, at `points` [..., P, d] (default: the samples themselves).
+
+    RBF kernel k(x, y) = exp(-|x - y|^2 / (2 h^2)), h the median distance between distinct samples.
+    Of the eigenpairs (lambda_j, u_j) of the N x N Gram matrix, the largest are kept: `num_eigs` of
+    them, or else the fewest whose eigenvalues reach `eig_ratio` of the sum. The Nystrom extension
+    psi_j(x) = sqrt(N) / lambda_j sum_n k(x, x_n) u_nj approximates the kernel's eigenfunctions, and
+    grad log q(x) ~ sum_j beta_j psi_j(x) with beta_j = -(1/N) sum_n grad psi_j(x_n). Batched over the
+    leading dimensions. Returns the estimate [..., P, d] and the number of eigenpairs kept [...]."""
+    n = samples.shape[-2]
+    sq = squared_distances(samples, samples)
+    distinct = ~torch.eye(n, dtype=torch.bool, device=samples.device)
+    # All draws equal (zero spread) give h = 0; the floor makes that a zero score rather than NaN.
+    h2 = sq[..., distinct].median(-1).values.clamp_min(1e-30)[..., None, None]
+    gram = torch.exp(-sq / (2 * h2))
+    eigvals, eigvecs = torch.linalg.eigh(gram)  # ascending: the largest are at the right end
+    if num_eigs is None:
+        descending = eigvals.flip(-1)
+        reached = descending.cumsum(-1) / descending.sum(-1, keepdim=True) >= eig_ratio
+        num_kept = (~reached).sum(-1).add(1).clamp(max=n)
+    else:
+        num_kept = torch.full(eigvals.shape[:-1], min(num_eigs, n), device=samples.device)
+    rank_from_top = torch.arange(n - 1, -1, -1, device=samples.device)
+    inv_eigvals = torch.where(rank_from_top < num_kept[..., None], 1 / eigvals, torch.zeros_like(eigvals))
+    cross = gram if points is None else torch.exp(-squared_distances(points, samples) / (2 * h2))
+    psi = math.sqrt(n) * (cross @ eigvecs) * inv_eigvals[..., None, :]
+    # mean over n of grad_{x_n} k(x_n, x_m) = sum_n k(x_n, x_m) (x_m - x_n) / (N h^2), for each m
+    mean_grad_gram = (gram.sum(-2)[..., :, None] * samples - gram @ samples) / (n * h2)
+    beta = -math.sqrt(n) * (eigvecs.mT @ mean_grad_gram) * inv_eigvals[..., :, None]
+    return psi @ beta, num_kept
+
+
+def functional_kl_surrogate(f: torch.Tensor, prior_chol: torch.Tensor, num_eigs: Optional[int],
+                            eig_ratio: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """A surrogate whose gradient is that of KL[q(f(S)) || p0(f(S))], the functional KL of paper eq. 4
+    on a measurement set S (grid functional KL, Ma and Hernandez-Lobato 2021). For reparameterised
+    draws f_i(S), `f` [out, N, |S|]: mean_i sum stopgrad(s_q(f_i) - s_p(f_i)) . f_i, with the score
+    s_q of q(f(S)) estimated by SSGE from the draws and the GP prior's score s_p(f) = -K^-1 f
+    analytic, both per output dimension and in float64 (the score-function part of the gradient,
+    E_q[grad log q], is zero). Its value is not the KL. Returns it and the mean number of eigenpairs kept."""
+    with torch.no_grad():
+        f64 = f.detach().to(torch.float64)
+        score_q, num_kept = ssge_score(f64, num_eigs=num_eigs, eig_ratio=eig_ratio)
+        out, n, m = f64.shape
+        k_inv_f = torch.cholesky_solve(f64.reshape(out * n, m).T, prior_chol).T.reshape(out, n, m)
+        score_gap = (score_q + k_inv_f).to(f.dtype)  # s_q - s_p
+    return (score_gap * f).sum((0, 2)).mean(), num_kept.float().mean()
+
+
+def gaussian_kl_diagnostic(f: torch.Tensor, prior_chol: torch.Tensor, jitter: float, shrinkage: float = 0.5) -> float:
+    """What is logged in place of the functional KL, which SSGE does not estimate: the KL from a
+    Gaussian fitted to the draws on S to the GP prior's marginal there, KL[N(m, C) || N(0, K)] in
+    closed form, summed over output dimensions. For draws `f` [out, N, |S|], m is their mean and C
+    their sample covariance shrunk towards the prior's, (1 - shrinkage) C + shrinkage (tr C / tr K) K
+    + jitter I, since N < |S| leaves the sample covariance singular (a white shrinkage target would
+    be dominated by the near-singular K^-1 of nearby states); K = L L^T from `prior_chol`."""
+    f64 = f.detach().to(torch.float64)
+    n, m = f64.shape[1], f64.shape[2]
+    mean = f64.mean(1)
+    centred = f64 - mean[:, None, :]
+    cov = centred.mT @ centred / (n - 1)
+    prior_cov = prior_chol @ prior_chol.T
+    scale = cov.diagonal(dim1=-2, dim2=-1).sum(-1) / prior_cov.trace()
+    cov = (1 - shrinkage) * cov + shrinkage * scale[:, None, None] * prior_cov
+    cov.diagonal(dim1=-2, dim2=-1).add_(jitter)
+    trace = torch.cholesky_solve(cov, prior_chol).diagonal(dim1=-2, dim2=-1).sum(-1)
+    mahalanobis = (mean * torch.cholesky_solve(mean.T, prior_chol).T).sum(-1)
+    logdet_prior = 2 * prior_chol.diagonal().log().sum()
+    logdet_q = 2 * torch.linalg.cholesky(cov).diagonal(dim1=-2, dim2=-1).log().sum(-1)
+    return (0.5 * (trace + mahalanobis - m + logdet_prior - logdet_q)).sum().item()
+
+
+def ppo_loss(agent, obs, actions, logprobs, advantages, returns, values, args, measurement_obs=None):
+    """The clipped PPO loss (Schulman et al. 2017, eq. 7) averaged over `num_function_samples`
+    reparameterised weight draws (paper eq. 18), the ratio of draw i being varpi(a|s; theta_i) /
+    pi_old(a|s), with clipped value loss, entropy bonus and the functional KL to the GP prior on the
+    measurement set `measurement_obs` (used when kl_coef > 0), on one minibatch of normalised
+    observations. Returns the loss, its logged terms and statistics."""
+    newlogprob, entropy, f = agent.draw_log_probs(obs, actions, args.num_function_samples, measurement_obs)
+    newvalue = agent.get_value(obs)
+    logratio = newlogprob - logprobs
+    ratio = logratio.exp()
+    with torch.no_grad():
+        old_approx_kl = (-logratio).mean()
+        approx_kl = ((ratio - 1) - logratio).mean()
+        clipfrac = ((ratio - 1.0).abs() > args.clip_coef).float().mean()
+    if args.norm_adv and advantages.numel() > 1:
+        advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+    pg_loss = torch.max(-advantages * ratio, -advantages * torch.clamp(ratio, 1 - args.clip_coef, 1 + args.clip_coef)).mean()
+    newvalue = newvalue.view(-1)
+    if args.clip_vloss:
+        v_clipped = values + torch.clamp(newvalue - values, -args.clip_coef, args.clip_coef)
+        v_loss = 0.5 * torch.max((newvalue - returns) ** 2, (v_clipped - returns) ** 2).mean()
+    else:
+        v_loss = 0.5 * ((newvalue - returns) ** 2).mean()
+    entropy_loss = entropy.mean()
+    loss = pg_loss - args.ent_coef * entropy_loss + args.vf_coef * v_loss
+    terms = dict(policy_loss=pg_loss, value_loss=v_loss, entropy=entropy_loss)
+    stats = dict(old_approx_kl=old_approx_kl, approx_kl=approx_kl, clipfrac=clipfrac)
+    if args.kl_coef > 0:
+        prior_chol = gp_prior_cholesky(measurement_obs, args.gp_lengthscale, args.gp_variance, args.gp_jitter)
+        surrogate, stats["ssge_num_eigs"] = functional_kl_surrogate(
+            f.permute(2, 0, 1), prior_chol, args.ssge_num_eigs, args.ssge_eig_ratio
+        )
+        loss = loss + args.kl_coef * surrogate
+    return loss, terms, stats
+
+
+def function_spread(agent, obs, num_draws: int) -> float:
+    """What the BNN is uncertain about: the std across function draws of the logits or action means,
+    averaged over states and outputs."""
+    return agent.actor(obs, num_draws).std(0).mean().item()
+
+
+def mean_weight_sigma(actor: BNNActor) -> float:
+    """The mean sigma over all Bayesian weights and biases."""
+    return torch.cat([sigma.flatten() for layer in actor.bayesian_layers() for _, sigma in layer.mu_sigma()]).mean().item()
+
+
+# ----------------------------------------------------------------------------------------------
+# Saving, loading, evaluation
+# ----------------------------------------------------------------------------------------------
+def save_model(path: str, agent: Agent, args: Args):
+    torch.save({"script": SCRIPT, "env_id": args.env_id, "args": asdict(args), "model": agent.state_dict()}, path)
+    print(f"model saved to {path}")
+
+
+def load_model(path: str, args: Args, device) -> Agent:
+    """An agent from a model file written by this script for this env; a one-line error otherwise."""
+    if not os.path.isfile(path):
+        raise SystemExit(f"error: no model file at {path}")
+    try:
+        ckpt = torch.load(path, map_location=device, weights_only=False)
+    except Exception as e:  # a file torch cannot read is a user error, not a crash
+        raise SystemExit(f"error: {path} is not a model file ({type(e).__name__})")
+    if not isinstance(ckpt, dict) or ckpt.get("script") != SCRIPT:
+        raise SystemExit(f"error: {path} was written by {ckpt.get('script') if isinstance(ckpt, dict) else 'something else'}.py, not {SCRIPT}.py")
+    if ckpt["env_id"] != args.env_id:
+        raise SystemExit(f"error: {path} was trained on {ckpt['env_id']}, not {args.env_id}")
+    probe = gym.make(args.env_id)
+    obs_dim, action_space = probe.observation_space.shape[0], probe.action_space
+    probe.close()
+    a = ckpt["args"]
+    agent = Agent(obs_dim, action_space, a["norm_obs"], a["bnn_layers"], a["sigma_init"]).to(device)
+    agent.load_state_dict(ckpt["model"])
+    return agent
+
+
+def evaluate(agent: Agent, args: Args, episodes: int, device, variant: Optional[dict] = None, seed: int = 0):
+    """Episodic returns of the policy, acting as in training, with the observation statistics frozen.
+    Weights are drawn afresh at every step, as in training: that is the mixture policy pi(a|s) the
+    surrogate's ratios are taken against; a draw held for a whole episode would be another policy."""
+    envs = make_vec_env(args, "eval", seed, 1, variant, train=False)
+    obs, _ = envs.reset(seed=seed)
+    returns = []
+    while len(returns) < episodes:
+        with torch.no_grad():
+            action, _ = agent.get_action_and_value(agent.obs_normalizer(torch.tensor(obs, device=device)))
+        obs, _, _, _, infos = envs.step(action.cpu().numpy())
+        if "final_info" in infos and "episode" in infos["final_info"]:
+            returns += [float(r) for r in infos["final_info"]["episode"]["r"][infos["final_info"]["_episode"]]]
+    envs.close()
+    return np.array(returns[:episodes])
+
+
+def evaluate_all(agent: Agent, args: Args, writer: SummaryWriter, run_dir: str, device, global_step: int):
+    """Evaluation on the env, then on each paper variant if asked; to tensorboard and eval.json."""
+    results = {}
+    if args.eval_episodes > 0:
+        r = evaluate(agent, args, args.eval_episodes, device, seed=args.seed + 10_000)
+        results["original"] = dict(mean=float(r.mean()), std=float(r.std()), returns=r.tolist())
+        writer.add_scalar("eval/episodic_return_mean", r.mean(), global_step)
+        writer.add_scalar("eval/episodic_return_std", r.std(), global_step)
+        print(f"eval {args.env_id}: {r.mean():.1f} ± {r.std():.1f} over {len(r)} episodes")
+    if args.eval_variants:
+        family = env_family(args.env_id)
+        if family not in VARIANTS:
+            print(f"{args.env_id} has no variants in the paper; none evaluated")
+        for i, (name, variant) in enumerate(VARIANTS.get(family, [])):
+            r = evaluate(agent, args, max(args.eval_episodes, 1), device, variant, seed=args.seed + 20_000 + i)
+            results[name] = dict(variant=variant, mean=float(r.mean()), std=float(r.std()), returns=r.tolist())
+            writer.add_scalar("eval_variants/episodic_return_mean", r.mean(), i + 1)
+            writer.add_scalar("eval_variants/episodic_return_std", r.std(), i + 1)
+            print(f"eval variant {i + 1} ({name}): {r.mean():.1f} ± {r.std():.1f}")
+    if results:
+        with open(os.path.join(run_dir, "eval.json"), "w") as f:
+            json.dump(results, f, indent=2)
+    return results
+
+
+# ----------------------------------------------------------------------------------------------
+# Main
+# ----------------------------------------------------------------------------------------------
+def main(args: Args):
+    args = resolve_args(args)
+    # Argument checks on every distribution built in the hot loops cost more than the networks.
+    torch.distributions.Distribution.set_default_validate_args(False)
+    run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run_dir = os.path.join("runs", run_name)
+    print(f"{SCRIPT}.py on {args.env_id}: " + ", ".join(f"{k}={v}" for k, v in asdict(args).items()))
+
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    torch.set_num_threads(args.num_threads)
+    device = torch.device("cuda" if args.cuda else "cpu")
+
+    # A model that cannot be loaded is refused before anything is written.
+    loaded = load_model(args.load_model, args, device) if args.load_model else None
+    writer = SummaryWriter(run_dir)
+    writer.add_text(
+        "hyperparameters",
+        "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{key}|{value}|" for key, value in asdict(args).items()])),
+    )
+    if loaded is not None:
+        evaluate_all(loaded, args, writer, run_dir, device, 0)
+        writer.close()
+        return loaded
+
+    envs = make_vec_env(args, run_name, args.seed, args.num_envs)
+    obs_dim = envs.single_observation_space.shape[0]
+    agent = Agent(obs_dim, envs.single_action_space, args.norm_obs, args.bnn_layers, args.sigma_init).to(device)
+    optimizer = optim.Adam(
+        [
+            dict(params=agent.actor_parameters(), lr=args.learning_rate_actor),
+            dict(params=agent.critic_parameters(), lr=args.learning_rate_critic),
+        ],
+        eps=1e-5,
+        fused=True,
+    )
+    base_lrs = [args.learning_rate_actor, args.learning_rate_critic]
+    model_path = os.path.join(run_dir, f"{SCRIPT}.model")
+
+    batch_size = args.num_envs * args.num_steps
+    minibatch_size = batch_size // args.num_minibatches
+    num_iterations = max(1, args.total_timesteps // batch_size)
+    T, E = args.num_steps, args.num_envs
+    obs = torch.zeros((T, E, obs_dim), device=device)
+    actions = torch.zeros((T, E) + envs.single_action_space.shape, device=device)
+    # What the env returns stays in numpy until the rollout ends: one conversion, not one a step.
+    rewards = np.zeros((T, E), dtype=np.float32)
+    terminations = np.zeros((T, E), dtype=np.float32)
+    truncations = np.zeros((T, E), dtype=np.float32)
+    final_values = torch.zeros((T, E), device=device)
+    values = torch.zeros((T, E), device=device)
+
+    global_step = 0
+    start_time = last_print = time.time()
+    recent_returns = []
+    next_obs_raw, _ = envs.reset(seed=args.seed)
+    next_obs_raw = torch.tensor(next_obs_raw, device=device)
+    try:
+        for iteration in range(1, num_iterations + 1):
+            if args.anneal_lr:
+                frac = 1.0 - (iteration - 1.0) / num_iterations
+                for group, lr in zip(optimizer.param_groups, base_lrs):
+                    group["lr"] = frac * lr
+
+            # Rollout
+            for step in range(T):
+                global_step += E
+                agent.obs_normalizer.update(next_obs_raw)
+                next_obs = agent.obs_normalizer(next_obs_raw)
+                obs[step] = next_obs
+                with torch.no_grad():
+                    action, value = agent.get_action_and_value(next_obs)
+                values[step] = value.flatten()
+                actions[step] = action
+
+                next_obs_np, reward, terminated, truncated, infos = envs.step(action.cpu().numpy())
+                rewards[step], terminations[step], truncations[step] = reward, terminated, truncated
+                final_values[step] = 0.0
+                if "final_obs" in infos:
+                    ended = truncated & ~terminated
+                    if ended.any():
+                        final_obs = torch.tensor(np.stack(infos["final_obs"][ended]), device=device, dtype=torch.float32)
+                        with torch.no_grad():
+                            final_values[step, torch.tensor(ended, device=device)] = agent.get_value(agent.obs_normalizer(final_obs)).flatten()
+                    episode = infos["final_info"].get("episode")
+                    if episode is not None:
+                        for r, l in zip(episode["r"][infos["final_info"]["_episode"]], episode["l"][infos["final_info"]["_episode"]]):
+                            writer.add_scalar("charts/episodic_return", r, global_step)
+                            writer.add_scalar("charts/episodic_length", l, global_step)
+                            recent_returns = (recent_returns + [float(r)])[-20:]
+                next_obs_raw = torch.tensor(next_obs_np, device=device, dtype=torch.float32)
+
+            with torch.no_grad():
+                next_value = agent.get_value(agent.obs_normalizer(next_obs_raw)).reshape(1, -1)
+                advantages, returns = compute_gae(
+                    torch.tensor(rewards, device=device), values, torch.tensor(terminations, device=device),
+                    torch.tensor(truncations, device=device), final_values, next_value, args.gamma, args.gae_lambda,
+                )
+
+            # Update
+            b_obs = obs.reshape((-1, obs_dim))
+            b_actions = actions.reshape((-1,) + envs.single_action_space.shape)
+            with torch.no_grad():  # q_old: the variational parameters as the update begins
+                b_logprobs = mixture_log_prob(agent, b_obs, b_actions, args.num_function_samples)
+            b_advantages = advantages.reshape(-1)
+            b_returns = returns.reshape(-1)
+            b_values = values.reshape(-1)
+            b_inds = np.arange(batch_size)
+            clipfracs, num_eigs = [], []
+            for epoch in range(args.update_epochs):
+                np.random.shuffle(b_inds)
+                for start in range(0, batch_size, minibatch_size):
+                    mb = b_inds[start : start + minibatch_size]
+                    measurement_obs = b_obs[draw_measurement_set(batch_size, args)] if args.kl_coef > 0 else None
+                    loss, terms, stats = ppo_loss(
+                        agent, b_obs[mb], b_actions[mb], b_logprobs[mb], b_advantages[mb], b_returns[mb], b_values[mb], args,
+                        measurement_obs,
+                    )
+                    # The functional KL's surrogate is in the loss only: its value is not logged as a term.
+                    for name, value in dict(terms, loss=loss).items():
+                        if not torch.isfinite(value):
+                            save_model(model_path, agent, args)
+                            raise SystemExit(
+                                f"error: non-finite {name} at step {global_step}; the last good model is in {model_path}"
+                            )
+                    clipfracs.append(stats["clipfrac"].item())
+                    if args.kl_coef > 0:
+                        num_eigs.append(stats["ssge_num_eigs"].item())
+                    optimizer.zero_grad()
+                    loss.backward()
+                    nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
+                    optimizer.step()
+                if args.target_kl is not None and stats["approx_kl"] > args.target_kl:
+                    break
+
+            y_pred, y_true = b_values.cpu().numpy(), b_returns.cpu().numpy()
+            var_y = np.var(y_true)
+            explained_var = np.nan if var_y == 0 else 1 - np.var(y_true - y_pred) / var_y
+
+            sps = int(global_step / (time.time() - start_time))
+            writer.add_scalar("charts/learning_rate_actor", optimizer.param_groups[0]["lr"], global_step)
+            writer.add_scalar("charts/learning_rate_critic", optimizer.param_groups[1]["lr"], global_step)
+            for name, value in terms.items():
+                writer.add_scalar(f"losses/{name}", value.item(), global_step)
+            writer.add_scalar("losses/old_approx_kl", stats["old_approx_kl"].item(), global_step)
+            writer.add_scalar("losses/approx_kl", stats["approx_kl"].item(), global_step)
+            writer.add_scalar("losses/clipfrac", np.mean(clipfracs), global_step)
+            writer.add_scalar("losses/explained_variance", explained_var, global_step)
+            writer.add_scalar("charts/SPS", sps, global_step)
+            with torch.no_grad():
+                writer.add_scalar("charts/mean_weight_sigma", mean_weight_sigma(agent.actor), global_step)
+                # a spread needs two draws, whatever --num-function-samples is
+                spread = function_spread(agent, b_obs, max(2, args.num_function_samples))
+                writer.add_scalar("charts/function_spread", spread, global_step)
+                # A fixed-size set keeps the diagnostic comparable across iterations; 100 draws fit its Gaussian.
+                diag_obs = b_obs[np.random.choice(batch_size, args.measurement_max, replace=False)]
+                diag_chol = gp_prior_cholesky(diag_obs, args.gp_lengthscale, args.gp_variance, args.gp_jitter)
+                diag_f = agent.actor(diag_obs, 100).permute(2, 0, 1)
+                writer.add_scalar("losses/gaussian_kl_diagnostic", gaussian_kl_diagnostic(diag_f, diag_chol, args.gp_jitter), global_step)
+            if num_eigs:
+                writer.add_scalar("charts/ssge_num_eigs", np.mean(num_eigs), global_step)
+            if time.time() - last_print > 10 or iteration == num_iterations:
+                last_print = time.time()
+                eta = (args.total_timesteps - global_step) / max(sps, 1)
+                recent = f"{np.mean(recent_returns):.1f}" if recent_returns else "n/a"
+                print(
+                    f"step {global_step}/{args.total_timesteps} ({100 * global_step / args.total_timesteps:.0f}%) "
+                    f"| SPS {sps} | return (last 20) {recent} | ETA {eta / 60:.1f} min",
+                    flush=True,
+                )
+    except KeyboardInterrupt:
+        print(f"interrupted at step {global_step}")
+        if args.save_model:
+            save_model(model_path, agent, args)
+        writer.close()
+        envs.close()
+        raise
+
+    if args.save_model:
+        save_model(model_path, agent, args)
+    evaluate_all(agent, args, writer, run_dir, device, global_step)
+    envs.close()
+    writer.close()
+    return agent
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))
