@@ -1,0 +1,1102 @@
+"""Functional Wasserstein Variational Policy Optimization (FWVPO, paper Section 3, Algorithm 1), discrete actions.
+
+The actor is bnn_kl_ppo.py's BNN (mean-field Gaussian weights, w = mu + softplus(rho) * eps), its
+policy the mixture pi(a|s) = E_q[varpi(a|s; theta)], its surrogate PPO's clipped objective averaged
+over reparameterised draws (eq. 18). It is regularised in function space instead, on a measurement
+set S of states (eq. 12):
+  loss = -E_q[J^PPO] + alpha1 W[q_old || q]^2 + alpha2 W[q || p0]^2 + alpha3 W_Y[q_m(f(Y)), q_j(f(Y))]
+where q(f) is the distribution of the BNN's functions (logits), q_old that of the iteration's start,
+p0 a zero-mean RBF Gaussian-process prior, and each 1-Wasserstein distance W the dual of eq. (7),
+estimated with a Lipschitz critic trained with a gradient penalty. The same algorithm for continuous
+actions is fwvpo_continuous.py.
+
+    python fwvpo_ppo.py --env-id CartPole-v1
+    python fwvpo_ppo.py --env-id Acrobot-v1 --alpha-marginal 0 --save-model --eval-variants
+"""
+
+import copy
+import json
+import math
+import os
+import random
+import time
+from dataclasses import asdict, dataclass
+from typing import Optional
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+import torch.optim as optim
+import tyro
+from gymnasium.envs.classic_control.cartpole import CartPoleEnv
+from torch.distributions.categorical import Categorical
+from torch.distributions.normal import Normal
+from torch.utils.tensorboard import SummaryWriter
+
+SCRIPT = "fwvpo_ppo"
+# The env family this script trains (discrete actions); the other one has its own script.
+FAMILY, OTHER_SCRIPT = "classic", "fwvpo_continuous"
+
+
+@dataclass
+class Args:
+    exp_name: str = SCRIPT
+    """the name of this experiment, part of the run folder's name"""
+    seed: int = 1
+    """seed of the experiment"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    cuda: bool = False
+    """if toggled, train on CUDA (an error if none is available)"""
+    num_threads: int = 1
+    """torch CPU threads; one is fastest for these small networks"""
+    capture_video: bool = False
+    """if toggled, record videos of the first env to `videos/<run_name>`"""
+    save_model: bool = False
+    """if toggled, save weights, observation statistics and args to `runs/<run_name>/<script>.model`"""
+    load_model: Optional[str] = None
+    """skip training: load this model file and only evaluate it"""
+
+    # Environment
+    env_id: str = "CartPole-v1"
+    """the id of the environment"""
+    total_timesteps: Optional[int] = None
+    """total timesteps of training (family default: 500k classic control, 1M MuJoCo)"""
+    num_envs: int = 1
+    """the number of parallel environments"""
+    paper_obs_noise: bool = False
+    """if toggled, add the paper's Gaussian observation noise for this env (appendix G.2)"""
+    obs_noise_var: Optional[tuple[float, ...]] = None
+    """explicit per-dimension variances of Gaussian observation noise (one value applies to all)"""
+
+    # PPO
+    num_steps: Optional[int] = None
+    """steps per env per rollout (family default: 2000 classic control, 2048 MuJoCo)"""
+    learning_rate_actor: float = 3e-4
+    """the actor's learning rate"""
+    learning_rate_critic: Optional[float] = None
+    """the critic's learning rate (family default: 1e-3 classic control, 3e-4 MuJoCo)"""
+    anneal_lr: bool = True
+    """if toggled, anneal both learning rates linearly to zero"""
+    gamma: float = 0.99
+    """the discount factor"""
+    gae_lambda: float = 0.95
+    """the lambda of generalised advantage estimation"""
+    num_minibatches: Optional[int] = None
+    """minibatches per epoch (family default: 4 classic control, 32 MuJoCo)"""
+    update_epochs: Optional[int] = None
+    """epochs per update (family default: 80 classic control, 10 MuJoCo)"""
+    norm_adv: bool = True
+    """if toggled, normalise advantages per minibatch"""
+    clip_coef: float = 0.2
+    """the surrogate clipping coefficient"""
+    clip_vloss: bool = True
+    """if toggled, clip the value loss as the surrogate is clipped"""
+    ent_coef: Optional[float] = None
+    """the entropy coefficient (family default: 0.01 classic control, 0.0 MuJoCo)"""
+    vf_coef: float = 0.5
+    """the value-loss coefficient"""
+    max_grad_norm: float = 0.5
+    """the maximum norm for gradient clipping"""
+    target_kl: Optional[float] = None
+    """stop an update's epochs early once the approximate KL exceeds this"""
+    norm_obs: Optional[bool] = None
+    """normalise observations with running statistics (family default: off classic control, on MuJoCo)"""
+
+    # Bayesian actor
+    bnn_layers: Optional[int] = None
+    """how many of the actor's last linear layers are Bayesian, 1 to 3 (family default: 3 classic control, 2 MuJoCo)"""
+    num_function_samples: int = 10
+    """weight draws per minibatch for the surrogate and for log pi_old"""
+    sigma_init: float = 1e-2
+    """initial standard deviation of every Bayesian weight"""
+
+    # FWVPO, eq. (12)
+    alpha_old: Optional[float] = None
+    """alpha1, the coefficient of W[q_old || q]^2 (0: off, with its critic; family default: FAMILY_DEFAULTS)"""
+    alpha_prior: Optional[float] = None
+    """alpha2, the coefficient of W[q || p0]^2 (0: off, with its critic; family default: FAMILY_DEFAULTS)"""
+    alpha_marginal: Optional[float] = None
+    """alpha3, the coefficient of W_Y, eq. (11) (0: off, with its critic; family default: FAMILY_DEFAULTS)"""
+    entropy_hinge_coef: float = 0.0
+    """coefficient of a hinge proxy for the entropy condition of eq. (12) (0: off)"""
+    entropy_rho: float = 1.0
+    """rho of the entropy condition H(q) - H(p0) - 1/(2 rho) >= 0"""
+    critic_steps: int = 10
+    """steps of each Lipschitz critic before every regularised actor step (Algorithm 1, lines 10-12)"""
+    critic_lr: float = 0.01
+    """the Lipschitz critics' learning rate"""
+    critic_width: int = 32
+    """hidden units in each of the two hidden layers of a Lipschitz critic"""
+    regularise_every: int = 1
+    """train the critics and add the regulariser on every k-th minibatch only (1: every one, as the paper)"""
+
+    # GP prior and measurement sets
+    gp_lengthscale: Optional[float] = None
+    """the RBF kernel's lengthscale (default: the median distance between the states of each measurement set)"""
+    gp_variance: float = 1.0
+    """the RBF kernel's variance, the prior variance of every output of f"""
+    gp_jitter: float = 1e-6
+    """added to the kernel's diagonal before its Cholesky factorisation"""
+    measurement_size: int = 64
+    """states drawn from the pool for each measurement set, joined by as many from the rollout"""
+    pool_size: int = 10_000
+    """states a random policy collects into the pool before training (appendix G.1)"""
+    pool_capacity: int = 100_000
+    """the most states the pool keeps; past it, a uniform sample of all states added"""
+
+    # Evaluation
+    eval_episodes: int = 10
+    """episodes of evaluation after training (0: none)"""
+    eval_variants: bool = False
+    """if toggled, also evaluate on each of the paper's environment variants (appendix G.3)"""
+
+
+FAMILY_DEFAULTS = {
+    # The paper's Table 2 (classic control), CleanRL's values where the paper is silent.
+    "classic": dict(
+        total_timesteps=500_000, num_steps=2000, learning_rate_critic=1e-3,
+        num_minibatches=4, update_epochs=80, ent_coef=0.01, norm_obs=False, bnn_layers=3,
+        alpha_old=0.1, alpha_prior=0.01, alpha_marginal=0.1,
+    ),
+    # The paper's Table 3 (MuJoCo), CleanRL's values where the paper is silent.
+    "mujoco": dict(
+        total_timesteps=1_000_000, num_steps=2048, learning_rate_critic=3e-4,
+        num_minibatches=32, update_epochs=10, ent_coef=0.0, norm_obs=True, bnn_layers=2,
+        alpha_old=0.1, alpha_prior=0.01, alpha_marginal=0.1,
+    ),
+}
+
+# Diagonal noise covariances of the paper's appendix G.2, by env family.
+PAPER_OBS_NOISE = {
+    "CartPole": [1.0, 1.0, 1.0, 1.0],
+    "Acrobot": [0.5, 0.5, 0.5, 0.5, 10.0, 15.0],
+    "Hopper": 0.1,
+    "Walker2d": 0.1,
+    "Humanoid": 0.1,
+    "HalfCheetah": 2.0,
+}
+
+
+def env_family(env_id: str) -> str:
+    return env_id.split("/")[-1].split("-")[0]
+
+
+def resolve_args(args: Args) -> Args:
+    """Fill every `None` default from the env's family and check the input, before any training."""
+    if args.env_id not in gym.registry:
+        raise SystemExit(f"error: unknown env id '{args.env_id}' (see gymnasium.registry for the ids)")
+    probe = gym.make(args.env_id)
+    obs_space, act_space = probe.observation_space, probe.action_space
+    probe.close()
+    if not (isinstance(obs_space, gym.spaces.Box) and len(obs_space.shape) == 1):
+        raise SystemExit(f"error: {args.env_id} has observation space {obs_space}; only a flat Box is supported")
+    if isinstance(act_space, gym.spaces.Box) and len(act_space.shape) == 1:
+        family = "mujoco"
+    elif isinstance(act_space, gym.spaces.Discrete):
+        family = "classic"
+    else:
+        raise SystemExit(f"error: {args.env_id} has action space {act_space}; only Discrete or a flat Box is supported")
+    if family != FAMILY:
+        kind = "continuous" if family == "mujoco" else "discrete"
+        raise SystemExit(f"error: {args.env_id} has {kind} actions, which {SCRIPT}.py does not train; use {OTHER_SCRIPT}.py")
+    for name, value in FAMILY_DEFAULTS[family].items():
+        if getattr(args, name) is None:
+            setattr(args, name, value)
+
+    for name in ("total_timesteps", "num_envs", "num_steps", "num_minibatches", "update_epochs", "num_threads"):
+        if getattr(args, name) <= 0:
+            raise SystemExit(f"error: --{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    for name in ("learning_rate_actor", "learning_rate_critic", "max_grad_norm", "clip_coef"):
+        if not getattr(args, name) > 0:
+            raise SystemExit(f"error: --{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    if not (0 < args.gamma <= 1 and 0 <= args.gae_lambda <= 1):
+        raise SystemExit(f"error: need 0 < gamma <= 1 and 0 <= gae-lambda <= 1, got {args.gamma}, {args.gae_lambda}")
+    if not 1 <= args.bnn_layers <= 3:
+        raise SystemExit(f"error: --bnn-layers must be 1, 2 or 3, got {args.bnn_layers}")
+    if args.num_function_samples <= 0:
+        raise SystemExit(f"error: --num-function-samples must be positive, got {args.num_function_samples}")
+    for name in ("alpha_old", "alpha_prior", "alpha_marginal", "entropy_hinge_coef"):
+        if not getattr(args, name) >= 0:
+            raise SystemExit(f"error: --{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
+    for name in ("sigma_init", "entropy_rho", "critic_lr", "gp_variance", "gp_jitter"):
+        if not getattr(args, name) > 0:
+            raise SystemExit(f"error: --{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    for name in ("critic_steps", "critic_width", "regularise_every", "measurement_size"):
+        if getattr(args, name) <= 0:
+            raise SystemExit(f"error: --{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    if args.gp_lengthscale is not None and not args.gp_lengthscale > 0:
+        raise SystemExit(f"error: --gp-lengthscale must be positive, got {args.gp_lengthscale}")
+    if not args.measurement_size <= args.pool_size <= args.pool_capacity:
+        raise SystemExit(
+            f"error: need measurement-size <= pool-size <= pool-capacity, got "
+            f"{args.measurement_size}, {args.pool_size}, {args.pool_capacity}"
+        )
+    if args.num_envs * args.num_steps < args.measurement_size:
+        raise SystemExit(
+            f"error: a rollout of {args.num_envs * args.num_steps} steps cannot give the {args.measurement_size} "
+            "rollout states of a measurement set; lower --measurement-size"
+        )
+    if args.entropy_hinge_coef > 0 and args.num_function_samples < 2:
+        raise SystemExit("error: the entropy hinge needs --num-function-samples >= 2 (a spread across draws)")
+    if args.eval_episodes < 0:
+        raise SystemExit(f"error: --eval-episodes must be >= 0, got {args.eval_episodes}")
+    batch_size = args.num_envs * args.num_steps
+    if batch_size % args.num_minibatches != 0:
+        raise SystemExit(
+            f"error: a batch of {batch_size} steps (num-envs x num-steps) does not split into "
+            f"{args.num_minibatches} minibatches"
+        )
+    if args.cuda and not torch.cuda.is_available():
+        raise SystemExit("error: --cuda was given but no CUDA device is available")
+    obs_noise_variances(args, obs_space.shape[0])  # fails early on bad noise flags
+    return args
+
+
+def obs_noise_variances(args: Args, obs_dim: int) -> Optional[np.ndarray]:
+    """The per-dimension variances of the observation noise the flags ask for, or None."""
+    if args.paper_obs_noise and args.obs_noise_var is not None:
+        raise SystemExit("error: give either --paper-obs-noise or --obs-noise-var, not both")
+    if args.paper_obs_noise:
+        family = env_family(args.env_id)
+        if family not in PAPER_OBS_NOISE:
+            raise SystemExit(f"error: the paper gives no observation noise for {args.env_id}; use --obs-noise-var")
+        var = PAPER_OBS_NOISE[family]
+    elif args.obs_noise_var is not None:
+        var = list(args.obs_noise_var)
+    else:
+        return None
+    var = np.broadcast_to(np.asarray(var, dtype=np.float64), (obs_dim,)) if np.size(var) == 1 else np.asarray(var)
+    if var.shape != (obs_dim,):
+        raise SystemExit(f"error: {len(var)} noise variances given for a {obs_dim}-dimensional observation")
+    if np.any(var < 0) or not np.all(np.isfinite(var)):
+        raise SystemExit(f"error: noise variances must be finite and >= 0, got {var.tolist()}")
+    return var.copy()
+
+
+# ----------------------------------------------------------------------------------------------
+# Environments: observation noise (Section 5.3) and the paper's variants (Section 5.4)
+# ----------------------------------------------------------------------------------------------
+class GaussianObsNoise(gym.ObservationWrapper):
+    """Adds N(0, diag(var)) to every observation the agent sees (paper appendix G.2)."""
+
+    def __init__(self, env: gym.Env, var: np.ndarray, seed: int):
+        super().__init__(env)
+        self.std = np.sqrt(var).astype(np.float32)
+        self.rng = np.random.default_rng(seed)
+
+    def observation(self, obs):
+        return (obs + self.std * self.rng.standard_normal(obs.shape)).astype(np.float32)
+
+
+class CartPoleVariant(CartPoleEnv):
+    """CartPole whose step() uses theta_dot**4 where the original has theta_dot**2, and gravity
+    9.8 + x (paper appendix G.3). Everything else is gymnasium's CartPoleEnv.step."""
+
+    def __init__(self, gravity_offset: float, **kwargs):
+        super().__init__(**kwargs)
+        self.gravity = 9.8 + gravity_offset
+
+    def step(self, action):
+        assert self.action_space.contains(action), f"{action!r} ({type(action)}) invalid"
+        assert self.state is not None, "Call reset before using step method."
+        x, x_dot, theta, theta_dot = self.state
+        force = self.force_mag if action == 1 else -self.force_mag
+        costheta = np.cos(theta)
+        sintheta = np.sin(theta)
+        temp = (force + self.polemass_length * theta_dot**4 * sintheta) / self.total_mass
+        thetaacc = (self.gravity * sintheta - costheta * temp) / (
+            self.length * (4.0 / 3.0 - self.masspole * np.square(costheta) / self.total_mass)
+        )
+        xacc = temp - self.polemass_length * thetaacc * costheta / self.total_mass
+        if self.kinematics_integrator == "euler":
+            x = x + self.tau * x_dot
+            x_dot = x_dot + self.tau * xacc
+            theta = theta + self.tau * theta_dot
+            theta_dot = theta_dot + self.tau * thetaacc
+        else:
+            x_dot = x_dot + self.tau * xacc
+            x = x + self.tau * x_dot
+            theta_dot = theta_dot + self.tau * thetaacc
+            theta = theta + self.tau * theta_dot
+        self.state = np.array((x, x_dot, theta, theta_dot), dtype=np.float64)
+        terminated = bool(
+            x < -self.x_threshold
+            or x > self.x_threshold
+            or theta < -self.theta_threshold_radians
+            or theta > self.theta_threshold_radians
+        )
+        if not terminated:
+            reward = 1.0
+        elif self.steps_beyond_terminated is None:
+            self.steps_beyond_terminated = 0
+            reward = 1.0
+        else:
+            self.steps_beyond_terminated += 1
+            reward = 0.0
+        if self.render_mode == "human":
+            self.render()
+        return np.array(self.state, dtype=np.float32), reward, terminated, False, {}
+
+
+# The paper's environment variants (appendix G.3): a name and the env's constructor arguments.
+VARIANTS = {
+    "CartPole": [(f"theta_dot^4, gravity 9.8+{x}", dict(gravity_offset=x)) for x in (5, 10, 15, 20, 25)],
+    "Hopper": [(f"ctrl_cost_weight={x}", dict(ctrl_cost_weight=x)) for x in (1e-3, 1e-2, 0.1, 0.0)],
+    "Humanoid": [
+        (f"forward_reward_weight={x}, ctrl_cost_weight={y}", dict(forward_reward_weight=x, ctrl_cost_weight=y))
+        for x, y in zip((3.25, 5.25, 7.25, 9.25), (0.01, 0.001, 0.001, 0.001))
+    ],
+    "Walker2d": [
+        (f"healthy_reward={x}, ctrl_cost_weight={y}", dict(healthy_reward=x, ctrl_cost_weight=y))
+        for x, y in zip((1.0, 2.0, 3.0, 4.0), (1e-3, 1e-2, 1e-1, 0.05))
+    ],
+    "HalfCheetah": [(f"ctrl_cost_weight={x}", dict(ctrl_cost_weight=x)) for x in (0.1, 0.15, 0.01, 0.2)],
+}
+
+
+def make_base_env(env_id: str, variant: Optional[dict] = None, render_mode: Optional[str] = None) -> gym.Env:
+    """The env itself, or one of its paper variants."""
+    if variant is not None and env_family(env_id) == "CartPole":
+        spec = gym.spec(env_id)
+        env = CartPoleVariant(render_mode=render_mode, **variant)
+        return gym.wrappers.TimeLimit(env, spec.max_episode_steps)
+    return gym.make(env_id, render_mode=render_mode, **(variant or {}))
+
+
+def make_env(env_id, idx, capture_video, run_name, gamma, noise_var, seed, variant=None, train=True):
+    def thunk():
+        if capture_video and idx == 0:
+            env = make_base_env(env_id, variant, render_mode="rgb_array")
+            env = gym.wrappers.RecordVideo(env, f"videos/{run_name}")
+        else:
+            env = make_base_env(env_id, variant)
+        if noise_var is not None:
+            env = GaussianObsNoise(env, noise_var, seed)
+        env = gym.wrappers.RecordEpisodeStatistics(env)
+        if isinstance(env.action_space, gym.spaces.Box):
+            env = gym.wrappers.ClipAction(env)
+            if train:
+                env = gym.wrappers.NormalizeReward(env, gamma=gamma)
+                env = gym.wrappers.TransformReward(env, lambda reward: np.clip(reward, -10, 10))
+        env.action_space.seed(seed)
+        return env
+
+    return thunk
+
+
+def make_vec_env(args: Args, run_name: str, seed: int, num_envs: int, variant=None, train=True):
+    obs_dim = gym.make(args.env_id).observation_space.shape[0]
+    noise_var = obs_noise_variances(args, obs_dim)
+    return gym.vector.SyncVectorEnv(
+        [
+            make_env(args.env_id, i, args.capture_video and train, run_name, args.gamma, noise_var, seed + i, variant, train)
+            for i in range(num_envs)
+        ],
+        autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# Networks
+# ----------------------------------------------------------------------------------------------
+def layer_init(layer, std=np.sqrt(2), bias_const=0.0):
+    torch.nn.init.orthogonal_(layer.weight, std)
+    torch.nn.init.constant_(layer.bias, bias_const)
+    return layer
+
+
+class ObsNormalizer(nn.Module):
+    """Running mean and variance of observations (as gymnasium's NormalizeObservation), kept in the
+    model so that a saved policy carries its statistics and evaluates with them frozen."""
+
+    def __init__(self, obs_dim: int, enabled: bool, clip: float = 10.0, eps: float = 1e-8):
+        super().__init__()
+        self.enabled, self.clip, self.eps = enabled, clip, eps
+        self.register_buffer("mean", torch.zeros(obs_dim, dtype=torch.float64))
+        self.register_buffer("var", torch.ones(obs_dim, dtype=torch.float64))
+        self.register_buffer("count", torch.tensor(1e-4, dtype=torch.float64))
+
+    def update(self, x: torch.Tensor):
+        """Chan et al.'s parallel update of the running moments with a batch of observations."""
+        if not self.enabled:
+            return
+        x = x.to(torch.float64)
+        count, n = self.count.item(), x.shape[0]
+        total = count + n
+        delta = x.mean(0) - self.mean
+        self.mean.add_(delta, alpha=n / total)
+        self.var.mul_(count / total).add_(x.var(0, unbiased=False), alpha=n / total)
+        self.var.add_(delta.square(), alpha=count * n / total**2)
+        self.count.fill_(total)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not self.enabled:
+            return x
+        x = (x - self.mean) / torch.sqrt(self.var + self.eps)
+        return torch.clamp(x, -self.clip, self.clip).to(torch.float32)
+
+
+class BayesianLinear(nn.Module):
+    """Mean-field Gaussian linear layer, w = mu + softplus(rho) * eps (Blundell et al. 2015), applied
+    to N weight draws at once: weights [N, in, out], one batched matrix product, no Python loop."""
+
+    def __init__(self, in_features: int, out_features: int, std: float, sigma_init: float):
+        super().__init__()
+        init = layer_init(nn.Linear(in_features, out_features), std)
+        self.weight_mu = nn.Parameter(init.weight.detach().t().clone())
+        self.bias_mu = nn.Parameter(init.bias.detach().clone())
+        rho = math.log(math.expm1(sigma_init))  # softplus(rho) = sigma_init
+        self.weight_rho = nn.Parameter(torch.full_like(self.weight_mu, rho))
+        self.bias_rho = nn.Parameter(torch.full_like(self.bias_mu, rho))
+
+    def forward(self, x: torch.Tensor, num_draws: int) -> torch.Tensor:
+        """x: [B, in] (shared by all draws) or [N, B, in]; returns [N, B, out]."""
+        weight_sigma, bias_sigma = F.softplus(self.weight_rho), F.softplus(self.bias_rho)
+        weight = self.weight_mu + weight_sigma * torch.randn((num_draws,) + self.weight_mu.shape, device=x.device)
+        bias = self.bias_mu + bias_sigma * torch.randn((num_draws, 1) + self.bias_mu.shape, device=x.device)
+        if x.dim() == 2:
+            x = x.expand(num_draws, *x.shape)
+        return torch.baddbmm(bias, x, weight)
+
+
+class BNNActor(nn.Module):
+    """The 64-64 tanh actor whose last `bnn_layers` linear layers are Bayesian. One function
+    f ~ q(f) is one draw of all Bayesian weights; f(s) gives logits or action means."""
+
+    def __init__(self, obs_dim: int, out_dim: int, bnn_layers: int, sigma_init: float):
+        super().__init__()
+        shapes = [(obs_dim, 64, np.sqrt(2)), (64, 64, np.sqrt(2)), (64, out_dim, 0.01)]
+        self.layers = nn.ModuleList(
+            BayesianLinear(i, o, std, sigma_init) if k >= len(shapes) - bnn_layers else layer_init(nn.Linear(i, o), std)
+            for k, (i, o, std) in enumerate(shapes)
+        )
+
+    def forward(self, x: torch.Tensor, num_draws: int) -> torch.Tensor:
+        """f(x) for `num_draws` functions f ~ q(f): [num_draws, B, out]."""
+        for k, layer in enumerate(self.layers):
+            x = layer(x, num_draws) if isinstance(layer, BayesianLinear) else layer(x)
+            if k < len(self.layers) - 1:
+                x = torch.tanh(x)
+        return x
+
+    def bayesian_layers(self):
+        return [layer for layer in self.layers if isinstance(layer, BayesianLinear)]
+
+
+class Agent(nn.Module):
+    def __init__(self, obs_dim: int, action_space: gym.Space, norm_obs: bool, bnn_layers: int, sigma_init: float):
+        super().__init__()
+        self.continuous = isinstance(action_space, gym.spaces.Box)
+        act_dim = action_space.shape[0] if self.continuous else action_space.n
+        self.obs_normalizer = ObsNormalizer(obs_dim, norm_obs)
+        self.critic = nn.Sequential(
+            layer_init(nn.Linear(obs_dim, 64)), nn.Tanh(),
+            layer_init(nn.Linear(64, 64)), nn.Tanh(),
+            layer_init(nn.Linear(64, 1), std=1.0),
+        )
+        self.actor = BNNActor(obs_dim, act_dim, bnn_layers, sigma_init)
+        if self.continuous:
+            self.actor_logstd = nn.Parameter(torch.zeros(1, act_dim))
+
+    def actor_parameters(self):
+        return [p for name, p in self.named_parameters() if name.startswith("actor")]
+
+    def critic_parameters(self):
+        return list(self.critic.parameters())
+
+    def get_value(self, x):
+        """x: observations already normalised."""
+        return self.critic(x)
+
+    def distribution(self, x, num_draws=1):
+        """varpi(a|s; theta_i) for `num_draws` weight draws theta_i ~ q, batch shape [num_draws, B]."""
+        out = self.actor(x, num_draws)
+        if self.continuous:
+            return Normal(out, self.actor_logstd.expand_as(out).exp())
+        return Categorical(logits=out)
+
+    def get_action_and_value(self, x, action=None):
+        """Acting from the mixture policy: draw theta ~ q, then a ~ varpi(.|s; theta)."""
+        dist = self.distribution(x)
+        if action is None:
+            action = dist.sample()
+        if self.continuous:
+            return action[0], dist.log_prob(action).sum(-1)[0], dist.entropy().sum(-1)[0], self.critic(x)
+        return action[0], dist.log_prob(action)[0], dist.entropy()[0], self.critic(x)
+
+    def draw_log_probs(self, x, action, num_draws):
+        """log varpi(a|s; theta_i) and the entropy of varpi(.|s; theta_i), each [num_draws, B]."""
+        dist = self.distribution(x, num_draws)
+        if self.continuous:
+            return dist.log_prob(action).sum(-1), dist.entropy().sum(-1)
+        return dist.log_prob(action), dist.entropy()
+
+
+class LipschitzCritics(nn.Module):
+    """The Lipschitz critics of Algorithm 1 (phi~ for q_old, phi' for the prior, phi^ for W_Y) as one
+    batched network: critic k is a two-hidden-layer softplus MLP, as Tran et al. (2022) use, with
+    weights [K, in, width] so that one baddbmm a layer runs all K. A critic reads one function draw's
+    values on the measurement set for one output dimension (shared across dimensions, as Tran et al.);
+    one with fewer inputs (W_Y's, on Y) reads the first `in_dims[k]` of zero-padded inputs, its first
+    layer masked so that the padding moves neither its output nor its gradient."""
+
+    def __init__(self, names: list[str], in_dims: list[int], width: int):
+        super().__init__()
+        self.names = tuple(names)
+        num, n = len(in_dims), max(in_dims)
+        fan_in = torch.tensor(in_dims, dtype=torch.float32)[:, None, None]
+        self.register_buffer("mask", (torch.arange(n)[None, :, None] < fan_in).float())
+        # Xavier-normal weights and standard-normal biases, Tran et al.'s initialisation.
+        self.w1 = nn.Parameter(torch.randn(num, n, width) * torch.sqrt(2 / (fan_in + width)) * self.mask)
+        self.w2 = nn.Parameter(torch.randn(num, width, width) * math.sqrt(1 / width))
+        self.w3 = nn.Parameter(torch.randn(num, width, 1) * math.sqrt(2 / (width + 1)))
+        self.b1 = nn.Parameter(torch.randn(num, 1, width))
+        self.b2 = nn.Parameter(torch.randn(num, 1, width))
+        self.b3 = nn.Parameter(torch.randn(num, 1, 1))
+
+    def forward(self, x: torch.Tensor, input_grad: bool = False):
+        """phi_k(x) for x [K, B, in]: [K, B]; with `input_grad`, also d phi_k / dx [K, B, in]."""
+        w1 = self.w1 * self.mask
+        a1 = torch.baddbmm(self.b1, x, w1)
+        a2 = torch.baddbmm(self.b2, F.softplus(a1), self.w2)
+        out = torch.baddbmm(self.b3, F.softplus(a2), self.w3).squeeze(-1)
+        if not input_grad:
+            return out
+        # The chain rule written out (softplus' = sigmoid) is differentiable like the rest, and a
+        # quarter cheaper than autograd's double backward in the critics' inner loop.
+        g = torch.sigmoid(a2) * self.w3.transpose(1, 2)
+        g = torch.bmm(g, self.w2.transpose(1, 2)) * torch.sigmoid(a1)
+        return out, torch.bmm(g, w1.transpose(1, 2))
+
+
+# ----------------------------------------------------------------------------------------------
+# Algorithm
+# ----------------------------------------------------------------------------------------------
+def compute_gae(rewards, values, terminations, truncations, final_values, next_value, gamma, gae_lambda):
+    """Generalised advantage estimation (Schulman et al. 2016) over a rollout of shape [T, num_envs].
+
+    Step t's transition ends an episode if terminated or truncated. A truncation (time limit) is
+    bootstrapped with the value of the true final observation, `final_values[t]`; a termination
+    is not. `next_value` is the value of the observation after the rollout's last step."""
+    dones = torch.maximum(terminations, truncations)
+    rewards = rewards + gamma * truncations * (1 - terminations) * final_values
+    advantages = torch.zeros_like(rewards)
+    lastgaelam = 0
+    num_steps = rewards.shape[0]
+    for t in reversed(range(num_steps)):
+        nextvalues = next_value if t == num_steps - 1 else values[t + 1]
+        nextnonterminal = 1.0 - dones[t]
+        delta = rewards[t] + gamma * nextvalues * nextnonterminal - values[t]
+        advantages[t] = lastgaelam = delta + gamma * gae_lambda * nextnonterminal * lastgaelam
+    return advantages, advantages + values
+
+
+def mixture_log_prob(agent, obs, actions, num_draws):
+    """log pi(a|s) = log E_q[varpi(a|s; theta)] (paper eq. 16), a log-mean-exp over `num_draws` draws."""
+    logp, _ = agent.draw_log_probs(obs, actions, num_draws)
+    return torch.logsumexp(logp, 0) - math.log(num_draws)
+
+
+# The critics of Algorithm 1, by the term of eq. (12) each one estimates.
+CRITICS = ("old", "prior", "marginal")
+# lambda of the WGAN-GP gradient penalty (Gulrajani et al. 2017), as Tran et al. (2022) use it.
+GRADIENT_PENALTY = 10.0
+
+
+def active_critics(args: Args) -> list[str]:
+    """The critics whose term of eq. (12) is on: an alpha of 0 drops its critic and all of its work."""
+    return [name for name in CRITICS if getattr(args, f"alpha_{name}") > 0]
+
+
+def make_critics(names: list[str], in_dims: list[int], args: Args, device=None):
+    """The named critics as one batched network, and its optimiser: Adam at `critic_lr` (the paper gives
+    only the rate), with WGAN-GP's short memory of past gradients, betas (0.5, 0.9), as the critics
+    chase a q that moves every actor step."""
+    critics = LipschitzCritics(names, in_dims, args.critic_width).to(device)
+    return critics, optim.Adam(critics.parameters(), lr=args.critic_lr, betas=(0.5, 0.9), fused=True)
+
+
+class StatePool:
+    """The global pool of raw (unnormalised) states that measurement sets are drawn from (Algorithm 1,
+    line 5): a random policy's states, then every visited state. Past `capacity` it keeps a uniform
+    sample of all the states added (reservoir sampling, Vitter 1985), so its memory stays bounded."""
+
+    def __init__(self, capacity: int, obs_dim: int, device):
+        self.states = torch.zeros((capacity, obs_dim), device=device)
+        self.size = self.seen = 0
+
+    def add(self, states: torch.Tensor):
+        capacity = len(self.states)
+        free = min(len(states), capacity - self.size)
+        self.states[self.size : self.size + free] = states[:free]
+        self.size += free
+        rest = states[free:]
+        # Algorithm R: the i-th state ever added (from 0) takes a uniform slot in [0, i], if it exists.
+        index = self.seen + free + torch.arange(len(rest), device=states.device)
+        slot = (torch.rand(len(rest), device=states.device) * (index + 1)).long()
+        keep = slot < capacity
+        self.states[slot[keep]] = rest[keep]
+        self.seen += len(states)
+
+    def sample(self, k: int) -> torch.Tensor:
+        """k distinct states of the pool, uniformly."""
+        return self.states[torch.randperm(self.size, device=self.states.device)[:k]]
+
+
+def random_policy_states(args: Args, num_states: int, seed: int) -> torch.Tensor:
+    """`num_states` states that a uniformly random policy visits, as the agent sees them before
+    normalisation: FWVPO's pool is collected so before training (appendix G.1)."""
+    envs = make_vec_env(args, "pool", seed, args.num_envs, train=False)
+    obs, _ = envs.reset(seed=seed)
+    envs.action_space.seed(seed)
+    states = [obs]
+    while len(states) * args.num_envs < num_states:
+        obs, _, _, _, _ = envs.step(envs.action_space.sample())
+        states.append(obs)
+    envs.close()
+    return torch.tensor(np.concatenate(states)[:num_states], dtype=torch.float32)
+
+
+@dataclass
+class MeasurementSet:
+    """One iteration's measurement set, fixed for the iteration's epochs so that the critics see one input."""
+
+    states: torch.Tensor  # S, normalised: [|S|, obs_dim]
+    half: torch.Tensor  # the indices in S of Y, a random half of S (eq. 11)
+    prior_factor: torch.Tensor  # L, with L L^T the GP prior's covariance on S (float64)
+
+
+def gp_prior_factor(states: torch.Tensor, lengthscale: Optional[float], variance: float, jitter: float) -> torch.Tensor:
+    """The Cholesky factor L of the GP prior's covariance on S, K + jitter I = L L^T, in float64: zero
+    mean, RBF kernel k(s, s') = variance exp(-|s - s'|^2 / (2 lengthscale^2)), the same kernel for every
+    output dimension. A lengthscale of None takes the median distance between the states."""
+    x = states.double()
+    dist = torch.cdist(x, x, compute_mode="donot_use_mm_for_euclid_dist")
+    if lengthscale is None:
+        i, j = torch.triu_indices(len(x), len(x), 1, device=x.device)
+        # identical states have median 0, and then every lengthscale gives the same kernel
+        lengthscale = dist[i, j].median().clamp_min(1e-12)
+    kernel = variance * torch.exp(-0.5 * (dist / lengthscale) ** 2)
+    return torch.linalg.cholesky(kernel + jitter * torch.eye(len(x), dtype=x.dtype, device=x.device))
+
+
+def gp_prior_draws(factor: torch.Tensor, num: int) -> torch.Tensor:
+    """`num` independent draws of one output dimension of f ~ p0 on S, f(S) = L z with z ~ N(0, I):
+    [num, |S|]. All draws share the factor, so a measurement set costs one Cholesky, not one a draw."""
+    z = torch.randn(len(factor), num, dtype=factor.dtype, device=factor.device)
+    return (factor @ z).T.float()
+
+
+def draw_measurement_set(pool: StatePool, rollout_states: torch.Tensor, agent, args: Args) -> MeasurementSet:
+    """S = `measurement_size` pool states and as many of this rollout's (Algorithm 1, lines 5-6), all
+    raw until normalised here with the current statistics; Y a random half of S; the GP factor on S."""
+    m = args.measurement_size
+    rollout = rollout_states[torch.randperm(len(rollout_states), device=rollout_states.device)[:m]]
+    states = agent.obs_normalizer(torch.cat([pool.sample(m), rollout]))
+    half = torch.randperm(2 * m, device=states.device)[:m]
+    return MeasurementSet(states, half, gp_prior_factor(states, args.gp_lengthscale, args.gp_variance, args.gp_jitter))
+
+
+def critic_inputs(f: torch.Tensor, width: int) -> torch.Tensor:
+    """Function draws on a set of states, f [N, |set|, D], as critic inputs [N * D, width]: a row per
+    draw and output dimension, divided by sqrt(|set|) so that the critics' metric is the root mean
+    square difference on the set (W then does not grow with the set's size), zero-padded to `width`."""
+    rows = f.transpose(1, 2).reshape(-1, f.shape[1]) / math.sqrt(f.shape[1])
+    return F.pad(rows, (0, width - f.shape[1]))
+
+
+def dual_gap(critics: LipschitzCritics, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """E[phi_k(x)] - E[phi_k(y)] per critic k, the Kantorovich-Rubinstein dual of W1 (eq. 7): for a
+    1-Lipschitz phi_k a lower bound on W1 that the critic's training tightens. x, y: [K, B, in]; [K]."""
+    out = critics(torch.cat([x, y], 1))
+    return out[:, : x.shape[1]].mean(1) - out[:, x.shape[1] :].mean(1)
+
+
+def gradient_penalty(critics: LipschitzCritics, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """E[(|grad phi_k(x_hat)| - 1)^2] at random interpolates x_hat of paired samples of x and y, which
+    keeps each critic 1-Lipschitz (WGAN-GP, Gulrajani et al. 2017). x, y: [K, B, in]; returns [K]."""
+    eps = torch.rand(x.shape[0], x.shape[1], 1, device=x.device)
+    _, grad = critics(eps * x + (1 - eps) * y, input_grad=True)
+    # the small constant keeps the norm differentiable where a gradient is zero
+    return ((grad.square().sum(-1) + 1e-12).sqrt() - 1).square().mean(1)
+
+
+def train_critics(critics: LipschitzCritics, optimizer, x: torch.Tensor, y: torch.Tensor, steps: int):
+    """`steps` steps of gradient ascent on each critic's dual gap, less GRADIENT_PENALTY times its
+    penalty, on fixed detached samples x, y [K, B, in] (Algorithm 1, lines 10-12). The critics share
+    no weight, so one optimiser over the batched weights trains each on its own. Returns the last
+    step's gaps and penalties, [K] each."""
+    for _ in range(steps):
+        gap, penalty = dual_gap(critics, x, y), gradient_penalty(critics, x, y)
+        optimizer.zero_grad()
+        (GRADIENT_PENALTY * penalty - gap).sum().backward()
+        optimizer.step()
+    return gap.detach(), penalty.detach()
+
+
+def critic_samples(f, agent, old_actor, ms: MeasurementSet, names, width: int):
+    """Both sides of each named critic's dual, [K, N * D, width] each, given q's draws f(S) [N, |S|, D]:
+    q against q_old ("old"), q against the GP prior ("prior"), and for W_Y ("marginal") q's draws made
+    on S and restricted to Y against N other draws of q made on Y alone (eq. 11; Algorithm 1, lines
+    7-9). q's draws keep their graph if f has one; q_old's and the prior's never do."""
+    x, y = [], []
+    for name in names:
+        if name == "old":
+            with torch.no_grad():
+                y.append(critic_inputs(old_actor(ms.states, len(f)), width))
+            x.append(critic_inputs(f, width))
+        elif name == "prior":
+            y.append(critic_inputs(gp_prior_draws(ms.prior_factor, f.shape[0] * f.shape[2])[:, :, None], width))
+            x.append(critic_inputs(f, width))
+        else:
+            x.append(critic_inputs(f[:, ms.half], width))
+            y.append(critic_inputs(agent.actor(ms.states[ms.half], len(f)), width))
+    return torch.stack(x), torch.stack(y)
+
+
+def entropy_hinge(f: torch.Tensor, prior_variance: float, rho: float) -> torch.Tensor:
+    """A proxy for eq. (12)'s condition H(q) - H(p0) - 1/(2 rho) >= 0, which has no tractable form in
+    function space: per state of S and output dimension, the entropy of a Gaussian with the variance
+    of q's draws f [N, |S|, D] against the GP prior's marginal entropy, hinged at the margin, averaged."""
+    # a zero spread (sigma at 0) would make the hinge infinite
+    h_q = 0.5 * torch.log(2 * math.pi * math.e * f.var(0).clamp_min(1e-12))
+    h_p = 0.5 * math.log(2 * math.pi * math.e * prior_variance)
+    return F.relu(h_p + 1 / (2 * rho) - h_q).mean()
+
+
+def functional_regulariser(agent, old_actor, critics, critic_optimizer, ms: MeasurementSet, args: Args):
+    """The regulariser of eq. (12) on the iteration's measurement set,
+    alpha1 W[q_old || q]^2 + alpha2 W[q || p0]^2 + alpha3 W_Y, and the optional entropy hinge.
+    Each critic first takes `critic_steps` steps on detached draws; each W is then its dual gap on
+    fresh draws, q's reparameterised, through which the actor gets its gradient. An estimate below 0
+    is sampling noise, and squared it would push q away from its target, so each W is clamped at 0.
+    `critics` is None when every alpha is 0. Returns the regulariser and its logged terms."""
+    num = args.num_function_samples
+    loss, terms = torch.zeros((), device=ms.states.device), {}
+    f = agent.actor(ms.states, num)
+    if critics is not None:
+        width = critics.mask.shape[1]
+        with torch.no_grad():
+            x, y = critic_samples(agent.actor(ms.states, num), agent, old_actor, ms, critics.names, width)
+        _, penalty = train_critics(critics, critic_optimizer, x, y, args.critic_steps)
+        w = dual_gap(critics, *critic_samples(f, agent, old_actor, ms, critics.names, width))
+        for k, name in enumerate(critics.names):
+            power = 1 if name == "marginal" else 2  # eq. (12) squares the W of q_old and of p0, not W_Y
+            loss = loss + getattr(args, f"alpha_{name}") * w[k].clamp(min=0) ** power
+            terms[f"w_{name}"] = w[k].detach()
+            terms[f"gradient_penalty_{name}"] = penalty[k]
+    if args.entropy_hinge_coef > 0:
+        terms["entropy_hinge"] = entropy_hinge(f, args.gp_variance + args.gp_jitter, args.entropy_rho)
+        loss = loss + args.entropy_hinge_coef * terms["entropy_hinge"]
+    return loss, terms
+
+
+def ppo_loss(agent, obs, actions, logprobs, advantages, returns, values, args):
+    """The clipped PPO loss (Schulman et al. 2017, eq. 7) averaged over `num_function_samples`
+    reparameterised weight draws (paper eq. 18), the ratio of draw i being varpi(a|s; theta_i) /
+    pi_old(a|s), with clipped value loss and entropy bonus, on one minibatch of normalised
+    observations: -E_q[J^PPO] of eq. (12). Returns the loss and its logged terms."""
+    newlogprob, entropy = agent.draw_log_probs(obs, actions, args.num_function_samples)
+    newvalue = agent.get_value(obs)
+    logratio = newlogprob - logprobs
+    ratio = logratio.exp()
+    with torch.no_grad():
+        old_approx_kl = (-logratio).mean()
+        approx_kl = ((ratio - 1) - logratio).mean()
+        clipfrac = ((ratio - 1.0).abs() > args.clip_coef).float().mean()
+    if args.norm_adv and advantages.numel() > 1:
+        advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+    pg_loss = torch.max(-advantages * ratio, -advantages * torch.clamp(ratio, 1 - args.clip_coef, 1 + args.clip_coef)).mean()
+    newvalue = newvalue.view(-1)
+    if args.clip_vloss:
+        v_clipped = values + torch.clamp(newvalue - values, -args.clip_coef, args.clip_coef)
+        v_loss = 0.5 * torch.max((newvalue - returns) ** 2, (v_clipped - returns) ** 2).mean()
+    else:
+        v_loss = 0.5 * ((newvalue - returns) ** 2).mean()
+    entropy_loss = entropy.mean()
+    loss = pg_loss - args.ent_coef * entropy_loss + args.vf_coef * v_loss
+    terms = dict(policy_loss=pg_loss, value_loss=v_loss, entropy=entropy_loss)
+    return loss, terms, dict(old_approx_kl=old_approx_kl, approx_kl=approx_kl, clipfrac=clipfrac)
+
+
+def function_spread(agent, obs, num_draws) -> float:
+    """What the BNN is uncertain about: the std across function draws of the logits or action means,
+    averaged over states and outputs."""
+    return agent.actor(obs, num_draws).std(0).mean().item()
+
+
+# ----------------------------------------------------------------------------------------------
+# Saving, loading, evaluation
+# ----------------------------------------------------------------------------------------------
+def save_model(path: str, agent: Agent, args: Args):
+    torch.save({"script": SCRIPT, "env_id": args.env_id, "args": asdict(args), "model": agent.state_dict()}, path)
+    print(f"model saved to {path}")
+
+
+def load_model(path: str, args: Args, obs_dim: int, action_space: gym.Space, device) -> Agent:
+    """An agent from a model file written by this script for this env; a one-line error otherwise."""
+    if not os.path.isfile(path):
+        raise SystemExit(f"error: no model file at {path}")
+    try:
+        ckpt = torch.load(path, map_location=device, weights_only=False)
+    except Exception as e:  # a file torch cannot read is a user error, not a crash
+        raise SystemExit(f"error: {path} is not a model file ({type(e).__name__})")
+    if not isinstance(ckpt, dict) or ckpt.get("script") != SCRIPT:
+        raise SystemExit(f"error: {path} was written by {ckpt.get('script') if isinstance(ckpt, dict) else 'something else'}.py, not {SCRIPT}.py")
+    if ckpt["env_id"] != args.env_id:
+        raise SystemExit(f"error: {path} was trained on {ckpt['env_id']}, not {args.env_id}")
+    a = ckpt["args"]
+    agent = Agent(obs_dim, action_space, a["norm_obs"], a["bnn_layers"], a["sigma_init"]).to(device)
+    agent.load_state_dict(ckpt["model"])
+    return agent
+
+
+def evaluate(agent: Agent, args: Args, episodes: int, device, variant: Optional[dict] = None, seed: int = 0):
+    """Episodic returns of the policy, acting as in training, with the observation statistics frozen."""
+    envs = make_vec_env(args, "eval", seed, 1, variant, train=False)
+    obs, _ = envs.reset(seed=seed)
+    returns = []
+    while len(returns) < episodes:
+        with torch.no_grad():
+            action, _, _, _ = agent.get_action_and_value(agent.obs_normalizer(torch.tensor(obs, device=device)))
+        obs, _, _, _, infos = envs.step(action.cpu().numpy())
+        if "final_info" in infos and "episode" in infos["final_info"]:
+            returns += [float(r) for r in infos["final_info"]["episode"]["r"][infos["final_info"]["_episode"]]]
+    envs.close()
+    return np.array(returns[:episodes])
+
+
+def evaluate_all(agent: Agent, args: Args, writer: SummaryWriter, run_dir: str, device, global_step: int):
+    """Evaluation on the env, then on each paper variant if asked; to tensorboard and eval.json."""
+    results = {}
+    if args.eval_episodes > 0:
+        r = evaluate(agent, args, args.eval_episodes, device, seed=args.seed + 10_000)
+        results["original"] = dict(mean=float(r.mean()), std=float(r.std()), returns=r.tolist())
+        writer.add_scalar("eval/episodic_return_mean", r.mean(), global_step)
+        writer.add_scalar("eval/episodic_return_std", r.std(), global_step)
+        print(f"eval {args.env_id}: {r.mean():.1f} ± {r.std():.1f} over {len(r)} episodes")
+    if args.eval_variants:
+        family = env_family(args.env_id)
+        if family not in VARIANTS:
+            print(f"{args.env_id} has no variants in the paper; none evaluated")
+        for i, (name, variant) in enumerate(VARIANTS.get(family, [])):
+            r = evaluate(agent, args, max(args.eval_episodes, 1), device, variant, seed=args.seed + 20_000 + i)
+            results[name] = dict(variant=variant, mean=float(r.mean()), std=float(r.std()), returns=r.tolist())
+            writer.add_scalar("eval_variants/episodic_return_mean", r.mean(), i + 1)
+            writer.add_scalar("eval_variants/episodic_return_std", r.std(), i + 1)
+            print(f"eval variant {i + 1} ({name}): {r.mean():.1f} ± {r.std():.1f}")
+    if results:
+        with open(os.path.join(run_dir, "eval.json"), "w") as f:
+            json.dump(results, f, indent=2)
+    return results
+
+
+# ----------------------------------------------------------------------------------------------
+# Main
+# ----------------------------------------------------------------------------------------------
+def main(args: Args):
+    args = resolve_args(args)
+    # Argument checks on every distribution built in the hot loops cost more than the networks.
+    torch.distributions.Distribution.set_default_validate_args(False)
+    run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run_dir = os.path.join("runs", run_name)
+    writer = SummaryWriter(run_dir)
+    writer.add_text(
+        "hyperparameters",
+        "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{key}|{value}|" for key, value in asdict(args).items()])),
+    )
+    print(f"{SCRIPT}.py on {args.env_id}: " + ", ".join(f"{k}={v}" for k, v in asdict(args).items()))
+
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    torch.set_num_threads(args.num_threads)
+    device = torch.device("cuda" if args.cuda else "cpu")
+
+    envs = make_vec_env(args, run_name, args.seed, args.num_envs)
+    obs_dim = envs.single_observation_space.shape[0]
+    if args.load_model:
+        agent = load_model(args.load_model, args, obs_dim, envs.single_action_space, device)
+        evaluate_all(agent, args, writer, run_dir, device, 0)
+        envs.close()
+        writer.close()
+        return agent
+
+    agent = Agent(obs_dim, envs.single_action_space, args.norm_obs, args.bnn_layers, args.sigma_init).to(device)
+    optimizer = optim.Adam(
+        [
+            dict(params=agent.actor_parameters(), lr=args.learning_rate_actor),
+            dict(params=agent.critic_parameters(), lr=args.learning_rate_critic),
+        ],
+        eps=1e-5,
+        fused=True,
+    )
+    base_lrs = [args.learning_rate_actor, args.learning_rate_critic]
+    model_path = os.path.join(run_dir, f"{SCRIPT}.model")
+
+    # FWVPO's state across iterations: the pool, the warm-started critics, and a copy for q_old.
+    names = active_critics(args)
+    regularised = bool(names) or args.entropy_hinge_coef > 0
+    critics = critic_optimizer = old_actor = None
+    if regularised:
+        pool = StatePool(args.pool_capacity, obs_dim, device)
+        pool.add(random_policy_states(args, args.pool_size, args.seed + 30_000).to(device))
+    if names:
+        m = args.measurement_size
+        critics, critic_optimizer = make_critics(names, [m if name == "marginal" else 2 * m for name in names], args, device)
+    if "old" in names:
+        old_actor = copy.deepcopy(agent.actor).requires_grad_(False)
+
+    batch_size = args.num_envs * args.num_steps
+    minibatch_size = batch_size // args.num_minibatches
+    num_iterations = max(1, args.total_timesteps // batch_size)
+    T, E = args.num_steps, args.num_envs
+    obs = torch.zeros((T, E, obs_dim), device=device)
+    raw_obs = torch.zeros((T, E, obs_dim), device=device)
+    actions = torch.zeros((T, E) + envs.single_action_space.shape, device=device)
+    # What the env returns stays in numpy until the rollout ends: one conversion, not one a step.
+    rewards = np.zeros((T, E), dtype=np.float32)
+    terminations = np.zeros((T, E), dtype=np.float32)
+    truncations = np.zeros((T, E), dtype=np.float32)
+    final_values = torch.zeros((T, E), device=device)
+    values = torch.zeros((T, E), device=device)
+
+    global_step = 0
+    start_time = last_print = time.time()
+    recent_returns = []
+    next_obs_raw, _ = envs.reset(seed=args.seed)
+    next_obs_raw = torch.tensor(next_obs_raw, device=device)
+    try:
+        for iteration in range(1, num_iterations + 1):
+            if args.anneal_lr:
+                frac = 1.0 - (iteration - 1.0) / num_iterations
+                for group, lr in zip(optimizer.param_groups, base_lrs):
+                    group["lr"] = frac * lr
+
+            # Rollout
+            for step in range(T):
+                global_step += E
+                agent.obs_normalizer.update(next_obs_raw)
+                next_obs = agent.obs_normalizer(next_obs_raw)
+                obs[step] = next_obs
+                raw_obs[step] = next_obs_raw
+                with torch.no_grad():
+                    action, _, _, value = agent.get_action_and_value(next_obs)
+                values[step] = value.flatten()
+                actions[step] = action
+
+                next_obs_np, reward, terminated, truncated, infos = envs.step(action.cpu().numpy())
+                rewards[step], terminations[step], truncations[step] = reward, terminated, truncated
+                final_values[step] = 0.0
+                if "final_obs" in infos:
+                    ended = truncated & ~terminated
+                    if ended.any():
+                        final_obs = torch.tensor(np.stack(infos["final_obs"][ended]), device=device, dtype=torch.float32)
+                        with torch.no_grad():
+                            final_values[step, torch.tensor(ended, device=device)] = agent.get_value(agent.obs_normalizer(final_obs)).flatten()
+                    episode = infos["final_info"].get("episode")
+                    if episode is not None:
+                        for r, l in zip(episode["r"][infos["final_info"]["_episode"]], episode["l"][infos["final_info"]["_episode"]]):
+                            writer.add_scalar("charts/episodic_return", r, global_step)
+                            writer.add_scalar("charts/episodic_length", l, global_step)
+                            recent_returns = (recent_returns + [float(r)])[-20:]
+                next_obs_raw = torch.tensor(next_obs_np, device=device, dtype=torch.float32)
+
+            with torch.no_grad():
+                next_value = agent.get_value(agent.obs_normalizer(next_obs_raw)).reshape(1, -1)
+                advantages, returns = compute_gae(
+                    torch.tensor(rewards, device=device), values, torch.tensor(terminations, device=device),
+                    torch.tensor(truncations, device=device), final_values, next_value, args.gamma, args.gae_lambda,
+                )
+
+            # Update
+            b_obs = obs.reshape((-1, obs_dim))
+            b_actions = actions.reshape((-1,) + envs.single_action_space.shape)
+            with torch.no_grad():  # q_old: the variational parameters as the update begins
+                b_logprobs = mixture_log_prob(agent, b_obs, b_actions, args.num_function_samples)
+            b_advantages = advantages.reshape(-1)
+            b_returns = returns.reshape(-1)
+            b_values = values.reshape(-1)
+            if regularised:
+                b_raw_obs = raw_obs.reshape((-1, obs_dim))
+                ms = draw_measurement_set(pool, b_raw_obs, agent, args)
+                pool.add(b_raw_obs)
+            if old_actor is not None:
+                old_actor.load_state_dict(agent.actor.state_dict())
+            b_inds = np.arange(batch_size)
+            clipfracs = []
+            reg_terms = {}
+            for epoch in range(args.update_epochs):
+                np.random.shuffle(b_inds)
+                for start in range(0, batch_size, minibatch_size):
+                    mb = b_inds[start : start + minibatch_size]
+                    loss, terms, stats = ppo_loss(
+                        agent, b_obs[mb], b_actions[mb], b_logprobs[mb], b_advantages[mb], b_returns[mb], b_values[mb], args
+                    )
+                    if regularised and ((epoch * batch_size + start) // minibatch_size) % args.regularise_every == 0:
+                        reg_loss, reg_terms = functional_regulariser(agent, old_actor, critics, critic_optimizer, ms, args)
+                        loss = loss + reg_loss
+                        terms.update(reg_terms)
+                    for name, value in terms.items():
+                        if not torch.isfinite(value):
+                            save_model(model_path, agent, args)
+                            raise SystemExit(
+                                f"error: non-finite {name} at step {global_step}; the last good model is in {model_path}"
+                            )
+                    clipfracs.append(stats["clipfrac"].item())
+                    optimizer.zero_grad()
+                    loss.backward()
+                    nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
+                    optimizer.step()
+                if args.target_kl is not None and stats["approx_kl"] > args.target_kl:
+                    break
+
+            y_pred, y_true = b_values.cpu().numpy(), b_returns.cpu().numpy()
+            var_y = np.var(y_true)
+            explained_var = np.nan if var_y == 0 else 1 - np.var(y_true - y_pred) / var_y
+
+            sps = int(global_step / (time.time() - start_time))
+            writer.add_scalar("charts/learning_rate_actor", optimizer.param_groups[0]["lr"], global_step)
+            writer.add_scalar("charts/learning_rate_critic", optimizer.param_groups[1]["lr"], global_step)
+            for name, value in {**terms, **reg_terms}.items():
+                writer.add_scalar(f"losses/{name}", value.item(), global_step)
+            writer.add_scalar("losses/old_approx_kl", stats["old_approx_kl"].item(), global_step)
+            writer.add_scalar("losses/approx_kl", stats["approx_kl"].item(), global_step)
+            writer.add_scalar("losses/clipfrac", np.mean(clipfracs), global_step)
+            writer.add_scalar("losses/explained_variance", explained_var, global_step)
+            writer.add_scalar("charts/SPS", sps, global_step)
+            with torch.no_grad():
+                sigmas = [F.softplus(p) for layer in agent.actor.bayesian_layers() for p in (layer.weight_rho, layer.bias_rho)]
+                writer.add_scalar("charts/mean_weight_sigma", torch.cat([s.flatten() for s in sigmas]).mean().item(), global_step)
+                writer.add_scalar("charts/function_spread", function_spread(agent, b_obs[:256], args.num_function_samples), global_step)
+            if time.time() - last_print > 10 or iteration == num_iterations:
+                last_print = time.time()
+                eta = (args.total_timesteps - global_step) / max(sps, 1)
+                recent = f"{np.mean(recent_returns):.1f}" if recent_returns else "n/a"
+                print(
+                    f"step {global_step}/{args.total_timesteps} ({100 * global_step / args.total_timesteps:.0f}%) "
+                    f"| SPS {sps} | return (last 20) {recent} | ETA {eta / 60:.1f} min",
+                    flush=True,
+                )
+    except KeyboardInterrupt:
+        print(f"interrupted at step {global_step}")
+        if args.save_model:
+            save_model(model_path, agent, args)
+        writer.close()
+        envs.close()
+        raise
+
+    if args.save_model:
+        save_model(model_path, agent, args)
+    evaluate_all(agent, args, writer, run_dir, device, global_step)
+    envs.close()
+    writer.close()
+    return agent
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))

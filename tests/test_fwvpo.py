@@ -1,0 +1,254 @@
+"""Specifications of fwvpo_ppo.py and fwvpo_continuous.py: the critic-based W1 estimator, the GP
+prior, W_Y, the reduction to ppo.py, where the regulariser's gradient goes and what alpha = 0 skips,
+and short trainings of both scripts. Run from the repository root: python -m pytest tests/test_fwvpo.py
+"""
+
+import copy
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+import fwvpo_continuous
+import fwvpo_ppo
+import ppo
+
+SCRIPTS = [fwvpo_ppo, fwvpo_continuous]
+SPACES = {fwvpo_ppo: gym.spaces.Discrete(2), fwvpo_continuous: gym.spaces.Box(-1, 1, (3,))}
+OBS_DIM = 4
+
+
+@pytest.fixture(autouse=True)
+def seeded():
+    torch.manual_seed(0)
+    np.random.seed(0)
+
+
+def fit_critic(fw, sample_x, sample_y, rounds, args):
+    """A one-critic network warm-started over `rounds` of fresh samples, as the scripts train theirs."""
+    critics, optimizer = fw.make_critics(["prior"], [sample_x(1).shape[-1]], args)
+    for _ in range(rounds):
+        fw.train_critics(critics, optimizer, sample_x(128)[None], sample_y(128)[None], args.critic_steps)
+    with torch.no_grad():
+        return critics, fw.dual_gap(critics, sample_x(8192)[None], sample_y(8192)[None]).item()
+
+
+def test_w1_estimator_recovers_shift_between_gaussians():
+    fw, args = fwvpo_ppo, fwvpo_ppo.Args()
+    shift = torch.tensor([1.0, -0.5, 0.5, 0.7])
+    shift = 1.5 * shift / shift.norm()
+    _, w = fit_critic(fw, lambda n: torch.randn(n, 4) + shift, lambda n: torch.randn(n, 4), 60, args)
+    assert w == pytest.approx(1.5, rel=0.15)
+    critics, w_same = fit_critic(fw, lambda n: torch.randn(n, 4), lambda n: torch.randn(n, 4), 60, args)
+    assert abs(w_same) < 0.1
+    x = torch.randn(1, 64, 4)
+    assert fw.dual_gap(critics, x, x.clone()).item() == 0.0
+
+
+def test_critic_input_gradient_is_the_autograd_gradient():
+    critics = fwvpo_ppo.LipschitzCritics(["old", "marginal"], [6, 3], 16)
+    x = torch.randn(2, 5, 6, requires_grad=True)
+    out, grad = critics(x, input_grad=True)
+    (auto,) = torch.autograd.grad(out.sum(), x)
+    torch.testing.assert_close(grad, auto)
+    assert grad[1, :, 3:].abs().max() == 0  # the padded inputs of the shorter critic are ignored
+
+
+def test_gp_prior_draws_have_the_kernel_covariance():
+    states = torch.randn(12, OBS_DIM)
+    factor = fwvpo_ppo.gp_prior_factor(states, 1.3, 2.0, 1e-6)
+    draws = fwvpo_ppo.gp_prior_draws(factor, 40_000).double()
+    kernel = 2.0 * torch.exp(-torch.cdist(states.double(), states.double()) ** 2 / (2 * 1.3**2))
+    empirical = draws.T @ draws / len(draws)
+    assert (empirical - kernel).abs().max() < 0.08
+    # None takes the median distance between the states as the lengthscale
+    d = torch.cdist(states.double(), states.double())
+    median = d[torch.triu_indices(12, 12, 1).unbind()].median().item()
+    torch.testing.assert_close(fwvpo_ppo.gp_prior_factor(states, None, 2.0, 1e-6), fwvpo_ppo.gp_prior_factor(states, median, 2.0, 1e-6))
+
+
+def test_gp_cholesky_survives_duplicate_states():
+    base = torch.randn(8, OBS_DIM)
+    states = torch.cat([base, base, base + 1e-7, torch.zeros(4, OBS_DIM)])  # exact and near duplicates
+    for lengthscale in (None, 1.0):
+        factor = fwvpo_ppo.gp_prior_factor(states, lengthscale, 1.0, 1e-6)
+        assert torch.isfinite(factor).all() and torch.isfinite(fwvpo_ppo.gp_prior_draws(factor, 10)).all()
+    kernel = torch.exp(-torch.cdist(states.double(), states.double()) ** 2 / 2)
+    assert (factor @ factor.T - kernel - 1e-6 * torch.eye(len(states), dtype=torch.float64)).abs().max() < 1e-9
+
+
+def make_agent(fw, bnn_layers=3, sigma_init=1e-2):
+    return fw.Agent(OBS_DIM, SPACES[fw], False, bnn_layers, sigma_init)
+
+
+def measurement_set(fw, num_states=32):
+    states = torch.randn(num_states, OBS_DIM)
+    half = torch.randperm(num_states)[: num_states // 2]
+    return fw.MeasurementSet(states, half, fw.gp_prior_factor(states, None, 1.0, 1e-6))
+
+
+def regulariser_setup(fw, agent, num_states, **alphas):
+    args = fw.Args(**{f"alpha_{k}": alphas.get(k, 0.0) for k in ("old", "prior", "marginal")})
+    names = fw.active_critics(args)
+    critics, optimizer = (
+        fw.make_critics(names, [num_states // 2 if n == "marginal" else num_states for n in names], args) if names else (None, None)
+    )
+    old_actor = copy.deepcopy(agent.actor) if "old" in names else None
+    return args, critics, optimizer, old_actor
+
+
+def test_w_marginal_is_zero_when_both_groups_come_from_q():
+    fw = fwvpo_ppo
+    agent = make_agent(fw, sigma_init=0.3)
+    ms = measurement_set(fw)
+    args, critics, optimizer, old_actor = regulariser_setup(fw, agent, 32, prior=1.0, marginal=1.0)
+    args.num_function_samples = 50
+    w_prior, w_marginal = [], []
+    for _ in range(40):  # q stays as it is: both of W_Y's groups are draws of one q
+        _, terms = fw.functional_regulariser(agent, old_actor, critics, optimizer, ms, args)
+        w_prior.append(terms["w_prior"].item())
+        w_marginal.append(terms["w_marginal"].item())
+    # the same critics and draws tell q from the prior, but not q on (Y, U) restricted to Y from q on Y
+    assert np.mean(w_prior[-20:]) > 0.3
+    assert abs(np.mean(w_marginal[-20:])) < 0.1
+
+
+def copy_ppo_weights_into_mu(fw, ppo_agent, agent):
+    """ppo's nn.Linear stores weights [out, in]; BayesianLinear's mu is [in, out]. Every rho to -inf: sigma 0."""
+    agent.critic.load_state_dict(ppo_agent.critic.state_dict())
+    for src, dst in zip([m for m in ppo_agent.actor if isinstance(m, torch.nn.Linear)], agent.actor.layers):
+        with torch.no_grad():
+            if isinstance(dst, fw.BayesianLinear):
+                dst.weight_mu.copy_(src.weight.T)
+                dst.bias_mu.copy_(src.bias)
+                dst.weight_rho.fill_(-math.inf)
+                dst.bias_rho.fill_(-math.inf)
+            else:
+                dst.load_state_dict(src.state_dict())
+    if ppo_agent.continuous:
+        with torch.no_grad():
+            agent.actor_logstd.copy_(ppo_agent.actor_logstd + 0.3)
+            ppo_agent.actor_logstd.add_(0.3)
+
+
+@pytest.mark.parametrize("fw,bnn_layers", [(fwvpo_ppo, 3), (fwvpo_continuous, 2)])
+def test_sigma_zero_and_alphas_zero_give_ppo_loss(fw, bnn_layers):
+    ppo_agent = ppo.Agent(OBS_DIM, SPACES[fw], False)
+    agent = make_agent(fw, bnn_layers)
+    copy_ppo_weights_into_mu(fw, ppo_agent, agent)
+    n = 64
+    obs = torch.randn(n, OBS_DIM)
+    with torch.no_grad():
+        actions, ppo_logprobs, _, _ = ppo_agent.get_action_and_value(obs)
+        logprobs = fw.mixture_log_prob(agent, obs, actions, 10)
+    torch.testing.assert_close(logprobs, ppo_logprobs)
+    logprobs = logprobs - 0.1 * torch.rand(n)  # a ratio away from 1, so that clipping matters
+    advantages, returns, values = torch.randn(n), torch.randn(n), torch.randn(n)
+    ppo_args = ppo.Args(ent_coef=0.01)
+    expected, _, _ = ppo.ppo_loss(ppo_agent, obs, actions, logprobs, advantages, returns, values, ppo_args)
+    args, critics, optimizer, old_actor = regulariser_setup(fw, agent, 32)
+    args.ent_coef = 0.01
+    assert critics is None and old_actor is None
+    loss, _, _ = fw.ppo_loss(agent, obs, actions, logprobs, advantages, returns, values, args)
+    reg, terms = fw.functional_regulariser(agent, old_actor, critics, optimizer, measurement_set(fw), args)
+    assert terms == {}
+    torch.testing.assert_close(loss + reg, expected)
+
+
+@pytest.mark.parametrize("fw,bnn_layers", [(fwvpo_ppo, 3), (fwvpo_continuous, 2)])
+def test_regulariser_sends_gradient_to_every_mu_and_rho(fw, bnn_layers):
+    agent = make_agent(fw, bnn_layers, sigma_init=0.05)
+    args, critics, optimizer, old_actor = regulariser_setup(fw, agent, 32, old=1.0, prior=1.0, marginal=1.0)
+    with torch.no_grad():  # q moves away from q_old, as it does during an update
+        for p in agent.actor.parameters():
+            p.add_(0.2 * torch.randn_like(p))
+    ms = measurement_set(fw)
+    for _ in range(5):
+        reg, terms = fw.functional_regulariser(agent, old_actor, critics, optimizer, ms, args)
+    assert terms["w_prior"] > 0 and terms["w_old"] > 0
+    agent.zero_grad()
+    reg.backward()
+    for name, p in agent.actor.named_parameters():
+        assert p.grad is not None and torch.isfinite(p.grad).all() and p.grad.abs().sum() > 0, name
+    assert all(p.grad is None for p in old_actor.parameters())
+
+
+class Untouchable(torch.nn.Module):
+    def forward(self, *_):
+        raise AssertionError("q_old was evaluated although alpha_old = 0")
+
+
+@pytest.mark.parametrize("off", ["old", "prior", "marginal"])
+def test_alpha_zero_removes_its_critic_and_its_work(off):
+    fw = fwvpo_ppo
+    agent = make_agent(fw)
+    alphas = {k: 0.0 if k == off else 1.0 for k in ("old", "prior", "marginal")}
+    args, critics, optimizer, old_actor = regulariser_setup(fw, agent, 32, **alphas)
+    assert off not in critics.names and len(critics.names) == 2
+    assert critics.w1.shape[0] == 2 and len(optimizer.param_groups[0]["params"]) == 6
+    if off == "old":
+        old_actor = Untouchable()
+    ms = measurement_set(fw)
+    calls = []
+    if off == "prior":
+        ms.prior_factor = None  # a prior draw would fail on it
+    actor_forward = agent.actor.forward
+    agent.actor.forward = lambda x, n: calls.append(len(x)) or actor_forward(x, n)
+    _, terms = fw.functional_regulariser(agent, old_actor, critics, optimizer, ms, args)
+    assert f"w_{off}" not in terms and f"gradient_penalty_{off}" not in terms
+    assert all(f"w_{k}" in terms and f"gradient_penalty_{k}" in terms for k in critics.names)
+    # q on Y alone is drawn (for the critics' steps, then for the actor's) only for W_Y
+    assert calls.count(len(ms.half)) == (0 if off == "marginal" else 2)
+
+
+def test_pool_keeps_raw_states_and_measurement_sets_normalise_them():
+    fw = fwvpo_continuous
+    pool = fw.StatePool(1000, 1, "cpu")
+    pool.add(torch.arange(10_000.0)[:, None])
+    assert pool.size == 1000 and pool.seen == 10_000
+    assert abs(pool.states.mean().item() - 5000) < 400  # a uniform sample of all the states added
+    agent = fw.Agent(1, SPACES[fw], True, 2, 1e-2)
+    agent.obs_normalizer.update(torch.randn(500, 1) * 3000 + 5000)
+    args = fw.Args(measurement_size=16)
+    rollout = torch.full((100, 1), 7000.0)
+    ms = fw.draw_measurement_set(pool, rollout, agent, args)
+    assert ms.states.shape == (32, 1) and ms.half.shape == (16,) and len(set(ms.half.tolist())) == 16
+    raw = ms.states * torch.sqrt(agent.obs_normalizer.var + 1e-8).float() + agent.obs_normalizer.mean.float()
+    assert torch.isin(raw[:16].round(), pool.states).all()
+    torch.testing.assert_close(raw[16:], rollout[:16], rtol=0, atol=1e-2)
+
+
+def scalars(run_dir):
+    acc = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
+    acc.Reload()
+    return {tag: [e.value for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
+
+
+SMOKE = dict(
+    num_steps=128, num_minibatches=2, update_epochs=2, measurement_size=16, pool_size=200, pool_capacity=1000,
+    critic_steps=2, eval_episodes=1,
+)
+
+
+@pytest.mark.parametrize("fw,env_id", [(fwvpo_ppo, "CartPole-v1"), (fwvpo_continuous, "Hopper-v4")])
+def test_smoke_training_logs_w_and_penalties(fw, env_id, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    fw.main(fw.Args(env_id=env_id, total_timesteps=256, **SMOKE))
+    (run_dir,) = (tmp_path / "runs").iterdir()
+    logged = scalars(run_dir)
+    for name in ("old", "prior", "marginal"):
+        for tag in (f"losses/w_{name}", f"losses/gradient_penalty_{name}"):
+            assert len(logged[tag]) == 2 and np.isfinite(logged[tag]).all(), tag
+    for tag in ("charts/function_spread", "charts/mean_weight_sigma", "losses/policy_loss"):
+        assert len(logged[tag]) == 2 and np.isfinite(logged[tag]).all(), tag
+
+
+@pytest.mark.parametrize("fw,env_id,other", [(fwvpo_ppo, "Hopper-v4", "fwvpo_continuous.py"), (fwvpo_continuous, "CartPole-v1", "fwvpo_ppo.py")])
+def test_each_script_refuses_the_other_action_space(fw, env_id, other):
+    with pytest.raises(SystemExit) as err:
+        fw.resolve_args(fw.Args(env_id=env_id))
+    message = str(err.value)
+    assert message.startswith("error: ") and other in message and "\n" not in message
