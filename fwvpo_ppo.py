@@ -138,7 +138,7 @@ class Args:
     """the RBF kernel's lengthscale (default: the median distance between the states of each measurement set)"""
     gp_variance: float = 1.0
     """the RBF kernel's variance, the prior variance of every output of f"""
-    gp_jitter: float = 1e-6
+    gp_jitter: float = 1e-4
     """added to the kernel's diagonal before its Cholesky factorisation"""
     measurement_size: int = 64
     """states drawn from the pool for each measurement set, joined by as many from the rollout"""
@@ -219,16 +219,16 @@ def resolve_args(args: Args) -> Args:
     if args.num_function_samples <= 0:
         raise SystemExit(f"error: --num-function-samples must be positive, got {args.num_function_samples}")
     for name in ("alpha_old", "alpha_prior", "alpha_marginal", "entropy_hinge_coef"):
-        if not getattr(args, name) >= 0:
-            raise SystemExit(f"error: --{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
+        if not 0 <= getattr(args, name) < math.inf:
+            raise SystemExit(f"error: --{name.replace('_', '-')} must be >= 0 and finite, got {getattr(args, name)}")
     for name in ("sigma_init", "entropy_rho", "critic_lr", "gp_variance", "gp_jitter"):
-        if not getattr(args, name) > 0:
-            raise SystemExit(f"error: --{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+        if not 0 < getattr(args, name) < math.inf:
+            raise SystemExit(f"error: --{name.replace('_', '-')} must be positive and finite, got {getattr(args, name)}")
     for name in ("critic_steps", "critic_width", "regularise_every", "measurement_size"):
         if getattr(args, name) <= 0:
             raise SystemExit(f"error: --{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
-    if args.gp_lengthscale is not None and not args.gp_lengthscale > 0:
-        raise SystemExit(f"error: --gp-lengthscale must be positive, got {args.gp_lengthscale}")
+    if args.gp_lengthscale is not None and not 0 < args.gp_lengthscale < math.inf:
+        raise SystemExit(f"error: --gp-lengthscale must be positive and finite, got {args.gp_lengthscale}")
     if not args.measurement_size <= args.pool_size <= args.pool_capacity:
         raise SystemExit(
             f"error: need measurement-size <= pool-size <= pool-capacity, got "
@@ -452,11 +452,15 @@ class BayesianLinear(nn.Module):
         self.weight_rho = nn.Parameter(torch.full_like(self.weight_mu, rho))
         self.bias_rho = nn.Parameter(torch.full_like(self.bias_mu, rho))
 
+    def mu_sigma(self):
+        """(mu, sigma) of the weight and of the bias, sigma = softplus(rho)."""
+        return [(self.weight_mu, F.softplus(self.weight_rho)), (self.bias_mu, F.softplus(self.bias_rho))]
+
     def forward(self, x: torch.Tensor, num_draws: int) -> torch.Tensor:
         """x: [B, in] (shared by all draws) or [N, B, in]; returns [N, B, out]."""
-        weight_sigma, bias_sigma = F.softplus(self.weight_rho), F.softplus(self.bias_rho)
-        weight = self.weight_mu + weight_sigma * torch.randn((num_draws,) + self.weight_mu.shape, device=x.device)
-        bias = self.bias_mu + bias_sigma * torch.randn((num_draws, 1) + self.bias_mu.shape, device=x.device)
+        (weight_mu, weight_sigma), (bias_mu, bias_sigma) = self.mu_sigma()
+        weight = torch.addcmul(weight_mu, weight_sigma, torch.randn((num_draws,) + weight_mu.shape, device=x.device))
+        bias = torch.addcmul(bias_mu, bias_sigma, torch.randn((num_draws, 1) + bias_mu.shape, device=x.device))
         if x.dim() == 2:
             x = x.expand(num_draws, *x.shape)
         return torch.baddbmm(bias, x, weight)
@@ -518,14 +522,11 @@ class Agent(nn.Module):
             return Normal(out, self.actor_logstd.expand_as(out).exp())
         return Categorical(logits=out)
 
-    def get_action_and_value(self, x, action=None):
-        """Acting from the mixture policy: draw theta ~ q, then a ~ varpi(.|s; theta)."""
-        dist = self.distribution(x)
-        if action is None:
-            action = dist.sample()
-        if self.continuous:
-            return action[0], dist.log_prob(action).sum(-1)[0], dist.entropy().sum(-1)[0], self.critic(x)
-        return action[0], dist.log_prob(action)[0], dist.entropy()[0], self.critic(x)
+    def get_action_and_value(self, x):
+        """An action from the mixture policy, theta ~ q then a ~ varpi(.|s; theta), and V(s). One draw
+        serves the batch; each row's action is still a draw from pi(.|s). The log-probability
+        of the mixture is not the drawn varpi's: `mixture_log_prob` estimates it."""
+        return self.distribution(x).sample()[0], self.critic(x)
 
     def draw_log_probs(self, x, action, num_draws):
         """log varpi(a|s; theta_i) and the entropy of varpi(.|s; theta_i), each [num_draws, B]."""
@@ -613,8 +614,8 @@ def active_critics(args: Args) -> list[str]:
 
 def make_critics(names: list[str], in_dims: list[int], args: Args, device=None):
     """The named critics as one batched network, and its optimiser: Adam at `critic_lr` (the paper gives
-    only the rate), with WGAN-GP's short memory of past gradients, betas (0.5, 0.9), as the critics
-    chase a q that moves every actor step."""
+    only the rate) with betas (0.5, 0.9), a short memory of past gradients as WGAN critics commonly
+    use, since these chase a q that moves at every actor step."""
     critics = LipschitzCritics(names, in_dims, args.critic_width).to(device)
     return critics, optim.Adam(critics.parameters(), lr=args.critic_lr, betas=(0.5, 0.9), fused=True)
 
@@ -666,10 +667,10 @@ class MeasurementSet:
 
     states: torch.Tensor  # S, normalised: [|S|, obs_dim]
     half: torch.Tensor  # the indices in S of Y, a random half of S (eq. 11)
-    prior_factor: torch.Tensor  # L, with L L^T the GP prior's covariance on S (float64)
+    prior_chol: torch.Tensor  # L, with L L^T the GP prior's covariance on S (float64)
 
 
-def gp_prior_factor(states: torch.Tensor, lengthscale: Optional[float], variance: float, jitter: float) -> torch.Tensor:
+def gp_prior_cholesky(states: torch.Tensor, lengthscale: Optional[float], variance: float, jitter: float) -> torch.Tensor:
     """The Cholesky factor L of the GP prior's covariance on S, K + jitter I = L L^T, in float64: zero
     mean, RBF kernel k(s, s') = variance exp(-|s - s'|^2 / (2 lengthscale^2)), the same kernel for every
     output dimension. A lengthscale of None takes the median distance between the states."""
@@ -683,21 +684,22 @@ def gp_prior_factor(states: torch.Tensor, lengthscale: Optional[float], variance
     return torch.linalg.cholesky(kernel + jitter * torch.eye(len(x), dtype=x.dtype, device=x.device))
 
 
-def gp_prior_draws(factor: torch.Tensor, num: int) -> torch.Tensor:
-    """`num` independent draws of one output dimension of f ~ p0 on S, f(S) = L z with z ~ N(0, I):
-    [num, |S|]. All draws share the factor, so a measurement set costs one Cholesky, not one a draw."""
-    z = torch.randn(len(factor), num, dtype=factor.dtype, device=factor.device)
-    return (factor @ z).T.float()
+def gp_prior_draws(chol: torch.Tensor, num: int) -> torch.Tensor:
+    """`num` independent draws of one output dimension of f ~ p0 on S, f(S) = L z with z ~ N(0, I), L
+    the Cholesky factor `chol`: [num, |S|]. All draws share L: one Cholesky a measurement set."""
+    z = torch.randn(len(chol), num, dtype=chol.dtype, device=chol.device)
+    return (chol @ z).T.float()
 
 
 def draw_measurement_set(pool: StatePool, rollout_states: torch.Tensor, agent, args: Args) -> MeasurementSet:
     """S = `measurement_size` pool states and as many of this rollout's (Algorithm 1, lines 5-6), all
-    raw until normalised here with the current statistics; Y a random half of S; the GP factor on S."""
+    raw until normalised here with the current statistics; Y a random half of S; the Cholesky factor
+    of the GP prior's covariance on S."""
     m = args.measurement_size
     rollout = rollout_states[torch.randperm(len(rollout_states), device=rollout_states.device)[:m]]
     states = agent.obs_normalizer(torch.cat([pool.sample(m), rollout]))
     half = torch.randperm(2 * m, device=states.device)[:m]
-    return MeasurementSet(states, half, gp_prior_factor(states, args.gp_lengthscale, args.gp_variance, args.gp_jitter))
+    return MeasurementSet(states, half, gp_prior_cholesky(states, args.gp_lengthscale, args.gp_variance, args.gp_jitter))
 
 
 def critic_inputs(f: torch.Tensor, width: int) -> torch.Tensor:
@@ -749,7 +751,7 @@ def critic_samples(f, agent, old_actor, ms: MeasurementSet, names, width: int):
                 y.append(critic_inputs(old_actor(ms.states, len(f)), width))
             x.append(critic_inputs(f, width))
         elif name == "prior":
-            y.append(critic_inputs(gp_prior_draws(ms.prior_factor, f.shape[0] * f.shape[2])[:, :, None], width))
+            y.append(critic_inputs(gp_prior_draws(ms.prior_chol, f.shape[0] * f.shape[2])[:, :, None], width))
             x.append(critic_inputs(f, width))
         else:
             x.append(critic_inputs(f[:, ms.half], width))
@@ -822,10 +824,15 @@ def ppo_loss(agent, obs, actions, logprobs, advantages, returns, values, args):
     return loss, terms, dict(old_approx_kl=old_approx_kl, approx_kl=approx_kl, clipfrac=clipfrac)
 
 
-def function_spread(agent, obs, num_draws) -> float:
+def function_spread(agent, obs, num_draws: int) -> float:
     """What the BNN is uncertain about: the std across function draws of the logits or action means,
     averaged over states and outputs."""
     return agent.actor(obs, num_draws).std(0).mean().item()
+
+
+def mean_weight_sigma(actor: BNNActor) -> float:
+    """The mean sigma over all Bayesian weights and biases."""
+    return torch.cat([sigma.flatten() for layer in actor.bayesian_layers() for _, sigma in layer.mu_sigma()]).mean().item()
 
 
 # ----------------------------------------------------------------------------------------------
@@ -836,7 +843,7 @@ def save_model(path: str, agent: Agent, args: Args):
     print(f"model saved to {path}")
 
 
-def load_model(path: str, args: Args, obs_dim: int, action_space: gym.Space, device) -> Agent:
+def load_model(path: str, args: Args, device) -> Agent:
     """An agent from a model file written by this script for this env; a one-line error otherwise."""
     if not os.path.isfile(path):
         raise SystemExit(f"error: no model file at {path}")
@@ -848,6 +855,9 @@ def load_model(path: str, args: Args, obs_dim: int, action_space: gym.Space, dev
         raise SystemExit(f"error: {path} was written by {ckpt.get('script') if isinstance(ckpt, dict) else 'something else'}.py, not {SCRIPT}.py")
     if ckpt["env_id"] != args.env_id:
         raise SystemExit(f"error: {path} was trained on {ckpt['env_id']}, not {args.env_id}")
+    probe = gym.make(args.env_id)
+    obs_dim, action_space = probe.observation_space.shape[0], probe.action_space
+    probe.close()
     a = ckpt["args"]
     agent = Agent(obs_dim, action_space, a["norm_obs"], a["bnn_layers"], a["sigma_init"]).to(device)
     agent.load_state_dict(ckpt["model"])
@@ -855,13 +865,15 @@ def load_model(path: str, args: Args, obs_dim: int, action_space: gym.Space, dev
 
 
 def evaluate(agent: Agent, args: Args, episodes: int, device, variant: Optional[dict] = None, seed: int = 0):
-    """Episodic returns of the policy, acting as in training, with the observation statistics frozen."""
+    """Episodic returns of the policy, acting as in training, with the observation statistics frozen.
+    Weights are drawn afresh at every step, as in training: that is the mixture policy pi(a|s) the
+    surrogate's ratios are taken against; a draw held for a whole episode would be another policy."""
     envs = make_vec_env(args, "eval", seed, 1, variant, train=False)
     obs, _ = envs.reset(seed=seed)
     returns = []
     while len(returns) < episodes:
         with torch.no_grad():
-            action, _, _, _ = agent.get_action_and_value(agent.obs_normalizer(torch.tensor(obs, device=device)))
+            action, _ = agent.get_action_and_value(agent.obs_normalizer(torch.tensor(obs, device=device)))
         obs, _, _, _, infos = envs.step(action.cpu().numpy())
         if "final_info" in infos and "episode" in infos["final_info"]:
             returns += [float(r) for r in infos["final_info"]["episode"]["r"][infos["final_info"]["_episode"]]]
@@ -903,11 +915,6 @@ def main(args: Args):
     torch.distributions.Distribution.set_default_validate_args(False)
     run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
     run_dir = os.path.join("runs", run_name)
-    writer = SummaryWriter(run_dir)
-    writer.add_text(
-        "hyperparameters",
-        "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{key}|{value}|" for key, value in asdict(args).items()])),
-    )
     print(f"{SCRIPT}.py on {args.env_id}: " + ", ".join(f"{k}={v}" for k, v in asdict(args).items()))
 
     random.seed(args.seed)
@@ -917,15 +924,20 @@ def main(args: Args):
     torch.set_num_threads(args.num_threads)
     device = torch.device("cuda" if args.cuda else "cpu")
 
+    # A model that cannot be loaded is refused before anything is written.
+    loaded = load_model(args.load_model, args, device) if args.load_model else None
+    writer = SummaryWriter(run_dir)
+    writer.add_text(
+        "hyperparameters",
+        "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{key}|{value}|" for key, value in asdict(args).items()])),
+    )
+    if loaded is not None:
+        evaluate_all(loaded, args, writer, run_dir, device, 0)
+        writer.close()
+        return loaded
+
     envs = make_vec_env(args, run_name, args.seed, args.num_envs)
     obs_dim = envs.single_observation_space.shape[0]
-    if args.load_model:
-        agent = load_model(args.load_model, args, obs_dim, envs.single_action_space, device)
-        evaluate_all(agent, args, writer, run_dir, device, 0)
-        envs.close()
-        writer.close()
-        return agent
-
     agent = Agent(obs_dim, envs.single_action_space, args.norm_obs, args.bnn_layers, args.sigma_init).to(device)
     optimizer = optim.Adam(
         [
@@ -985,7 +997,7 @@ def main(args: Args):
                 obs[step] = next_obs
                 raw_obs[step] = next_obs_raw
                 with torch.no_grad():
-                    action, _, _, value = agent.get_action_and_value(next_obs)
+                    action, value = agent.get_action_and_value(next_obs)
                 values[step] = value.flatten()
                 actions[step] = action
 
@@ -1070,9 +1082,10 @@ def main(args: Args):
             writer.add_scalar("losses/explained_variance", explained_var, global_step)
             writer.add_scalar("charts/SPS", sps, global_step)
             with torch.no_grad():
-                sigmas = [F.softplus(p) for layer in agent.actor.bayesian_layers() for p in (layer.weight_rho, layer.bias_rho)]
-                writer.add_scalar("charts/mean_weight_sigma", torch.cat([s.flatten() for s in sigmas]).mean().item(), global_step)
-                writer.add_scalar("charts/function_spread", function_spread(agent, b_obs[:256], args.num_function_samples), global_step)
+                writer.add_scalar("charts/mean_weight_sigma", mean_weight_sigma(agent.actor), global_step)
+                # a spread needs two draws, whatever --num-function-samples is
+                spread = function_spread(agent, b_obs, max(2, args.num_function_samples))
+                writer.add_scalar("charts/function_spread", spread, global_step)
             if time.time() - last_print > 10 or iteration == num_iterations:
                 last_print = time.time()
                 eta = (args.total_timesteps - global_step) / max(sps, 1)

@@ -4,6 +4,7 @@ and short trainings of both scripts. Run from the repository root: python -m pyt
 """
 
 import copy
+import json
 import math
 
 import gymnasium as gym
@@ -16,7 +17,6 @@ import fwvpo_continuous
 import fwvpo_ppo
 import ppo
 
-SCRIPTS = [fwvpo_ppo, fwvpo_continuous]
 SPACES = {fwvpo_ppo: gym.spaces.Discrete(2), fwvpo_continuous: gym.spaces.Box(-1, 1, (3,))}
 OBS_DIM = 4
 
@@ -59,25 +59,26 @@ def test_critic_input_gradient_is_the_autograd_gradient():
 
 def test_gp_prior_draws_have_the_kernel_covariance():
     states = torch.randn(12, OBS_DIM)
-    factor = fwvpo_ppo.gp_prior_factor(states, 1.3, 2.0, 1e-6)
-    draws = fwvpo_ppo.gp_prior_draws(factor, 40_000).double()
+    chol = fwvpo_ppo.gp_prior_cholesky(states, 1.3, 2.0, 1e-6)
+    draws = fwvpo_ppo.gp_prior_draws(chol, 40_000).double()
     kernel = 2.0 * torch.exp(-torch.cdist(states.double(), states.double()) ** 2 / (2 * 1.3**2))
     empirical = draws.T @ draws / len(draws)
     assert (empirical - kernel).abs().max() < 0.08
     # None takes the median distance between the states as the lengthscale
     d = torch.cdist(states.double(), states.double())
     median = d[torch.triu_indices(12, 12, 1).unbind()].median().item()
-    torch.testing.assert_close(fwvpo_ppo.gp_prior_factor(states, None, 2.0, 1e-6), fwvpo_ppo.gp_prior_factor(states, median, 2.0, 1e-6))
+    by_median = fwvpo_ppo.gp_prior_cholesky(states, median, 2.0, 1e-6)
+    torch.testing.assert_close(fwvpo_ppo.gp_prior_cholesky(states, None, 2.0, 1e-6), by_median)
 
 
 def test_gp_cholesky_survives_duplicate_states():
     base = torch.randn(8, OBS_DIM)
     states = torch.cat([base, base, base + 1e-7, torch.zeros(4, OBS_DIM)])  # exact and near duplicates
     for lengthscale in (None, 1.0):
-        factor = fwvpo_ppo.gp_prior_factor(states, lengthscale, 1.0, 1e-6)
-        assert torch.isfinite(factor).all() and torch.isfinite(fwvpo_ppo.gp_prior_draws(factor, 10)).all()
+        chol = fwvpo_ppo.gp_prior_cholesky(states, lengthscale, 1.0, 1e-6)
+        assert torch.isfinite(chol).all() and torch.isfinite(fwvpo_ppo.gp_prior_draws(chol, 10)).all()
     kernel = torch.exp(-torch.cdist(states.double(), states.double()) ** 2 / 2)
-    assert (factor @ factor.T - kernel - 1e-6 * torch.eye(len(states), dtype=torch.float64)).abs().max() < 1e-9
+    assert (chol @ chol.T - kernel - 1e-6 * torch.eye(len(states), dtype=torch.float64)).abs().max() < 1e-9
 
 
 def make_agent(fw, bnn_layers=3, sigma_init=1e-2):
@@ -87,15 +88,14 @@ def make_agent(fw, bnn_layers=3, sigma_init=1e-2):
 def measurement_set(fw, num_states=32):
     states = torch.randn(num_states, OBS_DIM)
     half = torch.randperm(num_states)[: num_states // 2]
-    return fw.MeasurementSet(states, half, fw.gp_prior_factor(states, None, 1.0, 1e-6))
+    return fw.MeasurementSet(states, half, fw.gp_prior_cholesky(states, None, 1.0, 1e-6))
 
 
 def regulariser_setup(fw, agent, num_states, **alphas):
     args = fw.Args(**{f"alpha_{k}": alphas.get(k, 0.0) for k in ("old", "prior", "marginal")})
     names = fw.active_critics(args)
-    critics, optimizer = (
-        fw.make_critics(names, [num_states // 2 if n == "marginal" else num_states for n in names], args) if names else (None, None)
-    )
+    in_dims = [num_states // 2 if n == "marginal" else num_states for n in names]
+    critics, optimizer = fw.make_critics(names, in_dims, args) if names else (None, None)
     old_actor = copy.deepcopy(agent.actor) if "old" in names else None
     return args, critics, optimizer, old_actor
 
@@ -194,7 +194,7 @@ def test_alpha_zero_removes_its_critic_and_its_work(off):
     ms = measurement_set(fw)
     calls = []
     if off == "prior":
-        ms.prior_factor = None  # a prior draw would fail on it
+        ms.prior_chol = None  # a prior draw would fail on it
     actor_forward = agent.actor.forward
     agent.actor.forward = lambda x, n: calls.append(len(x)) or actor_forward(x, n)
     _, terms = fw.functional_regulariser(agent, old_actor, critics, optimizer, ms, args)
@@ -246,9 +246,57 @@ def test_smoke_training_logs_w_and_penalties(fw, env_id, tmp_path, monkeypatch):
         assert len(logged[tag]) == 2 and np.isfinite(logged[tag]).all(), tag
 
 
-@pytest.mark.parametrize("fw,env_id,other", [(fwvpo_ppo, "Hopper-v4", "fwvpo_continuous.py"), (fwvpo_continuous, "CartPole-v1", "fwvpo_ppo.py")])
+def test_regularise_every_spaces_the_regularised_steps_and_all_alphas_zero_skip_them(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    calls = []
+    regulariser = fwvpo_ppo.functional_regulariser
+    monkeypatch.setattr(fwvpo_ppo, "functional_regulariser", lambda *a: calls.append(1) or regulariser(*a))
+    # 2 iterations of 2 epochs of 2 minibatches: updates 0-3 of each iteration, regularised at 0 and 3
+    fwvpo_ppo.main(fwvpo_ppo.Args(env_id="CartPole-v1", total_timesteps=256, regularise_every=3, **SMOKE))
+    assert len(calls) == 4
+    calls.clear()
+    monkeypatch.setattr(fwvpo_ppo, "random_policy_states", None)  # no pool is collected either
+    off = dict(alpha_old=0.0, alpha_prior=0.0, alpha_marginal=0.0)
+    fwvpo_ppo.main(fwvpo_ppo.Args(env_id="CartPole-v1", total_timesteps=256, **off, **SMOKE))
+    assert calls == []
+
+
+@pytest.mark.parametrize(
+    "fw,env_id,other", [(fwvpo_ppo, "Hopper-v4", "fwvpo_continuous.py"), (fwvpo_continuous, "CartPole-v1", "fwvpo_ppo.py")]
+)
 def test_each_script_refuses_the_other_action_space(fw, env_id, other):
     with pytest.raises(SystemExit) as err:
         fw.resolve_args(fw.Args(env_id=env_id))
     message = str(err.value)
     assert message.startswith("error: ") and other in message and "\n" not in message
+
+
+@pytest.mark.parametrize(
+    "flags,needle",
+    [
+        (dict(alpha_prior=-0.1), "--alpha-prior"),
+        (dict(alpha_old=math.inf), "--alpha-old"),
+        (dict(critic_lr=0.0), "--critic-lr"),
+        (dict(gp_lengthscale=-1.0), "--gp-lengthscale"),
+        (dict(measurement_size=64, pool_size=32), "pool-size"),
+        (dict(num_steps=32, num_minibatches=1, measurement_size=64), "--measurement-size"),
+        (dict(entropy_hinge_coef=1.0, num_function_samples=1), "--num-function-samples"),
+    ],
+)
+def test_bad_fwvpo_flags_give_a_one_line_error(flags, needle):
+    with pytest.raises(SystemExit) as err:
+        fwvpo_ppo.resolve_args(fwvpo_ppo.Args(env_id="CartPole-v1", **flags))
+    message = str(err.value)
+    assert message.startswith("error: ") and needle in message and "\n" not in message
+
+
+def test_noisy_training_saves_a_model_that_evaluates_on_the_variants(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    args = fwvpo_ppo.Args(
+        env_id="CartPole-v1", total_timesteps=256, paper_obs_noise=True, save_model=True, **{**SMOKE, "eval_episodes": 0}
+    )
+    fwvpo_ppo.main(args)
+    (model,) = (tmp_path / "runs").glob("*/fwvpo_ppo.model")
+    fwvpo_ppo.main(fwvpo_ppo.Args(env_id="CartPole-v1", load_model=str(model), eval_episodes=1, eval_variants=True))
+    (result,) = (tmp_path / "runs").glob("*/eval.json")
+    assert len(json.loads(result.read_text())) == 1 + len(fwvpo_ppo.VARIANTS["CartPole"])
