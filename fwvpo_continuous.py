@@ -19,6 +19,7 @@ import json
 import math
 import os
 import random
+import signal
 import time
 from dataclasses import asdict, dataclass
 from typing import Optional
@@ -1112,4 +1113,8 @@ def main(args: Args):
 
 
 if __name__ == "__main__":
+    # A run started in the background ignores SIGINT and is stopped by SIGTERM: make both
+    # raise KeyboardInterrupt, so the model is saved and the logs closed either way.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
     main(tyro.cli(Args))

@@ -6,7 +6,7 @@
 
 Seeds run as separate processes, `--jobs` at a time. Flags after `--` go to the training script.
 Each run keeps its tensorboard folder under runs/; the summary is printed and written as JSON to
-benchmark/results/<script>_<env>_<tag>.json.
+benchmark/results/<script>_<env>_<tag>.json, with each run's evaluation (eval.json) where it has one.
 """
 
 import argparse
@@ -71,6 +71,10 @@ def main():
                 run_dir = glob.glob(os.path.join(ROOT, "runs", f"{opts.env_id}__{exp}__{seed}__*"))[0]
                 r = episode_returns(run_dir)
                 runs[seed] = dict(run_dir=os.path.relpath(run_dir, ROOT), episodes=len(r), last=float(r[-opts.last :].mean()))
+                eval_path = os.path.join(run_dir, "eval.json")
+                if os.path.isfile(eval_path):
+                    with open(eval_path) as f:
+                        runs[seed]["eval"] = json.load(f)
                 print(f"seed {seed}: mean return of the last {opts.last} episodes {runs[seed]['last']:.1f}", flush=True)
 
     lasts = np.array([runs[s]["last"] for s in opts.seeds])

@@ -1,5 +1,6 @@
 import glob
 import os
+import signal
 import subprocess
 import sys
 
@@ -71,6 +72,24 @@ def test_smoke_training_logs_and_saves_a_model_that_evaluates_in_a_fresh_process
     )
     assert out.returncode == 0, out.stderr
     assert f"eval {env_id}:" in out.stdout
+
+
+def test_sigterm_to_a_background_run_saves_the_model(tmp_path):
+    # nohup-style: SIGINT ignored by the parent, as a shell does for `cmd &`
+    proc = subprocess.Popen(
+        [sys.executable, os.path.join(ROOT, "ppo.py"), "--total-timesteps", "10000000", "--save-model",
+         "--exp-name", "bg"],
+        cwd=tmp_path, env=dict(os.environ, OMP_NUM_THREADS="1"), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+        text=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN),
+    )
+    for line in proc.stdout:
+        if line.startswith("step "):  # the first progress line: training is under way
+            break
+    proc.send_signal(signal.SIGTERM)
+    rest = proc.communicate(timeout=60)[0]
+    assert "interrupted at step" in rest
+    models = glob.glob(str(tmp_path / "runs" / "*bg*" / "ppo.model"))
+    assert len(models) == 1 and torch.load(models[0], weights_only=False)["script"] == "ppo"
 
 
 def test_loaded_model_freezes_observation_statistics(tmp_path, monkeypatch):
