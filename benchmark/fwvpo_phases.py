@@ -12,7 +12,6 @@ import argparse
 import collections
 import importlib.util
 import os
-import sys
 import tempfile
 import time
 
@@ -61,4 +60,4 @@ def main():
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    main()
