@@ -1,0 +1,91 @@
+"""Where a training run spends its time: trains for a few iterations with timers around the
+script's phases and prints each one's seconds and share of the whole run (start-up excluded).
+
+    python benchmark/phases.py --script fwvpo_ppo.py --env-id CartPole-v1 --steps 4000
+    python benchmark/phases.py --script fwvpo_continuous.py --env-id Hopper-v4 --steps 4096
+    python benchmark/phases.py --script fbnn_kl_ppo.py --env-id CartPole-v1 --steps 4000
+
+Phases nest: an indented phase runs inside the one above it, so its share is part of that one's.
+`acting` is the policy and value pass of each rollout step; `backward` is every `.backward()` call
+made outside the other phases' own (FWVPO's critics step inside `train_critics`). The optimiser
+steps, the envs and the logging are in the remainder.
+"""
+
+import argparse
+import collections
+import importlib.util
+import os
+import tempfile
+import time
+
+import torch
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+# Each script's phases in the order main() reaches them, (depth, name): a module-level function of
+# the script, or `acting` and `backward`.
+FWVPO = [(0, "acting"), (0, "mixture_log_prob"), (0, "draw_measurement_set"), (0, "ppo_loss"),
+         (0, "functional_regulariser"), (1, "train_critics"), (1, "critic_samples"), (0, "backward")]
+PHASES = {
+    "ppo.py": [(0, "acting"), (0, "ppo_loss"), (0, "backward")],
+    "bnn_kl_ppo.py": [(0, "acting"), (0, "mixture_log_prob"), (0, "ppo_loss"), (1, "weight_divergence"), (0, "backward")],
+    # gp_prior_cholesky also serves the logged diagnostic, once an iteration
+    "fbnn_kl_ppo.py": [(0, "acting"), (0, "mixture_log_prob"), (0, "ppo_loss"), (1, "gp_prior_cholesky"),
+                       (1, "functional_kl_surrogate"), (0, "backward"), (0, "gaussian_kl_diagnostic")],
+    "fwvpo_ppo.py": FWVPO,
+    "fwvpo_continuous.py": FWVPO,
+}
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--script", default="fwvpo_ppo.py", choices=sorted(PHASES))
+    parser.add_argument("--env-id", default="CartPole-v1")
+    parser.add_argument("--steps", type=int, default=4000, help="training steps (a few iterations)")
+    opts = parser.parse_args()
+    if opts.steps <= 0:
+        raise SystemExit("error: --steps must be positive")
+    spec = importlib.util.spec_from_file_location(opts.script[:-3], os.path.join(ROOT, opts.script))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+
+    seconds = collections.defaultdict(float)
+    inside = []  # the phases now running, so that a nested backward is not counted as the actor's
+
+    def timed(name, fn):
+        def wrapper(*args, **kwargs):
+            if name == "backward" and inside:
+                return fn(*args, **kwargs)
+            inside.append(name)
+            t = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                seconds[name] += time.perf_counter() - t
+                inside.pop()
+
+        return wrapper
+
+    # main() looks these names up when it calls them, so the wrappers take their place
+    phases = PHASES[opts.script]
+    for _, name in phases:
+        if name == "acting":
+            module.Agent.get_action_and_value = timed(name, module.Agent.get_action_and_value)
+        elif name == "backward":
+            torch.Tensor.backward = timed(name, torch.Tensor.backward)
+        else:
+            setattr(module, name, timed(name, getattr(module, name)))
+    torch.set_num_threads(1)
+    os.chdir(tempfile.mkdtemp())  # the run's logs go to a scratch folder
+    args = module.Args(env_id=opts.env_id, total_timesteps=opts.steps, eval_episodes=0)
+    # the optimiser's first construction imports torch._dynamo, seconds of start-up that are not training
+    torch.optim.Adam([torch.zeros(1, requires_grad=True)])
+    start = time.perf_counter()
+    module.main(args)
+    total = time.perf_counter() - start
+    print(f"\n{opts.script} on {opts.env_id}, {opts.steps} steps: {total:.1f} s")
+    for depth, name in phases:
+        print(f"  {'  ' * depth}{name:26s} {seconds[name]:6.1f} s  {100 * seconds[name] / total:3.0f} %")
+
+
+if __name__ == "__main__":
+    main()
