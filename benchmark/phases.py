@@ -6,9 +6,9 @@ script's phases and prints each one's seconds and share of the whole run (start-
     python benchmark/phases.py --script fbnn_kl_ppo.py --env-id CartPole-v1 --steps 4000
 
 Phases nest: an indented phase runs inside the one above it, so its share is part of that one's.
-`acting` is the policy and value pass of each rollout step; `backward` is every `.backward()` call
-made outside the other phases' own (FWVPO's critics step inside `train_critics`). The optimiser
-steps, the envs and the logging are in the remainder.
+`acting` is the policy and value pass of each rollout step; `backward` is each `.backward()` not
+made inside another timed phase (FWVPO's critic steps make theirs inside `train_critics`). The
+optimiser steps, the envs and the logging are in the remainder.
 """
 
 import argparse
@@ -49,19 +49,20 @@ def main():
     spec.loader.exec_module(module)
 
     seconds = collections.defaultdict(float)
-    inside = []  # the phases now running, so that a nested backward is not counted as the actor's
+    running = 0  # timed phases now running: a backward inside one is already counted there
 
     def timed(name, fn):
         def wrapper(*args, **kwargs):
-            if name == "backward" and inside:
+            nonlocal running
+            if name == "backward" and running:
                 return fn(*args, **kwargs)
-            inside.append(name)
+            running += 1
             t = time.perf_counter()
             try:
                 return fn(*args, **kwargs)
             finally:
                 seconds[name] += time.perf_counter() - t
-                inside.pop()
+                running -= 1
 
         return wrapper
 
