@@ -21,7 +21,7 @@ import random
 import signal
 import time
 from dataclasses import asdict, dataclass
-from typing import Optional
+from typing import Literal, Optional
 
 import gymnasium as gym
 import numpy as np
@@ -69,39 +69,63 @@ class Args:
     obs_noise_var: Optional[tuple[float, ...]] = None
     """explicit per-dimension variances of Gaussian observation noise (one value applies to all)"""
 
-    # PPO
+    # PPO: each flag whose default is None takes its value from --base and the env's family
+    base: Literal["paper", "cleanrl"] = "paper"
+    """the PPO base: `paper` is Barhate's PPO-PyTorch as the paper used it (appendix G.1), `cleanrl` is CleanRL's PPO"""
     num_steps: Optional[int] = None
-    """steps per env per rollout (family default: 2000 classic control, 2048 MuJoCo)"""
+    """steps per env per rollout (paper: 2000 classic control, 10240 MuJoCo; cleanrl: 2000, 2048)"""
     learning_rate_actor: float = 3e-4
     """the actor's learning rate"""
     learning_rate_critic: Optional[float] = None
-    """the critic's learning rate (family default: 1e-3 classic control, 3e-4 MuJoCo)"""
-    anneal_lr: bool = True
-    """if toggled, anneal both learning rates linearly to zero"""
+    """the critic's learning rate (both bases: 1e-3 classic control, 3e-4 MuJoCo)"""
+    anneal_lr: Optional[bool] = None
+    """anneal both learning rates linearly to zero (paper: off; cleanrl: on)"""
+    adam_eps: Optional[float] = None
+    """Adam's epsilon (paper: 1e-8, PyTorch's default; cleanrl: 1e-5)"""
     gamma: float = 0.99
     """the discount factor"""
+    advantage: Optional[Literal["mc", "gae"]] = None
+    """`mc`: the Monte-Carlo return less the critic's current value, at every epoch (Barhate); `gae`: generalised
+    advantage estimation (paper: mc; cleanrl: gae)"""
     gae_lambda: float = 0.95
-    """the lambda of generalised advantage estimation"""
+    """the lambda of generalised advantage estimation (with --advantage gae)"""
+    norm_returns: Optional[bool] = None
+    """normalise the Monte-Carlo returns by the batch's mean and std (paper: on; cleanrl: off; needs --advantage mc)"""
+    bootstrap_truncation: Optional[bool] = None
+    """bootstrap a time-limit truncation with the value of its final observation; off: it ends the episode like a
+    termination (paper: off; cleanrl: on)"""
     num_minibatches: Optional[int] = None
-    """minibatches per epoch (family default: 4 classic control, 32 MuJoCo)"""
+    """minibatches per epoch (paper: 1, full batch; cleanrl: 4 classic control, 32 MuJoCo)"""
     update_epochs: Optional[int] = None
-    """epochs per update (family default: 80 classic control, 10 MuJoCo)"""
-    norm_adv: bool = True
-    """if toggled, normalise advantages per minibatch"""
+    """epochs per update (both bases: 80 classic control, 10 MuJoCo)"""
+    norm_adv: Optional[bool] = None
+    """normalise advantages per minibatch (paper: off; cleanrl: on)"""
     clip_coef: float = 0.2
     """the surrogate clipping coefficient"""
-    clip_vloss: bool = True
-    """if toggled, clip the value loss as the surrogate is clipped"""
+    clip_vloss: Optional[bool] = None
+    """clip the value loss as the surrogate is clipped (paper: off; cleanrl: on)"""
     ent_coef: Optional[float] = None
-    """the entropy coefficient (family default: 0.01 classic control, 0.0 MuJoCo)"""
-    vf_coef: float = 0.5
-    """the value-loss coefficient"""
-    max_grad_norm: float = 0.5
-    """the maximum norm for gradient clipping"""
+    """the entropy coefficient (paper: 0.01; cleanrl: 0.01 classic control, 0.0 MuJoCo)"""
+    vf_coef: Optional[float] = None
+    """the coefficient of the value loss 0.5 * MSE (paper: 1.0; cleanrl: 0.5)"""
+    max_grad_norm: Optional[float] = None
+    """the maximum norm for gradient clipping, 0 for none (paper: 0; cleanrl: 0.5)"""
     target_kl: Optional[float] = None
     """stop an update's epochs early once the approximate KL exceeds this"""
+    orthogonal_init: Optional[bool] = None
+    """orthogonal layer initialisation; off: PyTorch's default (paper: off; cleanrl: on)"""
     norm_obs: Optional[bool] = None
-    """normalise observations with running statistics (family default: off classic control, on MuJoCo)"""
+    """normalise observations with running statistics (paper: off; cleanrl: off classic control, on MuJoCo)"""
+    norm_reward: Optional[bool] = None
+    """scale rewards by a running std of the discounted return and clip them to [-10, 10] (paper: off; cleanrl: off
+    classic control, on MuJoCo)"""
+    clip_action: Optional[bool] = None
+    """continuous actions: clip actions to the action space before the env sees them (paper: off; cleanrl: on)"""
+    tanh_mean: Optional[bool] = None
+    """continuous actions: squash the action mean with tanh (paper: on; cleanrl: off)"""
+    fixed_action_std: Optional[bool] = None
+    """continuous actions: a fixed action std, 0.6 lowered by 0.05 every 250k steps to 0.1 (Barhate); off: a learned
+    state-independent log-std (paper: on; cleanrl: off)"""
 
     # Bayesian actor
     bnn_layers: Optional[int] = None
@@ -131,6 +155,9 @@ class Args:
     ssge_eig_ratio: float = 0.99
     """SSGE keeps the fewest largest eigenpairs whose eigenvalues reach this fraction of their sum"""
 
+    family: tyro.conf.Suppress[Optional[str]] = None
+    """set from the env: `classic` (discrete actions) or `mujoco` (continuous actions)"""
+
     # Evaluation
     eval_episodes: int = 10
     """episodes of evaluation after training (0: none)"""
@@ -139,16 +166,49 @@ class Args:
 
 
 FAMILY_DEFAULTS = {
-    # The paper's Table 2 (classic control), CleanRL's values where the paper is silent.
+    # The paper's Table 2 (classic control).
     "classic": dict(
-        total_timesteps=500_000, num_steps=2000, learning_rate_critic=1e-3,
-        num_minibatches=4, update_epochs=80, ent_coef=0.01, norm_obs=False, bnn_layers=3,
+        total_timesteps=500_000, learning_rate_critic=1e-3,
+        update_epochs=80, bnn_layers=3,
     ),
-    # The paper's Table 3 (MuJoCo), CleanRL's values where the paper is silent.
+    # The paper's Table 3 (MuJoCo).
     "mujoco": dict(
-        total_timesteps=1_000_000, num_steps=2048, learning_rate_critic=3e-4,
-        num_minibatches=32, update_epochs=10, ent_coef=0.0, norm_obs=True, bnn_layers=2,
+        total_timesteps=1_000_000, learning_rate_critic=3e-4,
+        update_epochs=10, bnn_layers=2,
     ),
+}
+
+# The two PPO bases, by env family: the value of every PPO flag left at `None` (a flag given wins).
+BASE_DEFAULTS = {
+    # Barhate's PPO-PyTorch, the paper's base (appendix G.1), with the paper's Tables 2 and 3. Table 3's
+    # "update every 5 episodes" of at most 2048 steps is Barhate's interval of 5 x the longest episode.
+    "paper": {
+        "classic": dict(
+            num_steps=2000, anneal_lr=False, adam_eps=1e-8, advantage="mc", norm_returns=True,
+            bootstrap_truncation=False, num_minibatches=1, norm_adv=False, clip_vloss=False, ent_coef=0.01,
+            vf_coef=1.0, max_grad_norm=0.0, orthogonal_init=False, norm_obs=False, norm_reward=False,
+        ),
+        "mujoco": dict(
+            num_steps=10240, anneal_lr=False, adam_eps=1e-8, advantage="mc", norm_returns=True,
+            bootstrap_truncation=False, num_minibatches=1, norm_adv=False, clip_vloss=False, ent_coef=0.01,
+            vf_coef=1.0, max_grad_norm=0.0, orthogonal_init=False, norm_obs=False, norm_reward=False,
+            clip_action=False, tanh_mean=True, fixed_action_std=True,
+        ),
+    },
+    # CleanRL's ppo.py and ppo_continuous_action.py.
+    "cleanrl": {
+        "classic": dict(
+            num_steps=2000, anneal_lr=True, adam_eps=1e-5, advantage="gae", norm_returns=False,
+            bootstrap_truncation=True, num_minibatches=4, norm_adv=True, clip_vloss=True, ent_coef=0.01,
+            vf_coef=0.5, max_grad_norm=0.5, orthogonal_init=True, norm_obs=False, norm_reward=False,
+        ),
+        "mujoco": dict(
+            num_steps=2048, anneal_lr=True, adam_eps=1e-5, advantage="gae", norm_returns=False,
+            bootstrap_truncation=True, num_minibatches=32, norm_adv=True, clip_vloss=True, ent_coef=0.0,
+            vf_coef=0.5, max_grad_norm=0.5, orthogonal_init=True, norm_obs=True, norm_reward=True,
+            clip_action=True, tanh_mean=False, fixed_action_std=False,
+        ),
+    },
 }
 
 # Diagonal noise covariances of the paper's appendix G.2, by env family.
@@ -166,6 +226,25 @@ def env_family(env_id: str) -> str:
     return env_id.split("/")[-1].split("-")[0]
 
 
+
+def resolve_base(args: Args, family: str):
+    """Fill every `None` PPO flag from the base for this env's family and check the PPO flags."""
+    args.family = family
+    for name, value in BASE_DEFAULTS[args.base][family].items():
+        if getattr(args, name) is None:
+            setattr(args, name, value)
+    if family == "classic":
+        for name in ("clip_action", "tanh_mean", "fixed_action_std"):
+            if getattr(args, name) is not None:
+                raise SystemExit(f"error: --{name.replace('_', '-')} applies to continuous actions; {args.env_id} has discrete ones")
+    if args.norm_returns and args.advantage == "gae":
+        raise SystemExit("error: --norm-returns needs --advantage mc; GAE's returns are the critic's own targets")
+    if not 0 < args.adam_eps < 1:
+        raise SystemExit(f"error: --adam-eps must be in (0, 1), got {args.adam_eps}")
+    for name in ("ent_coef", "vf_coef", "max_grad_norm"):
+        if not 0 <= getattr(args, name) < math.inf:
+            raise SystemExit(f"error: --{name.replace('_', '-')} must be >= 0 and finite, got {getattr(args, name)}")
+
 def resolve_args(args: Args) -> Args:
     """Fill every `None` default from the env's family and check the input, before any training."""
     if args.env_id not in gym.registry:
@@ -181,6 +260,7 @@ def resolve_args(args: Args) -> Args:
         family = "classic"
     else:
         raise SystemExit(f"error: {args.env_id} has action space {act_space}; only Discrete or a flat Box is supported")
+    resolve_base(args, family)
     for name, value in FAMILY_DEFAULTS[family].items():
         if getattr(args, name) is None:
             setattr(args, name, value)
@@ -188,7 +268,7 @@ def resolve_args(args: Args) -> Args:
     for name in ("total_timesteps", "num_envs", "num_steps", "num_minibatches", "update_epochs", "num_threads"):
         if getattr(args, name) <= 0:
             raise SystemExit(f"error: --{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
-    for name in ("learning_rate_actor", "learning_rate_critic", "max_grad_norm", "clip_coef"):
+    for name in ("learning_rate_actor", "learning_rate_critic", "clip_coef"):
         if not getattr(args, name) > 0:
             raise SystemExit(f"error: --{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
     if not (0 < args.gamma <= 1 and 0 <= args.gae_lambda <= 1):
@@ -343,7 +423,8 @@ def make_base_env(env_id: str, variant: Optional[dict] = None, render_mode: Opti
     return gym.make(env_id, render_mode=render_mode, **(variant or {}))
 
 
-def make_env(env_id, idx, capture_video, run_name, gamma, noise_var, seed, variant=None, train=True):
+def make_env(env_id, idx, capture_video, run_name, gamma, noise_var, seed, variant=None, train=True,
+             norm_reward=False, clip_action=False):
     def thunk():
         if capture_video and idx == 0:
             env = make_base_env(env_id, variant, render_mode="rgb_array")
@@ -353,11 +434,11 @@ def make_env(env_id, idx, capture_video, run_name, gamma, noise_var, seed, varia
         if noise_var is not None:
             env = GaussianObsNoise(env, noise_var, seed)
         env = gym.wrappers.RecordEpisodeStatistics(env)
-        if isinstance(env.action_space, gym.spaces.Box):
+        if clip_action:
             env = gym.wrappers.ClipAction(env)
-            if train:
-                env = gym.wrappers.NormalizeReward(env, gamma=gamma)
-                env = gym.wrappers.TransformReward(env, lambda reward: np.clip(reward, -10, 10))
+        if norm_reward and train:
+            env = gym.wrappers.NormalizeReward(env, gamma=gamma)
+            env = gym.wrappers.TransformReward(env, lambda reward: np.clip(reward, -10, 10))
         env.action_space.seed(seed)
         return env
 
@@ -369,7 +450,10 @@ def make_vec_env(args: Args, run_name: str, seed: int, num_envs: int, variant=No
     noise_var = obs_noise_variances(args, obs_dim)
     return gym.vector.SyncVectorEnv(
         [
-            make_env(args.env_id, i, args.capture_video and train, run_name, args.gamma, noise_var, seed + i, variant, train)
+            make_env(
+                args.env_id, i, args.capture_video and train, run_name, args.gamma, noise_var, seed + i, variant, train,
+                bool(args.norm_reward), bool(args.clip_action),
+            )
             for i in range(num_envs)
         ],
         autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
@@ -379,9 +463,11 @@ def make_vec_env(args: Args, run_name: str, seed: int, num_envs: int, variant=No
 # ----------------------------------------------------------------------------------------------
 # Networks
 # ----------------------------------------------------------------------------------------------
-def layer_init(layer, std=np.sqrt(2), bias_const=0.0):
-    torch.nn.init.orthogonal_(layer.weight, std)
-    torch.nn.init.constant_(layer.bias, bias_const)
+def layer_init(layer, std=np.sqrt(2), bias_const=0.0, orthogonal=True):
+    """CleanRL's orthogonal initialisation; `orthogonal` off keeps PyTorch's default, as Barhate's code does."""
+    if orthogonal:
+        torch.nn.init.orthogonal_(layer.weight, std)
+        torch.nn.init.constant_(layer.bias, bias_const)
     return layer
 
 
@@ -411,7 +497,7 @@ class ObsNormalizer(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if not self.enabled:
-            return x
+            return x.to(torch.float32)  # MuJoCo's observations are float64
         x = (x - self.mean) / torch.sqrt(self.var + self.eps)
         return torch.clamp(x, -self.clip, self.clip).to(torch.float32)
 
@@ -468,18 +554,25 @@ class BNNActor(nn.Module):
 
 
 class Agent(nn.Module):
-    def __init__(self, obs_dim: int, action_space: gym.Space, norm_obs: bool, bnn_layers: int, sigma_init: float):
+    def __init__(
+        self, obs_dim: int, action_space: gym.Space, norm_obs: bool, bnn_layers: int, sigma_init: float, *,
+        orthogonal_init: bool = True, tanh_mean: bool = False, fixed_action_std: bool = False,
+    ):
         super().__init__()
         self.continuous = isinstance(action_space, gym.spaces.Box)
         act_dim = action_space.shape[0] if self.continuous else action_space.n
         self.obs_normalizer = ObsNormalizer(obs_dim, norm_obs)
         self.critic = nn.Sequential(
-            layer_init(nn.Linear(obs_dim, 64)), nn.Tanh(),
-            layer_init(nn.Linear(64, 64)), nn.Tanh(),
-            layer_init(nn.Linear(64, 1), std=1.0),
+            layer_init(nn.Linear(obs_dim, 64), orthogonal=orthogonal_init), nn.Tanh(),
+            layer_init(nn.Linear(64, 64), orthogonal=orthogonal_init), nn.Tanh(),
+            layer_init(nn.Linear(64, 1), std=1.0, orthogonal=orthogonal_init),
         )
         self.actor = BNNActor(obs_dim, act_dim, bnn_layers, sigma_init)
-        if self.continuous:
+        self.tanh_mean, self.fixed_action_std = tanh_mean, fixed_action_std
+        if self.continuous and fixed_action_std:
+            # a buffer, not a parameter: the schedule sets it, and a saved model keeps it
+            self.register_buffer("action_std", torch.full((1, act_dim), action_std_at(0)))
+        elif self.continuous:
             self.actor_logstd = nn.Parameter(torch.zeros(1, act_dim))
 
     def actor_parameters(self):
@@ -499,7 +592,9 @@ class Agent(nn.Module):
     def varpi(self, out):
         """varpi(a|f(s)), the action distribution given the actor's outputs f(s), logits or action means."""
         if self.continuous:
-            return Normal(out, self.actor_logstd.expand_as(out).exp())
+            mean = torch.tanh(out) if self.tanh_mean else out
+            std = self.action_std if self.fixed_action_std else self.actor_logstd.exp()
+            return Normal(mean, std.expand_as(mean))
         return Categorical(logits=out)
 
     def get_action_and_value(self, x):
@@ -525,6 +620,28 @@ class Agent(nn.Module):
 # ----------------------------------------------------------------------------------------------
 # Algorithm
 # ----------------------------------------------------------------------------------------------
+def action_std_at(global_step: int) -> float:
+    """Barhate's fixed action std at a step: 0.6, lowered by 0.05 every 250k steps, down to 0.1."""
+    return max(0.1, round(0.6 - 0.05 * (global_step // 250_000), 4))
+
+
+def compute_mc_returns(rewards, terminations, truncations, final_values, gamma, normalise):
+    """Barhate's Monte-Carlo returns over a rollout of shape [T, num_envs]: the discounted sum of rewards
+    to the end of each episode; an episode unfinished at the rollout's end is summed to the rollout's end
+    with no bootstrap. A truncation adds gamma * `final_values[t]` (zero unless --bootstrap-truncation).
+    `normalise`: by the batch's mean and (sample) std, as Barhate does."""
+    dones = torch.maximum(terminations, truncations)
+    rewards = rewards + gamma * truncations * (1 - terminations) * final_values
+    returns = torch.zeros_like(rewards)
+    running = torch.zeros_like(rewards[0])
+    for t in reversed(range(rewards.shape[0])):
+        running = rewards[t] + gamma * (1 - dones[t]) * running
+        returns[t] = running
+    if normalise:
+        returns = (returns - returns.mean()) / (returns.std() + 1e-7)
+    return returns
+
+
 def compute_gae(rewards, values, terminations, truncations, final_values, next_value, gamma, gae_lambda):
     """Generalised advantage estimation (Schulman et al. 2016) over a rollout of shape [T, num_envs].
 
@@ -655,7 +772,9 @@ def ppo_loss(agent, obs, actions, logprobs, advantages, returns, values, args, m
     measurement set `measurement_obs` (used when kl_coef > 0), on one minibatch of normalised
     observations. Returns the loss, its logged terms and statistics."""
     newlogprob, entropy, f = agent.draw_log_probs(obs, actions, args.num_function_samples, measurement_obs)
-    newvalue = agent.get_value(obs)
+    newvalue = agent.get_value(obs).view(-1)
+    if args.advantage == "mc":  # Barhate: the return less the critic's value as it is now, at every epoch
+        advantages = returns - newvalue.detach()
     logratio = newlogprob - logprobs
     ratio = logratio.exp()
     with torch.no_grad():
@@ -665,7 +784,6 @@ def ppo_loss(agent, obs, actions, logprobs, advantages, returns, values, args, m
     if args.norm_adv and advantages.numel() > 1:
         advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
     pg_loss = torch.max(-advantages * ratio, -advantages * torch.clamp(ratio, 1 - args.clip_coef, 1 + args.clip_coef)).mean()
-    newvalue = newvalue.view(-1)
     if args.clip_vloss:
         v_clipped = values + torch.clamp(newvalue - values, -args.clip_coef, args.clip_coef)
         v_loss = 0.5 * torch.max((newvalue - returns) ** 2, (v_clipped - returns) ** 2).mean()
@@ -698,6 +816,18 @@ def mean_weight_sigma(actor: BNNActor) -> float:
 # ----------------------------------------------------------------------------------------------
 # Saving, loading, evaluation
 # ----------------------------------------------------------------------------------------------
+def model_head(a: dict) -> dict:
+    """The Agent's base-dependent construction arguments from a model's (or this run's) args."""
+    return dict(
+        orthogonal_init=bool(a["orthogonal_init"]), tanh_mean=bool(a["tanh_mean"]), fixed_action_std=bool(a["fixed_action_std"])
+    )
+
+
+def adopt_base(args: Args, a: dict):
+    """Evaluate a loaded model as it was trained: its base, and every value that base set, replace this run's."""
+    for name in ["base", "family", *BASE_DEFAULTS[a["base"]][a["family"]]]:
+        setattr(args, name, a[name])
+
 def save_model(path: str, agent: Agent, args: Args):
     torch.save({"script": SCRIPT, "env_id": args.env_id, "args": asdict(args), "model": agent.state_dict()}, path)
     print(f"model saved to {path}")
@@ -719,7 +849,10 @@ def load_model(path: str, args: Args, device) -> Agent:
     obs_dim, action_space = probe.observation_space.shape[0], probe.action_space
     probe.close()
     a = ckpt["args"]
-    agent = Agent(obs_dim, action_space, a["norm_obs"], a["bnn_layers"], a["sigma_init"]).to(device)
+    if "base" not in a:
+        raise SystemExit(f"error: {path} predates --base; retrain it")
+    agent = Agent(obs_dim, action_space, a["norm_obs"], a["bnn_layers"], a["sigma_init"], **model_head(a)).to(device)
+    adopt_base(args, a)
     agent.load_state_dict(ckpt["model"])
     return agent
 
@@ -775,7 +908,9 @@ def main(args: Args):
     torch.distributions.Distribution.set_default_validate_args(False)
     run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
     run_dir = os.path.join("runs", run_name)
-    print(f"{SCRIPT}.py on {args.env_id}: " + ", ".join(f"{k}={v}" for k, v in asdict(args).items()))
+    base_values = ", ".join(f"{k}={getattr(args, k)}" for k in BASE_DEFAULTS[args.base][args.family])
+    print(f"{SCRIPT}.py on {args.env_id}, base {args.base}, run folder {run_dir}")
+    print(f"base {args.base}: {base_values}")
 
     random.seed(args.seed)
     np.random.seed(args.seed)
@@ -787,6 +922,7 @@ def main(args: Args):
     # A model that cannot be loaded is refused before anything is written.
     loaded = load_model(args.load_model, args, device) if args.load_model else None
     writer = SummaryWriter(run_dir)
+    writer.add_text("base", f"{args.base}: {base_values}")
     writer.add_text(
         "hyperparameters",
         "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{key}|{value}|" for key, value in asdict(args).items()])),
@@ -798,13 +934,15 @@ def main(args: Args):
 
     envs = make_vec_env(args, run_name, args.seed, args.num_envs)
     obs_dim = envs.single_observation_space.shape[0]
-    agent = Agent(obs_dim, envs.single_action_space, args.norm_obs, args.bnn_layers, args.sigma_init).to(device)
+    agent = Agent(
+        obs_dim, envs.single_action_space, args.norm_obs, args.bnn_layers, args.sigma_init, **model_head(asdict(args))
+    ).to(device)
     optimizer = optim.Adam(
         [
             dict(params=agent.actor_parameters(), lr=args.learning_rate_actor),
             dict(params=agent.critic_parameters(), lr=args.learning_rate_critic),
         ],
-        eps=1e-5,
+        eps=args.adam_eps,
         fused=True,
     )
     base_lrs = [args.learning_rate_actor, args.learning_rate_critic]
@@ -834,6 +972,8 @@ def main(args: Args):
                 frac = 1.0 - (iteration - 1.0) / num_iterations
                 for group, lr in zip(optimizer.param_groups, base_lrs):
                     group["lr"] = frac * lr
+            if args.fixed_action_std:
+                agent.action_std.fill_(action_std_at(global_step))
 
             # Rollout
             for step in range(T):
@@ -851,7 +991,7 @@ def main(args: Args):
                 final_values[step] = 0.0
                 if "final_obs" in infos:
                     ended = truncated & ~terminated
-                    if ended.any():
+                    if args.bootstrap_truncation and ended.any():
                         final_obs = torch.tensor(np.stack(infos["final_obs"][ended]), device=device, dtype=torch.float32)
                         with torch.no_grad():
                             final_values[step, torch.tensor(ended, device=device)] = agent.get_value(agent.obs_normalizer(final_obs)).flatten()
@@ -864,11 +1004,13 @@ def main(args: Args):
                 next_obs_raw = torch.tensor(next_obs_np, device=device, dtype=torch.float32)
 
             with torch.no_grad():
-                next_value = agent.get_value(agent.obs_normalizer(next_obs_raw)).reshape(1, -1)
-                advantages, returns = compute_gae(
-                    torch.tensor(rewards, device=device), values, torch.tensor(terminations, device=device),
-                    torch.tensor(truncations, device=device), final_values, next_value, args.gamma, args.gae_lambda,
-                )
+                r, term, trunc = (torch.tensor(x, device=device) for x in (rewards, terminations, truncations))
+                if args.advantage == "gae":
+                    next_value = agent.get_value(agent.obs_normalizer(next_obs_raw)).reshape(1, -1)
+                    advantages, returns = compute_gae(r, values, term, trunc, final_values, next_value, args.gamma, args.gae_lambda)
+                else:  # ppo_loss takes the advantage against the critic's current value at every epoch
+                    returns = compute_mc_returns(r, term, trunc, final_values, args.gamma, args.norm_returns)
+                    advantages = returns - values
 
             # Update
             b_obs = obs.reshape((-1, obs_dim))
@@ -901,7 +1043,8 @@ def main(args: Args):
                         num_eigs.append(stats["ssge_num_eigs"].item())
                     optimizer.zero_grad()
                     loss.backward()
-                    nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
+                    if args.max_grad_norm > 0:
+                        nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
                     optimizer.step()
                 if args.target_kl is not None and stats["approx_kl"] > args.target_kl:
                     break
@@ -913,6 +1056,8 @@ def main(args: Args):
             sps = int(global_step / (time.time() - start_time))
             writer.add_scalar("charts/learning_rate_actor", optimizer.param_groups[0]["lr"], global_step)
             writer.add_scalar("charts/learning_rate_critic", optimizer.param_groups[1]["lr"], global_step)
+            if args.fixed_action_std:
+                writer.add_scalar("charts/action_std", agent.action_std[0, 0].item(), global_step)
             for name, value in terms.items():
                 writer.add_scalar(f"losses/{name}", value.item(), global_step)
             writer.add_scalar("losses/old_approx_kl", stats["old_approx_kl"].item(), global_step)

@@ -4,6 +4,7 @@ PPO with every weight sigma at zero, the gradient paths, smoke trainings, saving
 import glob
 import json
 import math
+from dataclasses import asdict
 
 import gymnasium as gym
 import pytest
@@ -144,7 +145,9 @@ def test_continuous_mixture_density_integrates_to_one():
 
 def test_surrogate_is_the_clipped_objective_averaged_over_draws_with_per_draw_ratios():
     agent, obs_dim, action_space = bnn_agent("CartPole-v1", bnn_layers=3, sigma_init=0.3)
-    args = bnn_kl_ppo.resolve_args(bnn_kl_ppo.Args(env_id="CartPole-v1", divergence="none", num_function_samples=6))
+    args = bnn_kl_ppo.resolve_args(
+        bnn_kl_ppo.Args(env_id="CartPole-v1", divergence="none", num_function_samples=6, base="cleanrl")
+    )
     obs, actions, logprobs, advantages, returns, values = random_batch(obs_dim, action_space)
     torch.manual_seed(3)
     _, terms, _ = bnn_kl_ppo.ppo_loss(agent, obs, actions, logprobs, advantages, returns, values, args)
@@ -172,15 +175,18 @@ def test_acting_draws_fresh_weights_every_call():
 # ------------------------------------------------------------------------------------------------
 # Reduction to PPO: every sigma at zero, the divergence off
 # ------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("base", ["paper", "cleanrl"])
 @pytest.mark.parametrize("env_id, bnn_layers", [("CartPole-v1", 3), ("Hopper-v4", 2)])
-def test_with_every_sigma_zero_the_loss_is_ppos(env_id, bnn_layers):
+def test_with_every_sigma_zero_the_loss_is_ppos(env_id, bnn_layers, base):
     torch.manual_seed(0)
     obs_dim, action_space = spaces(env_id)
-    reference = ppo.Agent(obs_dim, action_space, False)
-    agent = bnn_kl_ppo.Agent(obs_dim, action_space, False, bnn_layers, 1e-2)
+    ppo_args = ppo.resolve_args(ppo.Args(env_id=env_id, base=base))
+    bnn_args = bnn_kl_ppo.resolve_args(bnn_kl_ppo.Args(env_id=env_id, divergence="none", base=base))
+    reference = ppo.Agent(obs_dim, action_space, False, **ppo.model_head(asdict(ppo_args)))
+    agent = bnn_kl_ppo.Agent(obs_dim, action_space, False, bnn_layers, 1e-2, **bnn_kl_ppo.model_head(asdict(bnn_args)))
     with torch.no_grad():
         agent.critic.load_state_dict(reference.critic.state_dict())
-        if reference.continuous:
+        if reference.continuous and not reference.fixed_action_std:
             reference.actor_logstd.copy_(torch.randn_like(reference.actor_logstd) * 0.3)
             agent.actor_logstd.copy_(reference.actor_logstd)
         linears = [m for m in reference.actor if isinstance(m, torch.nn.Linear)]
@@ -194,8 +200,6 @@ def test_with_every_sigma_zero_the_loss_is_ppos(env_id, bnn_layers):
             else:
                 target.load_state_dict(source.state_dict())
     assert bnn_kl_ppo.mean_weight_sigma(agent.actor) == 0.0
-    ppo_args = ppo.resolve_args(ppo.Args(env_id=env_id))
-    bnn_args = bnn_kl_ppo.resolve_args(bnn_kl_ppo.Args(env_id=env_id, divergence="none"))
     obs, actions, _, advantages, returns, values = random_batch(obs_dim, action_space)
     with torch.no_grad():
         _, ref_logprob, _, _ = reference.get_action_and_value(obs, actions)

@@ -3,6 +3,7 @@ surrogate's gradient, the measurement sets, the reduction to PPO, smoke training
 
 import glob
 import math
+from dataclasses import asdict
 
 import gymnasium as gym
 import numpy as np
@@ -153,20 +154,23 @@ def test_measurement_sets_follow_the_shifted_capped_geometric():
 # ----------------------------------------------------------------------------------------------
 # Reduction to PPO
 # ----------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("base", ["paper", "cleanrl"])
 @pytest.mark.parametrize("env_id", ["CartPole-v1", "Hopper-v4"])
-def test_zero_sigma_and_no_kl_is_ppo(env_id):
+def test_zero_sigma_and_no_kl_is_ppo(env_id, base):
     """All weight sigmas at 0 and --kl-coef 0: the same loss, terms and gradients as ppo.py on the
     same batch and weights (BayesianLinear stores its weights transposed, [in, out])."""
-    args = fbnn_kl_ppo.resolve_args(fbnn_kl_ppo.Args(env_id=env_id, kl_coef=0.0))
-    ppo_args = ppo.resolve_args(ppo.Args(env_id=env_id))
+    args = fbnn_kl_ppo.resolve_args(fbnn_kl_ppo.Args(env_id=env_id, kl_coef=0.0, base=base))
+    ppo_args = ppo.resolve_args(ppo.Args(env_id=env_id, base=base))
     env = gym.make(env_id)
     obs_dim, space = env.observation_space.shape[0], env.action_space
     env.close()
     torch.manual_seed(0)
-    ref = ppo.Agent(obs_dim, space, ppo_args.norm_obs)
-    agent = fbnn_kl_ppo.Agent(obs_dim, space, args.norm_obs, args.bnn_layers, args.sigma_init)
+    ref = ppo.Agent(obs_dim, space, ppo_args.norm_obs, **ppo.model_head(asdict(ppo_args)))
+    agent = fbnn_kl_ppo.Agent(
+        obs_dim, space, args.norm_obs, args.bnn_layers, args.sigma_init, **fbnn_kl_ppo.model_head(asdict(args))
+    )
     agent.critic.load_state_dict(ref.critic.state_dict())
-    if ref.continuous:
+    if ref.continuous and not ref.fixed_action_std:
         agent.actor_logstd.data.copy_(ref.actor_logstd.data + 0.3)
         ref.actor_logstd.data.add_(0.3)
     linears = [m for m in ref.actor if isinstance(m, torch.nn.Linear)]

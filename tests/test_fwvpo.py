@@ -4,6 +4,7 @@ and short trainings of both scripts. Run from the repository root: python -m pyt
 """
 
 import copy
+import dataclasses
 import json
 import math
 
@@ -134,8 +135,9 @@ def copy_ppo_weights_into_mu(fw, ppo_agent, agent):
             ppo_agent.actor_logstd.add_(0.3)
 
 
+@pytest.mark.parametrize("base", ["paper", "cleanrl"])
 @pytest.mark.parametrize("fw,bnn_layers", [(fwvpo_ppo, 3), (fwvpo_continuous, 2)])
-def test_sigma_zero_and_alphas_zero_give_ppo_loss(fw, bnn_layers):
+def test_sigma_zero_and_alphas_zero_give_ppo_loss(fw, bnn_layers, base):
     ppo_agent = ppo.Agent(OBS_DIM, SPACES[fw], False)
     agent = make_agent(fw, bnn_layers)
     copy_ppo_weights_into_mu(fw, ppo_agent, agent)
@@ -147,10 +149,11 @@ def test_sigma_zero_and_alphas_zero_give_ppo_loss(fw, bnn_layers):
     torch.testing.assert_close(logprobs, ppo_logprobs)
     logprobs = logprobs - 0.1 * torch.rand(n)  # a ratio away from 1, so that clipping matters
     advantages, returns, values = torch.randn(n), torch.randn(n), torch.randn(n)
-    ppo_args = ppo.Args(ent_coef=0.01)
+    env_id = "CartPole-v1" if fw is fwvpo_ppo else "Hopper-v4"
+    ppo_args = ppo.resolve_args(ppo.Args(env_id=env_id, base=base))
     expected, _, _ = ppo.ppo_loss(ppo_agent, obs, actions, logprobs, advantages, returns, values, ppo_args)
     args, critics, optimizer, old_actor = regulariser_setup(fw, agent, 32)
-    args.ent_coef = 0.01
+    args = fw.resolve_args(dataclasses.replace(args, env_id=env_id, base=base))
     assert critics is None and old_actor is None
     loss, _, _ = fw.ppo_loss(agent, obs, actions, logprobs, advantages, returns, values, args)
     reg, terms = fw.functional_regulariser(agent, old_actor, critics, optimizer, measurement_set(fw), args)

@@ -52,10 +52,10 @@ gym.register("TestDictObs-v0", entry_point=DictObservations)
 # ------------------------------------------------------------------------------------------------
 # Smoke trainings
 # ------------------------------------------------------------------------------------------------
-@pytest.mark.parametrize("env_id", ["CartPole-v1", "Hopper-v4"])
-def test_smoke_training_logs_and_saves_a_model_that_evaluates_in_a_fresh_process(env_id, tmp_path, monkeypatch):
+@pytest.mark.parametrize("env_id, base", [("CartPole-v1", "paper"), ("Hopper-v4", "paper"), ("Hopper-v4", "cleanrl")])
+def test_smoke_training_logs_and_saves_a_model_that_evaluates_in_a_fresh_process(env_id, base, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    ppo.main(ppo.Args(env_id=env_id, total_timesteps=512, save_model=True, **TINY))
+    ppo.main(ppo.Args(env_id=env_id, base=base, total_timesteps=512, save_model=True, **TINY))
     run_dir = only_run_dir()
     assert len(scalars(run_dir, "charts/episodic_return")) > 0
     for tag in ("losses/policy_loss", "losses/value_loss", "losses/entropy", "losses/approx_kl",
@@ -64,8 +64,11 @@ def test_smoke_training_logs_and_saves_a_model_that_evaluates_in_a_fresh_process
     model = os.path.join(run_dir, "ppo.model")
     ckpt = torch.load(model, weights_only=False)
     assert ckpt["script"] == "ppo" and ckpt["env_id"] == env_id
-    if env_id == "Hopper-v4":  # the observation statistics travel with the model
+    assert ckpt["args"]["base"] == base
+    if ckpt["args"]["norm_obs"]:  # the observation statistics travel with the model
         assert ckpt["model"]["obs_normalizer.count"] > 500
+    if ckpt["args"]["fixed_action_std"]:  # and so does the scheduled action std
+        assert ckpt["model"]["action_std"].eq(0.6).all()
     out = subprocess.run(
         [sys.executable, os.path.join(ROOT, "ppo.py"), "--env-id", env_id, "--load-model", model, "--eval-episodes", "2"],
         capture_output=True, text=True, cwd=tmp_path, env=dict(os.environ, OMP_NUM_THREADS="1"),
@@ -94,9 +97,10 @@ def test_sigterm_to_a_background_run_saves_the_model(tmp_path):
 
 def test_loaded_model_freezes_observation_statistics(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    ppo.main(ppo.Args(env_id="Hopper-v4", total_timesteps=256, save_model=True, **TINY))
+    ppo.main(ppo.Args(env_id="Hopper-v4", norm_obs=True, total_timesteps=256, save_model=True, **TINY))
     model = os.path.join(only_run_dir(), "ppo.model")
     args = ppo.resolve_args(ppo.Args(env_id="Hopper-v4"))
+    assert not args.norm_obs  # the paper's base: the model's own statistics must win
     agent = ppo.load_model(model, args, torch.device("cpu"))
     before = {k: v.clone() for k, v in agent.obs_normalizer.state_dict().items()}
     ppo.evaluate(agent, args, 2, torch.device("cpu"))

@@ -18,7 +18,8 @@ SHARED = {
         for name in (
             "PAPER_OBS_NOISE", "env_family", "obs_noise_variances", "GaussianObsNoise", "CartPoleVariant",
             "VARIANTS", "make_base_env", "make_env", "make_vec_env", "layer_init", "ObsNormalizer",
-            "compute_gae", "save_model",
+            "compute_gae", "compute_mc_returns", "action_std_at", "BASE_DEFAULTS", "resolve_base", "model_head",
+            "adopt_base", "save_model",
             "evaluate_all",
         )
     },
