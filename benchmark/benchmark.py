@@ -5,7 +5,8 @@ of random-action stepping through the same env wrappers, measured in the same ru
     python benchmark/benchmark.py --env-id CartPole-v1 --scripts ppo.py fwvpo_ppo.py
 
 Each script trains in its own process (one torch thread, as the scripts default to), one after the
-other, so the figures of one run compare; later scripts are also reported as a ratio to the first.
+other, `--repeats` rounds in turn, so that a change in the machine's load falls on every script alike;
+each figure is the median over the rounds, and later scripts are also reported as a ratio to the first.
 Extra training flags for every script go after `--`: `... --scripts ppo.py -- --num-envs 2`.
 """
 
@@ -13,6 +14,7 @@ import argparse
 import glob
 import importlib.util
 import os
+import statistics
 import subprocess
 import sys
 import time
@@ -81,20 +83,26 @@ def main():
     parser.add_argument("--scripts", nargs="+", default=["ppo.py"], help="training scripts, the first is the reference")
     parser.add_argument("--steps", type=int, default=20480, help="training steps per script")
     parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--repeats", type=int, default=1, help="rounds of every script in turn; medians are reported")
     opts = parser.parse_args(argv)
-    if opts.steps <= 0:
-        raise SystemExit("error: --steps must be positive")
+    if opts.steps <= 0 or opts.repeats <= 0:
+        raise SystemExit("error: --steps and --repeats must be positive")
     for s in opts.scripts:
         if not os.path.isfile(os.path.join(ROOT, s)):
             raise SystemExit(f"error: no script {s}")
 
     rand = random_action_sps(os.path.join(ROOT, opts.scripts[0]), opts.env_id, opts.steps, opts.seed, extra)
-    print(f"{opts.env_id}, {opts.steps} steps, extra flags {extra or 'none'}")
+    print(f"{opts.env_id}, {opts.steps} steps, extra flags {extra or 'none'}, {opts.repeats} round(s)")
     print(f"random actions through the same wrappers: {rand:.0f} SPS")
-    print(f"{'script':<24}{'SPS':>8}{'/ random':>10}{'/ first':>9}{'peak MiB':>10}")
+    figures = {s: [] for s in opts.scripts}
+    for round_ in range(opts.repeats):
+        for s in opts.scripts:
+            figures[s].append(train_cost(os.path.join(ROOT, s), opts.env_id, opts.steps, opts.seed, extra))
+            print(f"  round {round_ + 1}: {s} {figures[s][-1][0]:.0f} SPS", flush=True)
+    print(f"{'script':<24}{'SPS':>8}{'/ random':>10}{'/ first':>9}{'peak MiB':>10}   (medians)")
     first = None
     for s in opts.scripts:
-        sps, mem = train_cost(os.path.join(ROOT, s), opts.env_id, opts.steps, opts.seed, extra)
+        sps, mem = statistics.median(f[0] for f in figures[s]), statistics.median(f[1] for f in figures[s])
         first = first or sps
         print(f"{s:<24}{sps:>8.0f}{sps / rand:>10.3f}{sps / first:>9.3f}{mem:>10.0f}", flush=True)
 

@@ -1,12 +1,13 @@
 """Learning check: train a script on an env for several seeds and report the mean return of the last
-20 training episodes per seed, and mean ± std over seeds. A benchmark, not a test: it takes minutes.
+20 training episodes per seed, and mean ± sample std over seeds. A benchmark, not a test: it takes minutes.
 
     python benchmark/learning.py --script ppo.py --env-id CartPole-v1 --total-timesteps 300000
     python benchmark/learning.py --script fwvpo_ppo.py --env-id CartPole-v1 --jobs 2 -- --paper-obs-noise
 
 Seeds run as separate processes, `--jobs` at a time. Flags after `--` go to the training script.
 Each run keeps its tensorboard folder under runs/; the summary is printed and written as JSON to
-benchmark/results/<script>_<env>_<tag>.json, with each run's evaluation (eval.json) where it has one.
+benchmark/results/<script>_<env>_<tag>.json, with each run's learning curve (the step and return of every
+training episode) and its evaluation (eval.json) where it has one.
 """
 
 import argparse
@@ -24,9 +25,10 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def episode_returns(run_dir):
+    """The (step, return) of every training episode."""
     acc = EventAccumulator(run_dir, size_guidance={"scalars": 0})
     acc.Reload()
-    return np.array([e.value for e in acc.Scalars("charts/episodic_return")])
+    return np.array([(e.step, e.value) for e in acc.Scalars("charts/episodic_return")])
 
 
 def main():
@@ -69,8 +71,10 @@ def main():
                 if proc.returncode != 0:
                     raise SystemExit(f"error: seed {seed} failed (exit {proc.returncode}); see {logs}/{exp}_seed{seed}.log")
                 run_dir = glob.glob(os.path.join(ROOT, "runs", f"{opts.env_id}__{exp}__{seed}__*"))[0]
-                r = episode_returns(run_dir)
-                runs[seed] = dict(run_dir=os.path.relpath(run_dir, ROOT), episodes=len(r), last=float(r[-opts.last :].mean()))
+                curve = episode_returns(run_dir)
+                r = curve[:, 1]
+                runs[seed] = dict(run_dir=os.path.relpath(run_dir, ROOT), episodes=len(r), last=float(r[-opts.last :].mean()),
+                                  curve=[[int(step), float(ret)] for step, ret in curve])
                 eval_path = os.path.join(run_dir, "eval.json")
                 if os.path.isfile(eval_path):
                     with open(eval_path) as f:
@@ -79,12 +83,12 @@ def main():
 
     lasts = np.array([runs[s]["last"] for s in opts.seeds])
     summary = dict(script=opts.script, env_id=opts.env_id, total_timesteps=opts.total_timesteps, extra=extra,
-                   seeds=runs, mean=float(lasts.mean()), std=float(lasts.std()))
+                   seeds=runs, mean=float(lasts.mean()), std=float(lasts.std(ddof=1)) if len(lasts) > 1 else 0.0)
     path = os.path.join(logs, f"{opts.script[:-3]}_{opts.env_id}_{opts.tag}.json")
     with open(path, "w") as f:
         json.dump(summary, f, indent=2)
     print(f"{opts.script} {opts.env_id} {opts.total_timesteps} steps {' '.join(extra)}: "
-          f"{lasts.mean():.1f} ± {lasts.std():.1f} over seeds {opts.seeds} ({', '.join(f'{x:.1f}' for x in lasts)})")
+          f"{summary['mean']:.1f} ± {summary['std']:.1f} (sample std) over seeds {opts.seeds} ({', '.join(f'{x:.1f}' for x in lasts)})")
     print(f"written to {os.path.relpath(path, ROOT)}")
 
 

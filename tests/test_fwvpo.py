@@ -49,13 +49,27 @@ def test_w1_estimator_recovers_shift_between_gaussians():
     assert fw.dual_gap(critics, x, x.clone()).item() == 0.0
 
 
-def test_critic_input_gradient_is_the_autograd_gradient():
+def test_critic_ascent_gradients_are_autograds_double_backward():
     critics = fwvpo_ppo.LipschitzCritics(["old", "marginal"], [6, 3], 16)
-    x = torch.randn(2, 5, 6, requires_grad=True)
-    out, grad = critics(x, input_grad=True)
-    (auto,) = torch.autograd.grad(out.sum(), x)
-    torch.testing.assert_close(grad, auto)
+    x, y = torch.randn(2, 5, 6), torch.randn(2, 5, 6) + 0.5
+    x[1, :, 3:] = y[1, :, 3:] = 0  # the shorter critic's inputs are zero-padded
+    eps = torch.rand(2, 5, 1)
+    # the reference: WGAN-GP's loss by autograd, the input gradient kept in the graph
+    x_hat = (eps * x + (1 - eps) * y).requires_grad_()
+    (grad,) = torch.autograd.grad(critics(x_hat).sum(), x_hat, create_graph=True)
+    penalty = ((grad.square().sum(-1) + 1e-12).sqrt() - 1).square().mean(1)
+    gap = critics(x).mean(1) - critics(y).mean(1)
+    critics.zero_grad()
+    (10.0 * penalty - gap).sum().backward()
+    expected = {name: p.grad.clone() for name, p in critics.named_parameters()}
     assert grad[1, :, 3:].abs().max() == 0  # the padded inputs of the shorter critic are ignored
+    critics.zero_grad()
+    got_gap, got_penalty = critics.set_ascent_gradients(x, y, eps, 10.0)
+    torch.testing.assert_close(got_gap, gap.detach())
+    torch.testing.assert_close(got_penalty, penalty.detach())
+    assert penalty.min() > 0.01 and expected["w2"].abs().max() > 0.01  # the penalty's gradient matters
+    for name, p in critics.named_parameters():
+        torch.testing.assert_close(p.grad, expected[name], msg=name)
 
 
 def test_gp_prior_draws_have_the_kernel_covariance():

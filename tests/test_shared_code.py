@@ -29,7 +29,7 @@ SHARED = {
         for name in (
             "LipschitzCritics", "CRITICS", "GRADIENT_PENALTY", "active_critics", "make_critics", "StatePool",
             "random_policy_states", "MeasurementSet", "gp_prior_draws", "critic_inputs", "dual_gap",
-            "gradient_penalty", "train_critics", "critic_samples", "entropy_hinge", "functional_regulariser",
+            "train_critics", "critic_samples", "entropy_hinge", "functional_regulariser",
             "draw_measurement_set", "gp_prior_cholesky", "resolve_args", "ppo_loss", "main",
         )
     },
