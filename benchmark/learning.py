@@ -14,6 +14,7 @@ import argparse
 import glob
 import json
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -49,27 +50,42 @@ def main():
     if not os.path.isfile(os.path.join(ROOT, opts.script)):
         raise SystemExit(f"error: no script {opts.script}")
 
+    if len(set(opts.seeds)) != len(opts.seeds):
+        raise SystemExit(f"error: --seeds has a seed twice: {opts.seeds}")
+
     stamp = int(time.time())
     exp = f"learn_{opts.script[:-3]}_{opts.tag}_{stamp}"
     env = dict(os.environ, OMP_NUM_THREADS="1")
     pending, running, runs = list(opts.seeds), [], {}
     logs = os.path.join(ROOT, "benchmark", "results")
     os.makedirs(logs, exist_ok=True)
-    while pending or running:
-        while pending and len(running) < opts.jobs:
-            seed = pending.pop(0)
-            cmd = [sys.executable, opts.script, "--env-id", opts.env_id, "--seed", str(seed),
-                   "--total-timesteps", str(opts.total_timesteps), "--exp-name", exp, *extra]
-            log = open(os.path.join(logs, f"{exp}_seed{seed}.log"), "w")
-            running.append((seed, subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT), cmd))
-            print("started:", " ".join(cmd), flush=True)
-        time.sleep(5)
-        for item in list(running):
-            seed, proc, cmd = item
-            if proc.poll() is not None:
+    # A SIGTERM ends this driver as Ctrl-C does: its runs are stopped, and what finished is written.
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
+    failure, last_report = None, time.time()
+    try:
+        while (pending or running) and failure is None:
+            while pending and len(running) < opts.jobs:
+                seed = pending.pop(0)
+                cmd = [sys.executable, opts.script, "--env-id", opts.env_id, "--seed", str(seed),
+                       "--total-timesteps", str(opts.total_timesteps), "--exp-name", exp, *extra]
+                log_path = os.path.join(logs, f"{exp}_seed{seed}.log")
+                with open(log_path, "w") as log:
+                    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
+                running.append((seed, proc, log_path))
+                print(f"started seed {seed} (log {os.path.relpath(log_path, ROOT)}):", " ".join(cmd), flush=True)
+            time.sleep(5)
+            if time.time() - last_report > 60:
+                last_report = time.time()
+                for seed, _, log_path in running:
+                    print(f"  seed {seed}: {last_progress_line(log_path)}", flush=True)
+            for item in list(running):
+                seed, proc, log_path = item
+                if proc.poll() is None:
+                    continue
                 running.remove(item)
                 if proc.returncode != 0:
-                    raise SystemExit(f"error: seed {seed} failed (exit {proc.returncode}); see {logs}/{exp}_seed{seed}.log")
+                    failure = f"seed {seed} failed (exit {proc.returncode}); see {os.path.relpath(log_path, ROOT)}"
+                    break
                 run_dir = glob.glob(os.path.join(ROOT, "runs", f"{opts.env_id}__{exp}__{seed}__*"))[0]
                 curve = episode_returns(run_dir)
                 r = curve[:, 1]
@@ -80,16 +96,39 @@ def main():
                     with open(eval_path) as f:
                         runs[seed]["eval"] = json.load(f)
                 print(f"seed {seed}: mean return of the last {opts.last} episodes {runs[seed]['last']:.1f}", flush=True)
+    except KeyboardInterrupt:
+        failure = "stopped"
+    finally:
+        for seed, proc, _ in running:  # no run outlives its driver
+            proc.terminate()
+        for seed, proc, _ in running:
+            proc.wait()
 
-    lasts = np.array([runs[s]["last"] for s in opts.seeds])
+    finished = [s for s in opts.seeds if s in runs]
+    lasts = np.array([runs[s]["last"] for s in finished])
     summary = dict(script=opts.script, env_id=opts.env_id, total_timesteps=opts.total_timesteps, extra=extra,
-                   seeds=runs, mean=float(lasts.mean()), std=float(lasts.std(ddof=1)) if len(lasts) > 1 else 0.0)
-    path = os.path.join(logs, f"{opts.script[:-3]}_{opts.env_id}_{opts.tag}.json")
-    with open(path, "w") as f:
+                   seeds=runs, complete=failure is None,
+                   mean=float(lasts.mean()) if len(lasts) else None,
+                   std=float(lasts.std(ddof=1)) if len(lasts) > 1 else None)
+    suffix = "" if failure is None else "_incomplete"
+    path = os.path.join(logs, f"{opts.script[:-3]}_{opts.env_id}_{opts.tag}{suffix}.json")
+    with open(path + ".tmp", "w") as f:
         json.dump(summary, f, indent=2)
-    print(f"{opts.script} {opts.env_id} {opts.total_timesteps} steps {' '.join(extra)}: "
-          f"{summary['mean']:.1f} ± {summary['std']:.1f} (sample std) over seeds {opts.seeds} ({', '.join(f'{x:.1f}' for x in lasts)})")
+    os.replace(path + ".tmp", path)
+    if len(lasts):
+        spread = f" ± {summary['std']:.1f} (sample std)" if len(lasts) > 1 else ""
+        print(f"{opts.script} {opts.env_id} {opts.total_timesteps} steps {' '.join(extra)}: "
+              f"{lasts.mean():.1f}{spread} over seeds {finished} ({', '.join(f'{x:.1f}' for x in lasts)})")
     print(f"written to {os.path.relpath(path, ROOT)}")
+    if failure is not None:
+        raise SystemExit(f"error: {failure}; the seeds that finished are in {os.path.relpath(path, ROOT)}")
+
+
+def last_progress_line(log_path):
+    """The newest progress line a run has printed, or where its log is."""
+    with open(log_path, errors="replace") as f:
+        lines = [line.strip() for line in f if line.startswith("step ")]
+    return lines[-1] if lines else f"no progress yet ({os.path.relpath(log_path, ROOT)})"
 
 
 if __name__ == "__main__":
