@@ -21,6 +21,7 @@ import os
 import random
 import signal
 import time
+import warnings
 from dataclasses import asdict, dataclass
 from typing import Literal, Optional
 
@@ -245,6 +246,13 @@ def env_family(env_id: str) -> str:
     return env_id.split("/")[-1].split("-")[0]
 
 
+
+def newer_env_version(env_id: str) -> Optional[str]:
+    """The id of the newest registered version of this env, if it is newer than env_id."""
+    spec = gym.spec(env_id)
+    versions = [s for s in gym.registry.values() if (s.namespace, s.name) == (spec.namespace, spec.name) and s.version]
+    newest = max(versions, key=lambda s: s.version, default=spec)
+    return newest.id if spec.version is not None and newest.version > spec.version else None
 
 def resolve_base(args: Args, family: str):
     """Fill every `None` PPO flag from the base for this env's family and check the PPO flags."""
@@ -997,8 +1005,16 @@ def adopt_base(args: Args, a: dict):
         setattr(args, name, a[name])
 
 def save_model(path: str, agent: Agent, args: Args):
-    torch.save({"script": SCRIPT, "env_id": args.env_id, "args": asdict(args), "model": agent.state_dict()}, path)
-    print(f"model saved to {path}")
+    """Written to a temporary file in the same folder, then renamed: a model file is whole or absent."""
+    torch.save({"script": SCRIPT, "env_id": args.env_id, "args": asdict(args), "model": agent.state_dict()}, path + ".tmp")
+    os.replace(path + ".tmp", path)
+
+
+def write_json(path: str, data):
+    """JSON written whole or not at all, as save_model writes a model."""
+    with open(path + ".tmp", "w") as f:
+        json.dump(data, f, indent=2)
+    os.replace(path + ".tmp", path)
 
 
 def load_model(path: str, args: Args, device) -> Agent:
@@ -1051,6 +1067,7 @@ def evaluate_all(agent: Agent, args: Args, writer: SummaryWriter, run_dir: str, 
         writer.add_scalar("eval/episodic_return_mean", r.mean(), global_step)
         writer.add_scalar("eval/episodic_return_std", r.std(), global_step)
         print(f"eval {args.env_id}: {r.mean():.1f} ± {r.std():.1f} over {len(r)} episodes")
+        write_json(os.path.join(run_dir, "eval.json"), results)
     if args.eval_variants:
         family = env_family(args.env_id)
         if family not in VARIANTS:
@@ -1061,9 +1078,7 @@ def evaluate_all(agent: Agent, args: Args, writer: SummaryWriter, run_dir: str, 
             writer.add_scalar("eval_variants/episodic_return_mean", r.mean(), i + 1)
             writer.add_scalar("eval_variants/episodic_return_std", r.std(), i + 1)
             print(f"eval variant {i + 1} ({name}): {r.mean():.1f} ± {r.std():.1f}")
-    if results:
-        with open(os.path.join(run_dir, "eval.json"), "w") as f:
-            json.dump(results, f, indent=2)
+            write_json(os.path.join(run_dir, "eval.json"), results)
     return results
 
 
@@ -1079,6 +1094,9 @@ def main(args: Args):
     base_values = ", ".join(f"{k}={getattr(args, k)}" for k in BASE_DEFAULTS[args.base][args.family])
     print(f"{SCRIPT}.py on {args.env_id}, base {args.base}, run folder {run_dir}")
     print(f"base {args.base}: {base_values}")
+    newer = newer_env_version(args.env_id)
+    if newer is not None:
+        print(f"note: gymnasium also has {newer}; this project's results use {args.env_id} (README, 'Env versions')")
 
     random.seed(args.seed)
     np.random.seed(args.seed)
@@ -1145,6 +1163,7 @@ def main(args: Args):
 
     global_step = 0
     start_time = last_print = time.time()
+    last_print_step = 0
     recent_returns = []
     next_obs_raw, _ = envs.reset(seed=args.seed)
     next_obs_raw = torch.tensor(next_obs_raw, device=device)
@@ -1260,33 +1279,57 @@ def main(args: Args):
                 spread = function_spread(agent, b_obs, max(2, args.num_function_samples))
                 writer.add_scalar("charts/function_spread", spread, global_step)
             if time.time() - last_print > 10 or iteration == num_iterations:
-                last_print = time.time()
-                eta = (args.total_timesteps - global_step) / max(sps, 1)
+                # the ETA from the speed since the last line, which tracks a change in the machine's load
+                recent_sps = (global_step - last_print_step) / max(time.time() - last_print, 1e-9)
+                last_print, last_print_step = time.time(), global_step
+                eta = (args.total_timesteps - global_step) / max(recent_sps, 1)
                 recent = f"{np.mean(recent_returns):.1f}" if recent_returns else "n/a"
                 print(
                     f"step {global_step}/{args.total_timesteps} ({100 * global_step / args.total_timesteps:.0f}%) "
-                    f"| SPS {sps} | return (last 20) {recent} | ETA {eta / 60:.1f} min",
+                    f"| SPS {recent_sps:.0f} | return (last 20) {recent} | ETA {eta / 60:.1f} min",
                     flush=True,
                 )
-    except KeyboardInterrupt:
-        print(f"interrupted at step {global_step}")
+    except KeyboardInterrupt as stop:
+        # A second signal while the files are written is ignored: they are written whole.
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
         if args.save_model:
             save_model(model_path, agent, args)
         writer.close()
         envs.close()
+        saved = f", the model in {model_path}" if args.save_model else " (no model: --save-model was not given)"
+        print(f"stopped by {signal_name(stop)} at step {global_step}: the logs are in {run_dir}{saved}")
         raise
 
     if args.save_model:
         save_model(model_path, agent, args)
+        print(f"model saved to {model_path}")
     evaluate_all(agent, args, writer, run_dir, device, global_step)
     envs.close()
     writer.close()
     return agent
 
 
+class Stopped(KeyboardInterrupt):
+    """Ctrl-C or SIGTERM (what stops a run started in the background), raised where the run is, so that
+    the model is saved and the logs closed; it keeps the signal for the exit status."""
+
+
+def stop_on_signal(signum, frame):
+    raise Stopped(signum)
+
+
+def signal_name(stop: KeyboardInterrupt) -> str:
+    return signal.Signals(stop.args[0]).name if isinstance(stop, Stopped) else "SIGINT"
+
+
 if __name__ == "__main__":
-    # A run started in the background ignores SIGINT and is stopped by SIGTERM: make both
-    # raise KeyboardInterrupt, so the model is saved and the logs closed either way.
-    signal.signal(signal.SIGINT, signal.default_int_handler)
-    signal.signal(signal.SIGTERM, signal.default_int_handler)
-    main(tyro.cli(Args))
+    # gymnasium warns, in colour, at every make of an older env version; main says it once, plainly
+    warnings.filterwarnings("ignore", message=".*is out of date.*", category=DeprecationWarning)
+    signal.signal(signal.SIGINT, stop_on_signal)
+    signal.signal(signal.SIGTERM, stop_on_signal)
+    try:
+        main(tyro.cli(Args))
+    except KeyboardInterrupt as stop:
+        # 128 + the signal's number, as a shell reports a process its signal ended
+        raise SystemExit(128 + (stop.args[0] if isinstance(stop, Stopped) else signal.SIGINT))

@@ -90,9 +90,13 @@ def test_sigterm_to_a_background_run_saves_the_model(tmp_path):
             break
     proc.send_signal(signal.SIGTERM)
     rest = proc.communicate(timeout=60)[0]
-    assert "interrupted at step" in rest
     models = glob.glob(str(tmp_path / "runs" / "*bg*" / "ppo.model"))
     assert len(models) == 1 and torch.load(models[0], weights_only=False)["script"] == "ppo"
+    # one line says what was saved and where, with no traceback, and the exit status is the shell's
+    (line,) = [line for line in rest.splitlines() if line.startswith("stopped")]
+    assert line.startswith("stopped by SIGTERM at step ") and os.path.relpath(models[0], tmp_path) in line
+    assert "Traceback" not in rest and proc.returncode == 128 + signal.SIGTERM
+    assert not glob.glob(str(tmp_path / "runs" / "*bg*" / "*.tmp"))
 
 
 def test_loaded_model_freezes_observation_statistics(tmp_path, monkeypatch):
