@@ -13,6 +13,7 @@ weight space towards the prior N(0, sigma_p^2) by `--divergence`:
     python bnn_kl_ppo.py --env-id Hopper-v4 --load-model runs/<run>/bnn_kl_ppo.model --eval-variants
 """
 
+import itertools
 import json
 import math
 import os
@@ -325,6 +326,29 @@ class GaussianObsNoise(gym.ObservationWrapper):
         return (obs + self.std * self.rng.standard_normal(obs.shape)).astype(np.float32)
 
 
+class FiniteObservations(gym.Wrapper):
+    """Refuses a NaN or infinite observation where the env makes it, with a one-line error naming the env
+    and the step: past this point it would poison the observation statistics and the networks."""
+
+    def __init__(self, env: gym.Env):
+        super().__init__(env)
+        self.steps = 0
+
+    def check(self, obs):
+        if not np.all(np.isfinite(obs)):
+            raise SystemExit(f"error: {self.env.spec.id if self.env.spec else self.env} returned a non-finite observation at its step {self.steps}: {obs}")
+        return obs
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        return self.check(obs), info
+
+    def step(self, action):
+        self.steps += 1
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return self.check(obs), reward, terminated, truncated, info
+
+
 class CartPoleVariant(CartPoleEnv):
     """CartPole whose step() uses theta_dot**4 where the original has theta_dot**2, and gravity
     9.8 + x (paper appendix G.3). Everything else is gymnasium's CartPoleEnv.step."""
@@ -408,6 +432,7 @@ def make_env(env_id, idx, capture_video, run_name, gamma, noise_var, seed, varia
             env = gym.wrappers.RecordVideo(env, f"videos/{run_name}")
         else:
             env = make_base_env(env_id, variant)
+        env = FiniteObservations(env)
         if noise_var is not None:
             env = GaussianObsNoise(env, noise_var, seed)
         env = gym.wrappers.RecordEpisodeStatistics(env)
@@ -713,6 +738,17 @@ def adopt_base(args: Args, a: dict):
     for name in ["base", "family", *BASE_DEFAULTS[a["base"]][a["family"]]]:
         setattr(args, name, a[name])
 
+def new_run_dir(run_name: str) -> str:
+    """A folder of the run's own under runs/: a run never writes into another's, not even into that of
+    a run started in the same second (it takes the next free suffix)."""
+    for k in itertools.count():
+        run_dir = os.path.join("runs", run_name if k == 0 else f"{run_name}_{k}")
+        try:
+            os.makedirs(run_dir)
+            return run_dir
+        except FileExistsError:
+            continue
+
 def save_model(path: str, agent: Agent, args: Args):
     """Written to a temporary file in the same folder, then renamed: a model file is whole or absent."""
     torch.save({"script": SCRIPT, "env_id": args.env_id, "args": asdict(args), "model": agent.state_dict()}, path + ".tmp")
@@ -731,7 +767,7 @@ def load_model(path: str, args: Args, device) -> Agent:
     if not os.path.isfile(path):
         raise SystemExit(f"error: no model file at {path}")
     try:
-        ckpt = torch.load(path, map_location=device, weights_only=False)
+        ckpt = torch.load(path, map_location=device, weights_only=True)
     except Exception as e:  # a file torch cannot read is a user error, not a crash
         raise SystemExit(f"error: {path} is not a model file ({type(e).__name__})")
     if not isinstance(ckpt, dict) or ckpt.get("script") != SCRIPT:
@@ -799,9 +835,8 @@ def main(args: Args):
     # Argument checks on every distribution built in the hot loops cost more than the networks.
     torch.distributions.Distribution.set_default_validate_args(False)
     run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    run_dir = os.path.join("runs", run_name)
     base_values = ", ".join(f"{k}={getattr(args, k)}" for k in BASE_DEFAULTS[args.base][args.family])
-    print(f"{SCRIPT}.py on {args.env_id}, base {args.base}, run folder {run_dir}")
+    print(f"{SCRIPT}.py on {args.env_id}, base {args.base}")
     print(f"base {args.base}: {base_values}")
     newer = newer_env_version(args.env_id)
     if newer is not None:
@@ -816,6 +851,8 @@ def main(args: Args):
 
     # A model that cannot be loaded is refused before anything is written.
     loaded = load_model(args.load_model, args, device) if args.load_model else None
+    run_dir = new_run_dir(run_name)
+    print(f"run folder {run_dir} (tensorboard --logdir runs)")
     writer = SummaryWriter(run_dir)
     writer.add_text("base", f"{args.base}: {base_values}")
     writer.add_text(

@@ -34,6 +34,13 @@ class NanRewardCartPole(CartPoleEnv):
         return obs, float("nan"), terminated, truncated, info
 
 
+class NanObservationCartPole(CartPoleEnv):
+    def step(self, action):
+        obs, reward, terminated, truncated, info = super().step(action)
+        self.calls = getattr(self, "calls", 0) + 1
+        return (obs * np.nan if self.calls == 30 else obs), reward, terminated, truncated, info
+
+
 class MultiDiscreteActions(gym.Env):
     observation_space = gym.spaces.Box(-1, 1, (3,))
     action_space = gym.spaces.MultiDiscrete([2, 2])
@@ -45,6 +52,7 @@ class DictObservations(gym.Env):
 
 
 gym.register("TestNanReward-v0", entry_point=NanRewardCartPole, max_episode_steps=500)
+gym.register("TestNanObservation-v0", entry_point=NanObservationCartPole, max_episode_steps=500)
 gym.register("TestMultiDiscrete-v0", entry_point=MultiDiscreteActions)
 gym.register("TestDictObs-v0", entry_point=DictObservations)
 
@@ -311,3 +319,28 @@ def test_non_finite_loss_stops_naming_the_term_and_keeps_the_last_good_model(tmp
     model = str(e.value).split("the last good model is in ")[1]
     ckpt = torch.load(model, weights_only=False)
     assert all(torch.isfinite(v).all() for v in ckpt["model"].values())
+
+
+def test_a_non_finite_observation_is_refused_where_the_env_makes_it(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit, match="TestNanObservation-v0 returned a non-finite observation at its step 30"):
+        ppo.main(ppo.Args(env_id="TestNanObservation-v0", total_timesteps=512, **TINY))
+
+
+def test_two_runs_of_one_name_get_folders_of_their_own(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    first, second = ppo.new_run_dir("same__name"), ppo.new_run_dir("same__name")
+    assert first != second and os.path.isdir(first) and os.path.isdir(second)
+
+
+class RunsCode:
+    def __reduce__(self):
+        return (open, ("code_ran", "w"))
+
+
+def test_loading_a_crafted_pickle_runs_none_of_its_code(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    torch.save({"script": "ppo", "payload": RunsCode()}, "crafted.model")
+    with pytest.raises(SystemExit, match="is not a model file"):
+        ppo.load_model("crafted.model", ppo.resolve_args(ppo.Args()), torch.device("cpu"))
+    assert not os.path.exists("code_ran")
