@@ -1,0 +1,306 @@
+"""Reproduce the paper claim by claim: run a claim's grid (skipping runs whose result is stored),
+then compute its statistics, draw its figure and regenerate the report.
+
+    python benchmark/reproduce.py fig6 --budget local --jobs 2
+    python benchmark/reproduce.py fig5 fig7 --budget local --base both
+    python benchmark/reproduce.py fig2 --budget paper --ray auto          # on an existing Ray cluster
+    python benchmark/reproduce.py all --budget local --no-run             # the report from what is stored
+    python benchmark/reproduce.py --list
+
+Claims (benchmark/claims.py): fig1 fig5 fig2 fig6 fig3 fig7 fig4 fig8 fig9. Budgets: paper, local,
+smoke. Results: one small JSON per run under benchmark/results/<claim>/<budget>/; figures next to
+them (<base>.png); the report in REPRODUCTION.md. `--base` is passed to every training script:
+`paper` (default), `cleanrl`, or `both` (each run made under each base, reported separately).
+A run interrupted (Ctrl-C, a lost worker) leaves no result and runs again from its start.
+"""
+
+import argparse
+import os
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+from claims import BUDGETS, CLAIMS, envs_of  # noqa: E402
+import runner  # noqa: E402
+from runner import RESULTS, ROOT, load, runs_of  # noqa: E402
+
+
+def _fmt(est, digits=1):
+    p, lo, hi = est
+    return f"{p:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
+
+
+def _bases(claim, bases):
+    return ["none"] if claim.kind == "toy" else bases
+
+
+# ----------------------------------------------------------------------------- analysis
+
+
+def analyse(claim, budget, base, results_dir, figure_path):
+    """Statistics, verdict and figure of one claim at one budget and base, from stored results;
+    None when nothing is stored."""
+    import plots
+    import stats
+
+    runs = runs_of(claim, budget, [base])
+    loaded = [(r, load(r, results_dir)) for r in runs]
+    have = [(r, res) for r, res in loaded if res is not None]
+    if not have:
+        return None
+    out = dict(claim=claim, budget=budget, base=base, runs=len(runs), stored=len(have), rows=[], tests=[],
+               commits=sorted({res.get("commit") or "unknown" for _, res in have}),
+               versions=sorted({", ".join(f"{k} {v}" for k, v in res["versions"].items() if v) for _, res in have}),
+               figure=figure_path)
+    by = {}
+    for r, res in have:
+        by.setdefault((r.env_id, r.arm), []).append(res)
+    seed = 0
+    title = f"{claim.figure} ({claim.name}), budget {budget.name}" + ("" if base == "none" else f", base {base}")
+
+    if claim.kind == "toy":
+        held = 0
+        results = [res for _, res in have]
+        for res in results:
+            ends = {(t["loss"], t["start_name"]): tuple(t["nearest_mode"]) for t in res["toy"]}
+            ok = ends[("kl", "a")] != ends[("kl", "b")] and ends[("w1", "a")] == ends[("w1", "b")] == (-10.0, 20.0)
+            held += ok
+            out["rows"].append(dict(env="toy", arm=f"seed {res['spec']['seed']}", text=", ".join(
+                f"{t['loss'].upper()} from {t['start_name']} ends at ({t['end'][0]:.2f}, {t['end'][1]:.2f}), "
+                f"nearest mode ({t['nearest_mode'][0]:.0f}, {t['nearest_mode'][1]:.0f})" for t in res["toy"])))
+        n = len(results)
+        v = "holds" if held == n else "does not hold" if held == 0 else "inconclusive"
+        out["tests"].append(dict(says="KL ends at two modes from the two starts; W1 at the heavy (-10, 20) mode "
+                                      "from both", env="toy", text=f"holds for {held} of {n} seeds",
+                                 verdict=v, decides=True))
+        plots.toy(figure_path, title, results)
+        out["verdict"] = stats.combine([v])
+        return out
+
+    envs = envs_of(claim, budget)
+    owner = CLAIMS[claim.runs_from] if claim.runs_from else claim
+    scores = {}  # (env, arm) -> {"final": [...], "auc": [...], "variants": (names, matrix)}
+    panels = []
+    for env in envs:
+        total = budget.steps_for(owner.name, env)
+        grid = stats.step_grid(total, budget.grid)
+        env_curves = {}
+        for arm in claim.arms:
+            results = sorted(by.get((env, arm.label), []), key=lambda res: res["spec"]["seed"])
+            if not results:
+                continue
+            s = scores.setdefault((env, arm.label), {})
+            if claim.kind == "curves":
+                m = stats.curve_scores([res["curve"] for res in results], grid, budget.window)
+                s["final"] = m[:, -1]
+                s["auc"] = np.nanmean(m, axis=1)
+                env_curves[arm.label] = (grid, stats.iqm_mean_over_steps(m, budget.reps, seed)["iqm"])
+                seed += 1
+                est = stats.iqm_mean(s["final"][:, None], budget.reps, seed)
+                out["rows"].append(dict(env=env, arm=arm.label, n=len(results), iqm=_fmt(est["iqm"]),
+                                        mean=_fmt(est["mean"]), std=f"{stats.sample_std(s['final']):.1f}",
+                                        auc=f"{np.mean(s['auc']):.1f}"))
+            else:
+                evals = [res.get("eval") for res in results]
+                evals = [e for e in evals if e]
+                if not evals:
+                    continue
+                names = list(evals[0].keys())
+                matrix = np.array([[e[n]["mean"] for n in names] for e in evals])
+                s["variants"] = (names, matrix)
+                est = stats.iqm_mean_over_steps(matrix, budget.reps, seed)
+                seed += 1
+                env_curves[arm.label] = est["mean"]
+                for j, name in enumerate(names):
+                    out["rows"].append(dict(env=env, arm=arm.label, n=len(evals), variant=name,
+                                            mean=_fmt(est["mean"][:, j]), iqm=_fmt(est["iqm"][:, j]),
+                                            std=f"{stats.sample_std(matrix[:, j]):.1f}"))
+        if claim.kind == "curves":
+            for panel in (claim.panels or [None]):
+                arms = panel.arms if panel and panel.arms else tuple(env_curves)
+                ptitle = env if not panel or panel.title == env else f"{panel.title} ({env})"
+                panels.append((ptitle, {a: env_curves[a] for a in arms if a in env_curves}))
+        else:
+            names = next((scores[(env, a)]["variants"][0] for a in env_curves), [])
+            panels.append((env, names, env_curves))
+
+    for test in claim.tests:
+        for env in envs:
+            if test.envs is not None and env not in test.envs:
+                continue
+            sx, sy = scores.get((env, test.x)), scores.get((env, test.y))
+            if not sx or not sy:
+                continue
+            if test.score == "variants":
+                if "variants" not in sx or "variants" not in sy:
+                    continue
+                (names, mx), (_, my) = sx["variants"], sy["variants"]
+                pairs = [(n, mx[:, j], my[:, j]) for j, n in enumerate(names) if j > 0]
+            else:
+                pairs = [(None, sx[test.score], sy[test.score])]
+            for variant, x, y in pairs:
+                seed += 1
+                p = stats.probability_of_improvement(x, y, budget.reps, seed)
+                v = stats.verdict(test.kind, p[1], p[2])
+                out["tests"].append(dict(says=test.says, env=env if variant is None else f"{env}, {variant}",
+                                         text=f"P({test.x} > {test.y}) on {test.score if variant is None else 'eval'}"
+                                              f" = {_fmt(p, 2)} ({test.kind})",
+                                         verdict=v, decides=test.decides))
+    if claim.kind == "curves":
+        plots.curves(figure_path, title, panels)
+    else:
+        plots.variants(figure_path, title, panels)
+    out["verdict"] = stats.combine([t["verdict"] for t in out["tests"] if t["decides"]])
+    return out
+
+
+# ----------------------------------------------------------------------------- report
+
+
+def report(path, analyses, results_dir):
+    lines = ["# Reproduction, claim by claim", "",
+             "Generated by `benchmark/reproduce.py` from the results stored under "
+             f"`{os.path.relpath(results_dir, os.path.dirname(os.path.abspath(path)))}`; do not edit by hand. "
+             "Scores: the mean return of the last training episodes at the run's end (`final`) or averaged "
+             "over a grid of fixed steps (`auc`), and each variant's evaluation. Intervals: 95 % stratified "
+             "bootstrap across seeds (rliable); std: sample std. A comparison P(X > Y) holds when its interval "
+             "lies above 0.5, does not hold when it lies below; `similar` holds when it lies within "
+             "[0.25, 0.75]; otherwise inconclusive at this budget. A claim holds when all its deciding "
+             "comparisons hold.", ""]
+    budgets = sorted({a["budget"].name for a in analyses})
+    for b in budgets:
+        lines.append(f"- Budget `{b}`: {BUDGETS[b].note}.")
+    lines += ["", "| claim | figure | budget | base | verdict | deciding comparisons | runs stored |",
+              "|---|---|---|---|---|---|---|"]
+    for a in analyses:
+        dec = [t["verdict"] for t in a["tests"] if t["decides"]]
+        counts = ", ".join(f"{dec.count(v)} {v}" for v in ("holds", "does not hold", "inconclusive") if dec.count(v))
+        lines.append(f"| {a['claim'].name} | {a['claim'].figure} | {a['budget'].name} | {a['base']} | "
+                     f"**{a['verdict']}** | {counts} | {a['stored']}/{a['runs']} |")
+    for a in analyses:
+        c, b = a["claim"], a["budget"]
+        base_opt = "" if a["base"] == "none" else f" --base {a['base']}"
+        lines += ["", f"## {c.name}: {c.figure}, budget `{b.name}`" + ("" if a["base"] == "none" else f", base `{a['base']}`"),
+                  "", f"> {c.statement}", "",
+                  f"Command: `python benchmark/reproduce.py {c.name} --budget {b.name}{base_opt}`"
+                  + (f" (its runs are {c.runs_from}'s)" if c.runs_from else ""), "",
+                  f"Budget `{b.name}`: seeds {', '.join(map(str, b.seeds_for(c.runs_from or c.name)))}; "
+                  + ("" if c.kind == "toy" else "steps " + ", ".join(
+                      f"{e} {b.steps_for(c.runs_from or c.name, e):,}" for e in envs_of(c, b)) + "; ")
+                  + f"{a['stored']} of {a['runs']} runs stored.", "",
+                  f"![{c.name}]({os.path.relpath(a['figure'], os.path.dirname(os.path.abspath(path)))})", "",
+                  f"**Verdict at this budget: {a['verdict']}.**", ""]
+        if c.kind == "toy":
+            lines += [f"- {r['arm']}: {r['text']}" for r in a["rows"]]
+        elif c.kind == "curves":
+            lines += ["| env | arm | seeds | final IQM [95 % CI] | final mean [95 % CI] | sample std | auc (mean) |",
+                      "|---|---|---|---|---|---|---|"]
+            lines += [f"| {r['env']} | {r['arm']} | {r['n']} | {r['iqm']} | {r['mean']} | {r['std']} | {r['auc']} |"
+                      for r in a["rows"]]
+        else:
+            lines += ["| env | arm | variant | seeds | mean [95 % CI] | IQM [95 % CI] | sample std |",
+                      "|---|---|---|---|---|---|---|"]
+            lines += [f"| {r['env']} | {r['arm']} | {r['variant']} | {r['n']} | {r['mean']} | {r['iqm']} | {r['std']} |"
+                      for r in a["rows"]]
+        lines += ["", "| the paper says | where | statistic | verdict |", "|---|---|---|---|"]
+        lines += [f"| {t['says']} | {t['env']} | {t['text']} | {t['verdict']}{'' if t['decides'] else ' (reported only)'} |"
+                  for t in a["tests"]]
+        lines += ["", f"Commits: {', '.join(a['commits'])}. Packages: {'; '.join(a['versions'])}."]
+    with open(path + ".tmp", "w") as f:
+        f.write("\n".join(lines) + "\n")
+    os.replace(path + ".tmp", path)
+
+
+def analyse_all(results_dir, report_path):
+    """Every claim, budget and base with stored results: figures written, report regenerated."""
+    analyses = []
+    for claim in CLAIMS.values():
+        for budget in BUDGETS.values():
+            for base in _bases(claim, ["paper", "cleanrl"]):
+                fig_dir = os.path.join(results_dir, claim.name, budget.name)
+                owner_dir = os.path.join(results_dir, claim.runs_from or claim.name, budget.name)
+                if not os.path.isdir(owner_dir):
+                    continue
+                os.makedirs(fig_dir, exist_ok=True)
+                a = analyse(claim, budget, base, results_dir, os.path.join(fig_dir, f"{base}.png"))
+                if a is not None:
+                    analyses.append(a)
+    report(report_path, analyses, results_dir)
+    return analyses
+
+
+# ----------------------------------------------------------------------------- the command
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("claims", nargs="*", help="fig1 ... fig9, or all")
+    parser.add_argument("--budget", choices=sorted(BUDGETS), default="local")
+    parser.add_argument("--base", choices=["paper", "cleanrl", "both"], default="paper",
+                        help="the PPO base passed to every training script (both: each run under each)")
+    parser.add_argument("--jobs", type=int, default=1, help="runs at a time on this machine")
+    parser.add_argument("--ray", metavar="ADDRESS", default=None,
+                        help="each run a Ray task of one CPU: a cluster's address, auto, or local (started here)")
+    parser.add_argument("--results-dir", default=RESULTS)
+    parser.add_argument("--report", default=os.path.join(ROOT, "REPRODUCTION.md"))
+    parser.add_argument("--no-run", action="store_true", help="only the statistics, figures and report")
+    parser.add_argument("--progress-every", type=float, default=30.0, help="seconds between progress lines")
+    parser.add_argument("--list", action="store_true", help="the claims and budgets, then exit")
+    opts = parser.parse_args(argv)
+    if opts.list:
+        for c in CLAIMS.values():
+            print(f"{c.name:5} {c.figure:9} {c.kind:8} {', '.join(c.envs)}: {len(c.arms)} arms")
+        for b in BUDGETS.values():
+            print(f"budget {b.name}: {b.note}")
+        return 0
+    if not opts.claims:
+        parser.error("name a claim (or all, or --list)")
+    names = list(CLAIMS) if opts.claims == ["all"] else opts.claims
+    unknown = [n for n in names if n not in CLAIMS]
+    if unknown:
+        parser.error(f"unknown claim(s) {unknown}; the claims are {', '.join(CLAIMS)}")
+    if opts.jobs <= 0:
+        parser.error("--jobs must be positive")
+    budget = BUDGETS[opts.budget]
+    bases = ["paper", "cleanrl"] if opts.base == "both" else [opts.base]
+    results_dir = os.path.abspath(opts.results_dir)
+
+    runs = {}
+    for n in names:
+        for r in runs_of(CLAIMS[n], budget, _bases(CLAIMS[n], bases)):
+            runs.setdefault((r.claim, r.name), r)
+    todo = [r for r in runs.values() if load(r, results_dir) is None]
+    print(f"{', '.join(names)} at budget {budget.name}: {len(runs)} runs, {len(runs) - len(todo)} stored, "
+          f"{len(todo)} to run", flush=True)
+    failures = []
+    if todo and not opts.no_run:
+        log_dir = os.path.join(ROOT, "runs", "reproduce_logs")
+        begin = time.time()
+        try:
+            if opts.ray:
+                stored, failures = runner.run_ray(todo, results_dir, opts.ray, opts.progress_every)
+            else:
+                stored, failures = runner.run_local(todo, results_dir, opts.jobs, log_dir, opts.progress_every)
+        except KeyboardInterrupt:
+            print("stopped: the runs that finished are stored; the others run again next time", flush=True)
+            return 130
+        print(f"ran {stored} runs in {time.time() - begin:.0f} s", flush=True)
+    else:
+        print("ran 0 runs", flush=True)
+    analyses = analyse_all(results_dir, opts.report)
+    for a in analyses:
+        if a["claim"].name in names and a["budget"].name == budget.name:
+            print(f"{a['claim'].name} ({a['budget'].name}, base {a['base']}): {a['verdict']} "
+                  f"({a['stored']}/{a['runs']} runs); figure {os.path.relpath(a['figure'], ROOT)}")
+    print(f"report {os.path.relpath(opts.report, ROOT)}")
+    if failures:
+        print("failed (no result stored, they run again next time):\n  " + "\n  ".join(failures), file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,369 @@
+"""Runs of a claim: what each one is, how it is run (local processes or Ray tasks), and how its
+compact result is stored under benchmark/results/<claim>/<budget>/.
+
+A run is the training script started as a user would start it, in a folder of its own; its result
+is read from what the script wrote (tensorboard's `charts/episodic_return`, `eval.json`, or
+gmm_toy.py's `results.json`) and kept as one small JSON file with the exact command, the base,
+the package versions and the git commit. A run whose result file exists (for the same command)
+is not run again; an interrupted run leaves no result and runs again from its start.
+"""
+
+import glob
+import hashlib
+import json
+import os
+import platform
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from typing import Callable, Dict, List, Optional, Tuple
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+RESULTS = os.path.join(ROOT, "benchmark", "results")
+MAX_CURVE = 5000  # episodes kept per run; longer curves are averaged in consecutive blocks
+
+
+@dataclass(frozen=True)
+class Run:
+    claim: str  # the claim that owns it (fig7 reads fig5's)
+    budget: str
+    base: str  # paper | cleanrl | none (gmm_toy.py)
+    env_id: str
+    arm: str
+    arm_slug: str
+    seed: int
+    script: str
+    args: Tuple[str, ...]  # everything after the script but --exp-name / --output-dir
+
+    @property
+    def name(self) -> str:
+        return f"{self.base}__{self.env_id}__{self.arm_slug}__seed{self.seed}"
+
+    @property
+    def key(self) -> str:
+        return hashlib.sha1(json.dumps([self.script, *self.args]).encode()).hexdigest()[:10]
+
+    def path(self, results_dir: str) -> str:
+        return os.path.join(results_dir, self.claim, self.budget, self.name + ".json")
+
+    def command(self, exp_name: str) -> List[str]:
+        if self.script == "gmm_toy.py":
+            return ["python", self.script, *self.args, "--output-dir", os.path.join("runs", exp_name)]
+        return ["python", self.script, *self.args, "--exp-name", exp_name]
+
+    def spec(self) -> dict:
+        return dict(claim=self.claim, budget=self.budget, base=self.base, env_id=self.env_id, arm=self.arm,
+                    seed=self.seed, script=self.script, args=list(self.args), key=self.key)
+
+
+def runs_of(claim, budget, bases) -> List[Run]:
+    """Every run a claim needs at a budget and bases; a variants claim needs its source's runs."""
+    from claims import CLAIMS, envs_of
+
+    owner = CLAIMS[claim.runs_from] if claim.runs_from else claim
+    runs = []
+    for base in bases:
+        for env_id in envs_of(claim, budget):
+            for arm_label in [a.label for a in claim.arms]:
+                arm = owner.arm(arm_label)
+                script = arm.script_for(env_id)
+                for seed in budget.seeds_for(owner.name):
+                    if script == "gmm_toy.py":
+                        args = ("--seed", str(seed), *budget.toy_flags)
+                        run_base = "none"
+                    else:
+                        args = ("--env-id", env_id, "--seed", str(seed),
+                                "--total-timesteps", str(budget.steps_for(owner.name, env_id)),
+                                *(("--base", base) if arm.base_flag else ()), *arm.flags, *owner.flags,
+                                *budget.flags, *budget.script_flags.get(script, ()))
+                        run_base = base
+                    runs.append(Run(owner.name, budget.name, run_base, env_id, arm.label, arm.slug, seed, script, args))
+    unique = {}
+    for r in runs:
+        unique.setdefault(r.name, r)
+    return list(unique.values())
+
+
+def load(run: Run, results_dir: str) -> Optional[dict]:
+    """The stored result of this run, if there is one for the same command."""
+    path = run.path(results_dir)
+    if not os.path.isfile(path):
+        return None
+    with open(path) as f:
+        result = json.load(f)
+    return result if result.get("spec", {}).get("key") == run.key else None
+
+
+def store(result: dict, run: Run, results_dir: str) -> str:
+    path = run.path(results_dir)
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    with open(path + ".tmp", "w") as f:
+        json.dump(result, f, separators=(",", ":"))
+        f.write("\n")
+    os.replace(path + ".tmp", path)
+    return path
+
+
+# ----------------------------------------------------------------------------- executing one run
+
+
+def _versions() -> dict:
+    from importlib import metadata
+
+    out = {"python": platform.python_version()}
+    for pkg in ("torch", "gymnasium", "mujoco", "numpy", "tyro", "tensorboard"):
+        try:
+            out[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            out[pkg] = None
+    return out
+
+
+def git_commit(code_root: str) -> Optional[str]:
+    """HEAD of the code the run used, with `+dirty` when its scripts differ from HEAD."""
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=code_root, capture_output=True, text=True,
+                              check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", "*.py"], cwd=code_root, capture_output=True,
+                               text=True).stdout.strip()
+        return head + ("+dirty" if dirty else "")
+    except (OSError, subprocess.CalledProcessError):
+        return os.environ.get("FWVPO_GIT_COMMIT")
+
+
+def _episode_curve(run_dir: str) -> List[List[float]]:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(run_dir, size_guidance={"scalars": 0})
+    acc.Reload()
+    if "charts/episodic_return" not in acc.Tags().get("scalars", []):
+        return []
+    curve = [[int(e.step), round(float(e.value), 3)] for e in acc.Scalars("charts/episodic_return")]
+    if len(curve) > MAX_CURVE:  # blocks of consecutive episodes: their last step and mean return
+        k = -(-len(curve) // MAX_CURVE)
+        curve = [[curve[min(i + k, len(curve)) - 1][0], round(sum(c[1] for c in curve[i:i + k]) / len(curve[i:i + k]), 3)]
+                 for i in range(0, len(curve), k)]
+    return curve
+
+
+def execute(spec: dict, code_root: str, work_dir: str, log_path: str,
+            on_start: Optional[Callable] = None) -> dict:
+    """Runs one training script to its end in work_dir and returns its compact result.
+
+    Raises RuntimeError (with the log's tail) when the script fails."""
+    exp = f"repro_{spec['claim']}_{spec['key']}_{int(time.time() * 1000) % 10**9}"
+    run = Run(spec["claim"], spec["budget"], spec["base"], spec["env_id"], spec["arm"], "", spec["seed"],
+              spec["script"], tuple(spec["args"]))
+    cmd = run.command(exp)
+    argv = [sys.executable, os.path.join(code_root, cmd[1]), *cmd[2:]]
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
+    begin = time.time()
+    os.makedirs(os.path.dirname(log_path), exist_ok=True)
+    with open(log_path, "w") as log:
+        proc = subprocess.Popen(argv, cwd=work_dir, env=env, stdout=log, stderr=subprocess.STDOUT,
+                                start_new_session=True)
+        if on_start is not None:
+            on_start(proc)
+        try:
+            rc = proc.wait()
+        except BaseException:  # the driver or the task was stopped: so is the run
+            _stop(proc)
+            raise
+    if rc != 0:
+        with open(log_path, errors="replace") as f:
+            tail = f.read()[-2000:]
+        raise RuntimeError(f"{' '.join(cmd)} exited with {rc}:\n{tail}")
+    result = dict(spec=spec, command=" ".join(cmd), cwd_relative=True, wall_s=round(time.time() - begin, 1),
+                  finished=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), host=platform.node(),
+                  versions=_versions(), commit=git_commit(code_root))
+    if spec["script"] == "gmm_toy.py":
+        with open(os.path.join(work_dir, "runs", exp, "results.json")) as f:
+            toy = json.load(f)
+        for r in toy["runs"]:  # the path, thinned to at most 100 points
+            step = max(1, len(r["path"]) // 100)
+            r["path"] = [[round(x, 3) for x in p] for p in r["path"][::step]] + [r["end"]]
+        result["toy"] = toy["runs"]
+        result["run_dir"] = os.path.join("runs", exp)
+        return result
+    found = glob.glob(os.path.join(work_dir, "runs", f"{spec['env_id']}__{exp}__{spec['seed']}__*"))
+    if len(found) != 1:
+        raise RuntimeError(f"{' '.join(cmd)}: expected one run folder, found {found}")
+    result["run_dir"] = os.path.relpath(found[0], work_dir)
+    result["curve"] = _episode_curve(found[0])
+    eval_path = os.path.join(found[0], "eval.json")
+    if os.path.isfile(eval_path):
+        with open(eval_path) as f:
+            result["eval"] = json.load(f)
+    return result
+
+
+def _stop(proc):
+    if proc.poll() is None:
+        try:
+            os.killpg(proc.pid, signal.SIGTERM)
+            proc.wait(timeout=60)
+        except (ProcessLookupError, subprocess.TimeoutExpired):
+            try:
+                os.killpg(proc.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            proc.wait()
+
+
+# ----------------------------------------------------------------------------- progress
+
+
+class Progress:
+    def __init__(self, total: int, parallel: int, every: float = 30.0):
+        self.total, self.parallel, self.every = total, max(1, parallel), every
+        self.done, self.failed, self.running = 0, 0, 0
+        self.begin, self.last, self.walls = time.time(), 0.0, []
+
+    def line(self) -> str:
+        left = self.total - self.done - self.failed - self.running
+        eta = "ETA unknown"
+        if self.walls:
+            per = sum(self.walls) / len(self.walls)
+            remaining = (left + self.running * 0.5) * per / self.parallel
+            eta = f"ETA {remaining / 60:.1f} min"
+        failed = f", {self.failed} failed" if self.failed else ""
+        return (f"[{time.time() - self.begin:6.0f} s] runs done {self.done}/{self.total}, running {self.running}, "
+                f"left {left}{failed}, {eta}")
+
+    def show(self, force=False):
+        if force or time.time() - self.last >= self.every:
+            self.last = time.time()
+            print(self.line(), flush=True)
+
+
+# ----------------------------------------------------------------------------- local processes
+
+
+def run_local(todo: List[Run], results_dir: str, jobs: int, log_dir: str, progress_every: float = 30.0) -> Tuple[int, List[str]]:
+    """Runs `jobs` processes at a time in the repository (their folders land in runs/).
+    Returns (runs stored, failures)."""
+    import threading
+
+    progress = Progress(len(todo), jobs, progress_every)
+    failures, stored = [], 0
+    lock = threading.Lock()
+    procs = {}
+    pending = list(todo)
+
+    def work(run):
+        nonlocal stored
+        log_path = os.path.join(log_dir, run.claim, run.budget, run.name + ".log")
+        begin = time.time()
+        try:
+            result = execute(run.spec(), ROOT, ROOT, log_path, on_start=lambda p: procs.__setitem__(run.name, p))
+        except RuntimeError as e:
+            with lock:
+                failures.append(f"{run.name}: {str(e).splitlines()[0]} (log {os.path.relpath(log_path, ROOT)})")
+                progress.failed += 1
+                progress.running -= 1
+            return
+        finally:
+            procs.pop(run.name, None)
+        path = store(result, run, results_dir)
+        with lock:
+            stored += 1
+            progress.done += 1
+            progress.running -= 1
+            progress.walls.append(time.time() - begin)
+            print(f"stored {os.path.relpath(path, ROOT) if path.startswith(ROOT) else path} "
+                  f"({result['wall_s']:.0f} s)", flush=True)
+
+    threads = []
+    progress.show(force=True)
+    try:
+        while pending or any(t.is_alive() for t in threads):
+            threads = [t for t in threads if t.is_alive()]
+            while pending and len(threads) < jobs:
+                run = pending.pop(0)
+                with lock:
+                    progress.running += 1
+                t = threading.Thread(target=work, args=(run,), daemon=True)
+                t.start()
+                threads.append(t)
+            progress.show()
+            time.sleep(0.2)
+    except KeyboardInterrupt:
+        for proc in list(procs.values()):
+            _stop(proc)
+        raise
+    progress.show(force=True)
+    return stored, failures
+
+
+# ----------------------------------------------------------------------------- Ray tasks
+
+
+def _ray_task(spec: dict) -> dict:
+    """A Ray task: the run in a temporary folder of the worker, its compact result returned."""
+    code_root = os.getcwd()  # Ray's runtime_env working_dir: the code, shipped to the worker
+    work_dir = tempfile.mkdtemp(prefix="fwvpo_run_")
+    try:
+        return execute(spec, code_root, work_dir, os.path.join(work_dir, "run.log"))
+    finally:
+        shutil.rmtree(work_dir, ignore_errors=True)
+
+
+def run_ray(todo: List[Run], results_dir: str, address: str, progress_every: float = 30.0) -> Tuple[int, List[str]]:
+    """Each run a Ray task of one CPU; `address` a cluster's (or `auto`), or `local` for an instance
+    started here on the loopback interface. The code travels as the job's working_dir, so the
+    workers need the same Python packages but no shared filesystem."""
+    import ray
+    import ray.cloudpickle
+
+    # The task's code goes by value: the workers import nothing of benchmark/.
+    ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    runtime_env = {"working_dir": ROOT,
+                   "excludes": ["runs/", ".venv/", ".git/", "benchmark/results/", "videos/", "*.model", "__pycache__/"],
+                   "env_vars": {"OMP_NUM_THREADS": "1", "FWVPO_GIT_COMMIT": git_commit(ROOT) or ""}}
+    if address == "local":
+        ray.init(num_cpus=os.cpu_count(), include_dashboard=False, runtime_env=runtime_env,
+                 _node_ip_address="127.0.0.1", log_to_driver=False, configure_logging=False)
+    else:
+        ray.init(address=address, runtime_env=runtime_env, log_to_driver=False)
+    try:
+        task = ray.remote(num_cpus=1, max_retries=0)(_ray_task)
+        cpus = int(ray.cluster_resources().get("CPU", 1))
+        progress = Progress(len(todo), min(cpus, len(todo)), progress_every)
+        refs = {task.remote(run.spec()): run for run in todo}
+        progress.running = min(cpus, len(todo))
+        started = {ref: time.time() for ref in refs}
+        failures, stored = [], 0
+        progress.show(force=True)
+        pending = list(refs)
+        try:
+            while pending:
+                ready, pending = ray.wait(pending, num_returns=1, timeout=1.0)
+                for ref in ready:
+                    run = refs[ref]
+                    try:
+                        result = ray.get(ref)
+                    except Exception as e:  # the task's RuntimeError, wrapped by Ray
+                        failures.append(f"{run.name}: {str(e).strip().splitlines()[-1][:300]}")
+                        progress.failed += 1
+                    else:
+                        path = store(result, run, results_dir)
+                        stored += 1
+                        progress.done += 1
+                        progress.walls.append(result["wall_s"])
+                        print(f"stored {os.path.relpath(path, ROOT) if path.startswith(ROOT) else path} "
+                              f"({result['wall_s']:.0f} s, on {result['host']})", flush=True)
+                    progress.running = min(cpus, len(pending))
+                    started.pop(ref, None)
+                progress.show()
+        except KeyboardInterrupt:
+            for ref in pending:
+                ray.cancel(ref, force=True)
+            raise
+        progress.show(force=True)
+        return stored, failures
+    finally:
+        ray.shutdown()

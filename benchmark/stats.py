@@ -1,0 +1,108 @@
+"""Statistics of a claim's runs, with rliable: IQM and mean with 95 % stratified bootstrap
+intervals across seeds at fixed steps, the probability of improvement P(X > Y) with its interval,
+and the verdict a comparison gives. Every std shown is a sample std (ddof = 1).
+
+Scores: a run's score at step t is the mean return of its last `window` training episodes that
+finished at or before t (NaN before its first episode); `final` is the score at the run's last
+step, `auc` the mean of its scores over the step grid.
+"""
+
+import warnings
+from typing import Dict, List, Sequence, Tuple
+
+import numpy as np
+import scipy.stats
+from rliable import library as rly
+from rliable import metrics
+
+MARGIN = 0.25  # `similar`: P(X > Y) within [0.25, 0.75]; `not_less`: P(X > Y) not below 0.25
+
+
+def score_at(curve: Sequence[Sequence[float]], step: float, window: int) -> float:
+    returns = [r for s, r in curve if s <= step]
+    return float(np.mean(returns[-window:])) if returns else float("nan")
+
+
+def step_grid(total_steps: int, points: int) -> np.ndarray:
+    return np.linspace(total_steps / points, total_steps, points).round().astype(int)
+
+
+def curve_scores(curves: List[Sequence[Sequence[float]]], grid: Sequence[int], window: int) -> np.ndarray:
+    """(seeds x steps) matrix of scores."""
+    return np.array([[score_at(c, t, window) for t in grid] for c in curves])
+
+
+def sample_std(x: Sequence[float]) -> float:
+    x = np.asarray(x, dtype=float)
+    return float(x.std(ddof=1)) if x.size > 1 else float("nan")
+
+
+def _rs(seed: int):
+    return np.random.RandomState(seed)
+
+
+def _estimates(score_dict, func, reps, seed):
+    with warnings.catch_warnings():  # arch's notice that RandomState is deprecated
+        warnings.simplefilter("ignore", FutureWarning)
+        return rly.get_interval_estimates(score_dict, func, reps=reps, random_state=_rs(seed))
+
+
+def iqm_mean(scores: np.ndarray, reps: int, seed: int = 0) -> Dict[str, Tuple[float, float, float]]:
+    """IQM and mean over runs (rows) and tasks (columns) of one arm, each (point, low, high) with a
+    95 % stratified bootstrap interval (runs resampled within each task)."""
+    scores = np.asarray(scores, dtype=float).reshape(len(scores), -1)
+    func = lambda s: np.array([metrics.aggregate_iqm(s), metrics.aggregate_mean(s)])  # noqa: E731
+    point, ci = _estimates({"a": scores}, func, reps, seed)
+    return {name: (float(point["a"][i]), float(ci["a"][0, i]), float(ci["a"][1, i]))
+            for i, name in enumerate(("iqm", "mean"))}
+
+
+def iqm_mean_over_steps(matrix: np.ndarray, reps: int, seed: int = 0) -> Dict[str, np.ndarray]:
+    """IQM and mean with intervals at each step of a (seeds x steps) matrix: arrays (3, steps),
+    rows point, low, high. Each step is a stratum, so its seeds are resampled on their own and
+    each step's interval is that step's bootstrap. Steps where a seed has no episode yet are NaN."""
+    matrix = np.asarray(matrix, dtype=float)
+    out = {"iqm": np.full((3, matrix.shape[1]), np.nan), "mean": np.full((3, matrix.shape[1]), np.nan)}
+    cols = ~np.isnan(matrix).any(axis=0)
+    if not cols.any():
+        return out
+    n = int(cols.sum())
+    func = lambda s: np.concatenate([scipy.stats.trim_mean(s, 0.25, axis=0), s.mean(axis=0)])  # noqa: E731
+    point, ci = _estimates({"a": matrix[:, cols]}, func, reps, seed)
+    for i, name in enumerate(("iqm", "mean")):
+        out[name][0, cols] = point["a"][i * n:(i + 1) * n]
+        out[name][1:, cols] = ci["a"][:, i * n:(i + 1) * n]
+    return out
+
+
+def probability_of_improvement(x: np.ndarray, y: np.ndarray, reps: int, seed: int = 0) -> Tuple[float, float, float]:
+    """P(X > Y) (ties count a half; averaged over tasks, the columns) and its 95 % stratified
+    bootstrap interval, X's and Y's runs resampled independently within each task."""
+    x = np.asarray(x, dtype=float).reshape(len(x), -1)
+    y = np.asarray(y, dtype=float).reshape(len(y), -1)
+    func = lambda a, b: np.array([metrics.probability_of_improvement(a, b)])  # noqa: E731
+    point, ci = _estimates({"xy": [x, y]}, func, reps, seed)
+    return float(point["xy"][0]), float(ci["xy"][0, 0]), float(ci["xy"][1, 0])
+
+
+def verdict(kind: str, low: float, high: float) -> str:
+    """What an interval of P(X > Y) says of `X better than Y` (greater), `X and Y alike`
+    (similar) or `X not worse than Y` (not_less)."""
+    if kind == "greater":
+        return "holds" if low > 0.5 else "does not hold" if high < 0.5 else "inconclusive"
+    if kind == "similar":
+        if low > 0.5 or high < 0.5:
+            return "does not hold"
+        return "holds" if low >= 0.5 - MARGIN and high <= 0.5 + MARGIN else "inconclusive"
+    if kind == "not_less":
+        return "does not hold" if high < 0.5 else "holds" if low >= 0.5 - MARGIN else "inconclusive"
+    raise ValueError(kind)
+
+
+def combine(verdicts: List[str]) -> str:
+    """A claim holds when every deciding comparison holds, does not hold when one does not."""
+    if not verdicts:
+        return "inconclusive"
+    if "does not hold" in verdicts:
+        return "does not hold"
+    return "holds" if all(v == "holds" for v in verdicts) else "inconclusive"
