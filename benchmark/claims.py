@@ -263,7 +263,7 @@ BUDGETS: Dict[str, Budget] = {b.name: b for b in [
            flags=SMOKE_TRAIN, script_flags={"fwvpo_ppo.py": ("--pool-size", "256"),
                                             "fwvpo_continuous.py": ("--pool-size", "256")},
            toy_flags=("--steps", "10", "--critic-steps", "1", "--num-samples", "16"),
-           first_env_only=True, window=5, grid=4, reps=500,
+           first_env_only=True, window=5, grid=4, reps=200,
            note="seconds: the first env only, seed 1, 512 steps of 128-step rollouts, 2 epochs, 1 evaluation episode; "
                 "it tests the machinery, not the paper"),
 ]}

@@ -15,6 +15,7 @@ A run interrupted (Ctrl-C, a lost worker) leaves no result and runs again from i
 """
 
 import argparse
+import json
 import os
 import sys
 import time
@@ -31,6 +32,12 @@ from runner import RESULTS, ROOT, load, runs_of  # noqa: E402
 def _fmt(est, digits=1):
     p, lo, hi = est
     return f"{p:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
+
+
+def _write_json(path, obj):
+    with open(path + ".tmp", "w") as f:
+        json.dump(obj, f, indent=0)
+    os.replace(path + ".tmp", path)
 
 
 def _bases(claim, bases):
@@ -51,6 +58,13 @@ def analyse(claim, budget, base, results_dir, figure_path):
     have = [(r, res) for r, res in loaded if res is not None]
     if not have:
         return None
+    # A figure drawn from exactly these results (names and end times, kept in figures.json) is not drawn again.
+    inputs = sorted(f"{r.name}@{res.get('finished')}" for r, res in have)
+    index_path = os.path.join(os.path.dirname(figure_path), "figures.json")
+    index = json.load(open(index_path)) if os.path.isfile(index_path) else {}
+    stale = not os.path.isfile(figure_path) or index.get(os.path.basename(figure_path)) != inputs
+    if stale:
+        index[os.path.basename(figure_path)] = inputs
     out = dict(claim=claim, budget=budget, base=base, runs=len(runs), stored=len(have), rows=[], tests=[],
                commits=sorted({res.get("commit") or "unknown" for _, res in have}),
                versions=sorted({", ".join(f"{k} {v}" for k, v in res["versions"].items() if v) for _, res in have}),
@@ -76,7 +90,9 @@ def analyse(claim, budget, base, results_dir, figure_path):
         out["tests"].append(dict(says="KL ends at two modes from the two starts; W1 at the heavy (-10, 20) mode "
                                       "from both", env="toy", text=f"holds for {held} of {n} seeds",
                                  verdict=v, decides=True))
-        plots.toy(figure_path, title, results)
+        if stale:
+            plots.toy(figure_path, title, results)
+            _write_json(index_path, index)
         out["verdict"] = stats.combine([v])
         return out
 
@@ -149,10 +165,9 @@ def analyse(claim, budget, base, results_dir, figure_path):
                                          text=f"P({test.x} > {test.y}) on {test.score if variant is None else 'eval'}"
                                               f" = {_fmt(p, 2)} ({test.kind})",
                                          verdict=v, decides=test.decides))
-    if claim.kind == "curves":
-        plots.curves(figure_path, title, panels)
-    else:
-        plots.variants(figure_path, title, panels)
+    if stale:
+        (plots.curves if claim.kind == "curves" else plots.variants)(figure_path, title, panels)
+        _write_json(index_path, index)
     out["verdict"] = stats.combine([t["verdict"] for t in out["tests"] if t["decides"]])
     return out
 

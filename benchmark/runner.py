@@ -325,8 +325,10 @@ def run_ray(todo: List[Run], results_dir: str, address: str, progress_every: flo
                    "excludes": ["runs/", ".venv/", ".git/", "benchmark/results/", "videos/", "*.model", "__pycache__/"],
                    "env_vars": {"OMP_NUM_THREADS": "1", "FWVPO_GIT_COMMIT": git_commit(ROOT) or ""}}
     if address == "local":
-        ray.init(num_cpus=os.cpu_count(), include_dashboard=False, runtime_env=runtime_env,
-                 _node_ip_address="127.0.0.1", log_to_driver=False, configure_logging=False)
+        # A new instance on this machine, whatever RAY_ADDRESS or a running cluster say. Ray binds
+        # the node's address; run this in a network namespace with only loopback to keep it there.
+        ray.init(address="local", num_cpus=os.cpu_count(), include_dashboard=False, runtime_env=runtime_env,
+                 log_to_driver=False, configure_logging=False)
     else:
         ray.init(address=address, runtime_env=runtime_env, log_to_driver=False)
     try:

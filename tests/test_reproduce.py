@@ -1,0 +1,155 @@
+"""benchmark/reproduce.py end to end at the smoke budget, through the local runner and through a
+local Ray instance, and its statistics against hand-checked values."""
+
+import glob
+import json
+import os
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.join(ROOT, "benchmark"))
+
+import reproduce  # noqa: E402
+import stats  # noqa: E402
+
+CLAIMS = ["fig1", "fig6"]
+
+
+def _invoke(capsys, results, *extra):
+    rc = reproduce.main([*CLAIMS, "--budget", "smoke", "--results-dir", str(results),
+                         "--report", str(results / "REPRODUCTION.md"), "--progress-every", "5", *extra])
+    out = capsys.readouterr().out
+    assert rc == 0, out
+    return out
+
+
+def _stored(results):
+    return {p: os.path.getmtime(p) for p in glob.glob(str(results / "*" / "smoke" / "*__seed*.json"))}
+
+
+def _check_written(results, n_runs):
+    stored = _stored(results)
+    assert len(stored) == n_runs
+    for path in stored:
+        with open(path) as f:
+            res = json.load(f)
+        assert res["command"].startswith("python ") and res["versions"]["torch"] and res["commit"]
+        assert res["spec"]["budget"] == "smoke"
+        if res["spec"]["script"] == "gmm_toy.py":
+            assert {(t["loss"], t["start_name"]) for t in res["toy"]} == {("kl", "a"), ("kl", "b"), ("w1", "a"), ("w1", "b")}
+        else:
+            assert res["spec"]["base"] == "paper" and len(res["curve"]) > 0 and "original" in res["eval"]
+    for claim in CLAIMS:
+        png = glob.glob(str(results / claim / "smoke" / "*.png"))
+        assert len(png) == 1 and os.path.getsize(png[0]) > 10_000
+    report = (results / "REPRODUCTION.md").read_text()
+    for claim in CLAIMS:
+        assert f"## {claim}:" in report
+    assert "budget `smoke`" in report
+    assert "P(FWVPO > PPO) on final = " in report  # the probability of improvement and its interval
+    assert "| CartPole-v1 | FWVPO | 1 |" in report  # its IQM row
+    for line in report.splitlines():
+        if line.startswith("| fig"):
+            assert any(v in line for v in ("**holds**", "**does not hold**", "**inconclusive**")), line
+    return stored
+
+
+@pytest.fixture(scope="module")
+def local_results(tmp_path_factory):
+    results = tmp_path_factory.mktemp("reproduce_local")
+    yield results
+    for path in glob.glob(str(results / "*" / "smoke" / "*__seed*.json")):  # the run folders the local runs left in runs/
+        with open(path) as f:
+            res = json.load(f)
+        spec = res["spec"]
+        shutil.rmtree(os.path.join(ROOT, res["run_dir"]), ignore_errors=True)
+        log = os.path.join(ROOT, "runs", "reproduce_logs", spec["claim"], "smoke", os.path.basename(path)[:-5] + ".log")
+        if os.path.isfile(log):
+            os.remove(log)
+
+
+def test_smoke_local_then_nothing_new(local_results, capsys):
+    out = _invoke(capsys, local_results, "--jobs", "2")
+    assert "3 runs, 0 stored, 3 to run" in out and "ran 3 runs" in out
+    stored = _check_written(local_results, 3)
+    out = _invoke(capsys, local_results, "--jobs", "2")
+    assert "3 runs, 3 stored, 0 to run" in out and "ran 0 runs" in out
+    assert _stored(local_results) == stored  # no result rewritten
+
+
+def _loopback_only():
+    """A prefix that runs a command in a network namespace of its own with only loopback up, so
+    the Ray instance it starts can be reached from nowhere else; None where that is not allowed."""
+    prefix = ["unshare", "-rn", "sh", "-c", 'ip link set lo up && exec "$0" "$@"']
+    try:
+        ok = subprocess.run(prefix + ["true"], capture_output=True, timeout=20).returncode == 0
+    except (OSError, subprocess.TimeoutExpired):
+        ok = False
+    return prefix if ok else None
+
+
+def test_smoke_ray_runs_what_is_missing(local_results, tmp_path, capsys):
+    pytest.importorskip("ray")
+    prefix = _loopback_only()
+    if prefix is None:
+        pytest.skip("no network namespace here (unshare -rn) to keep the test's Ray instance on loopback")
+    results = tmp_path / "results"
+    shutil.copytree(local_results, results)
+    # One run of each claim is missing: the Ray tasks make them and return them to the driver.
+    missing = glob.glob(str(results / "fig1" / "smoke" / "*seed1.json")) + \
+        glob.glob(str(results / "fig6" / "smoke" / "*__ppo__seed1.json"))
+    assert len(missing) == 2
+    for p in missing:
+        os.remove(p)
+    cmd = [sys.executable, os.path.join(ROOT, "benchmark", "reproduce.py"), *CLAIMS, "--budget", "smoke",
+           "--results-dir", str(results), "--report", str(results / "REPRODUCTION.md"), "--ray", "local"]
+    proc = subprocess.run(prefix + cmd, capture_output=True, text=True, timeout=120, cwd=ROOT,
+                          env=dict(os.environ, OMP_NUM_THREADS="1", RAY_ADDRESS=""))
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "3 runs, 1 stored, 2 to run" in proc.stdout and "ran 2 runs" in proc.stdout
+    stored = _check_written(results, 3)
+    for p in missing:  # made in a worker's temporary folder, gone now: only the returned result is here
+        with open(p) as f:
+            assert not os.path.exists(os.path.join(ROOT, json.load(f)["run_dir"]))
+    out = _invoke(capsys, results, "--ray", "local")
+    assert "0 to run" in out and "ran 0 runs" in out
+    assert _stored(results) == stored
+
+
+def test_iqm_and_probability_of_improvement_by_hand():
+    # IQM of 1..8: the middle half 3, 4, 5, 6, mean 4.5; of 1..4 and 100: a quarter of 5 runs cut from
+    # each end, scipy's trim_mean cuts int(1.25) = 1 run: (2 + 3 + 4) / 3 = 3.
+    est = stats.iqm_mean(np.arange(1, 9, dtype=float)[:, None], reps=200)
+    assert est["iqm"][0] == pytest.approx(4.5) and est["mean"][0] == pytest.approx(4.5)
+    assert est["iqm"][1] <= 4.5 <= est["iqm"][2]
+    assert stats.iqm_mean(np.array([1.0, 2, 3, 4, 100])[:, None], reps=200)["iqm"][0] == pytest.approx(3.0)
+    # P(X > Y) for X = 3, 4, 5 and Y = 1, 2, 4: of the 9 pairs X wins 7 and ties 1: 7.5 / 9.
+    p, low, high = stats.probability_of_improvement(np.array([3.0, 4, 5]), np.array([1.0, 2, 4]), reps=500)
+    assert p == pytest.approx(7.5 / 9)
+    assert 0.0 <= low <= p <= high <= 1.0 and low < 0.7  # three seeds each: a wide interval
+    # Every X above every Y: 1, and every resample says so too.
+    assert stats.probability_of_improvement(np.array([5.0, 6]), np.array([1.0, 2]), reps=200) == (1.0, 1.0, 1.0)
+    # The IQM over steps: each step its own stratum, the point that step's IQM.
+    m = np.array([[1.0, 10], [2, 20], [3, 30], [4, 40]])
+    over = stats.iqm_mean_over_steps(m, reps=200)
+    assert over["iqm"][0] == pytest.approx([2.5, 25.0]) and over["mean"][0] == pytest.approx([2.5, 25.0])
+    assert stats.sample_std([1.0, 2, 3, 4]) == pytest.approx(np.std([1, 2, 3, 4], ddof=1))
+
+
+def test_verdicts_and_scores():
+    assert stats.verdict("greater", 0.6, 0.9) == "holds"
+    assert stats.verdict("greater", 0.1, 0.4) == "does not hold"
+    assert stats.verdict("greater", 0.3, 0.9) == "inconclusive"
+    assert stats.verdict("similar", 0.3, 0.7) == "holds"
+    assert stats.verdict("similar", 0.1, 0.9) == "inconclusive"
+    assert stats.verdict("not_less", 0.3, 0.9) == "holds"
+    assert stats.combine(["holds", "inconclusive"]) == "inconclusive"
+    assert stats.combine(["holds", "does not hold"]) == "does not hold"
+    curve = [[10, 1.0], [20, 3.0], [30, 5.0], [40, 7.0]]
+    assert np.isnan(stats.score_at(curve, 5, 2))
+    assert stats.score_at(curve, 35, 2) == pytest.approx(4.0)  # the last two episodes by step 35
