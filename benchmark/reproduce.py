@@ -256,7 +256,8 @@ def main(argv=None):
     parser.add_argument("--budget", choices=sorted(BUDGETS), default="local")
     parser.add_argument("--base", choices=["paper", "cleanrl", "both"], default="paper",
                         help="the PPO base passed to every training script (both: each run under each)")
-    parser.add_argument("--jobs", type=int, default=1, help="runs at a time on this machine")
+    parser.add_argument("--jobs", type=int, default=1,
+                        help="runs at a time on this machine (also the CPUs of a --ray local instance)")
     parser.add_argument("--ray", metavar="ADDRESS", default=None,
                         help="each run a Ray task of one CPU: a cluster's address, auto, or local (started here)")
     parser.add_argument("--results-dir", default=RESULTS)
@@ -296,7 +297,7 @@ def main(argv=None):
         begin = time.time()
         try:
             if opts.ray:
-                stored, failures = runner.run_ray(todo, results_dir, opts.ray, opts.progress_every)
+                stored, failures = runner.run_ray(todo, results_dir, opts.ray, opts.progress_every, opts.jobs)
             else:
                 stored, failures = runner.run_local(todo, results_dir, opts.jobs, log_dir, opts.progress_every)
         except KeyboardInterrupt:

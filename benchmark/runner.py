@@ -312,9 +312,10 @@ def _ray_task(spec: dict) -> dict:
         shutil.rmtree(work_dir, ignore_errors=True)
 
 
-def run_ray(todo: List[Run], results_dir: str, address: str, progress_every: float = 30.0) -> Tuple[int, List[str]]:
+def run_ray(todo: List[Run], results_dir: str, address: str, progress_every: float = 30.0,
+            local_cpus: int = 1) -> Tuple[int, List[str]]:
     """Each run a Ray task of one CPU; `address` a cluster's (or `auto`), or `local` for an instance
-    started here on the loopback interface. The code travels as the job's working_dir, so the
+    started here with `local_cpus` CPUs. The code travels as the job's working_dir, so the
     workers need the same Python packages but no shared filesystem."""
     import ray
     import ray.cloudpickle
@@ -327,7 +328,7 @@ def run_ray(todo: List[Run], results_dir: str, address: str, progress_every: flo
     if address == "local":
         # A new instance on this machine, whatever RAY_ADDRESS or a running cluster say. Ray binds
         # the node's address; run this in a network namespace with only loopback to keep it there.
-        ray.init(address="local", num_cpus=os.cpu_count(), include_dashboard=False, runtime_env=runtime_env,
+        ray.init(address="local", num_cpus=local_cpus, include_dashboard=False, runtime_env=runtime_env,
                  log_to_driver=False, configure_logging=False)
     else:
         ray.init(address=address, runtime_env=runtime_env, log_to_driver=False)

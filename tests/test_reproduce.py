@@ -74,10 +74,10 @@ def local_results(tmp_path_factory):
 
 
 def test_smoke_local_then_nothing_new(local_results, capsys):
-    out = _invoke(capsys, local_results, "--jobs", "2")
+    out = _invoke(capsys, local_results)
     assert "3 runs, 0 stored, 3 to run" in out and "ran 3 runs" in out
     stored = _check_written(local_results, 3)
-    out = _invoke(capsys, local_results, "--jobs", "2")
+    out = _invoke(capsys, local_results)
     assert "3 runs, 3 stored, 0 to run" in out and "ran 0 runs" in out
     assert _stored(local_results) == stored  # no result rewritten
 
