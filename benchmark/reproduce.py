@@ -17,6 +17,7 @@ A run interrupted (Ctrl-C, a lost worker) leaves no result and runs again from i
 import argparse
 import json
 import os
+import signal
 import sys
 import time
 
@@ -295,6 +296,8 @@ def main(argv=None):
     if todo and not opts.no_run:
         log_dir = os.path.join(ROOT, "runs", "reproduce_logs")
         begin = time.time()
+        # A SIGTERM stops the driver as Ctrl-C does: its runs are stopped, what finished is stored.
+        signal.signal(signal.SIGTERM, signal.default_int_handler)
         try:
             if opts.ray:
                 stored, failures = runner.run_ray(todo, results_dir, opts.ray, opts.progress_every, opts.jobs)
