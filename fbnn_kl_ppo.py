@@ -14,6 +14,8 @@ Zhu 2018), the prior's score is analytic.
     python fbnn_kl_ppo.py --env-id Hopper-v4 --load-model runs/<run>/fbnn_kl_ppo.model --eval-variants
 """
 
+import copy
+import contextlib
 import json
 import math
 import os
@@ -21,7 +23,7 @@ import random
 import signal
 import time
 from dataclasses import asdict, dataclass
-from typing import Optional
+from typing import Literal, Optional
 
 import gymnasium as gym
 import numpy as np
@@ -107,13 +109,19 @@ class Args:
     bnn_layers: Optional[int] = None
     """how many of the actor's last linear layers are Bayesian, 1 to 3 (family default: 3 classic control, 2 MuJoCo)"""
     num_function_samples: int = 10
-    """function draws per minibatch for the surrogate, for log pi_old and for the functional KL's score estimate"""
-    sigma_init: float = 1e-2
-    """initial standard deviation of every Bayesian weight"""
+    """function draws per minibatch for the surrogate and for log pi_old (the functional KL has its own)"""
+    sigma_init: float = 0.5
+    """initial standard deviation of each Bayesian weight as a fraction of its layer's prior scale: sigma_init / sqrt(fan-in)"""
+    learning_rate_sigma: float = 3e-3
+    """the learning rate of every rho (sigma = softplus(rho)), in its own Adam group with eps 1e-8 (not annealed)"""
+    ratio: Literal["mixture", "paired"] = "paired"
+    """the surrogate's ratio: varpi(a|s; theta_i) / pi_old(a|s) (mixture) or / varpi(a|s; theta_old,i), theta_i and theta_old,i from one eps_i (paired)"""
 
     # Functional KL to a GP prior
     kl_coef: float = 1e-4
     """coefficient of KL[q(f(S)) || p0(f(S))] on each minibatch's measurement set S (0: BNN-PPO)"""
+    kl_function_samples: int = 256
+    """function draws on S for the functional KL's score estimate only (one extra actor pass): SSGE needs many where |S| is large"""
     gp_lengthscale: float = 1.0
     """lengthscale of the GP prior's RBF kernel, on the states as the agent sees them"""
     gp_variance: float = 1.0
@@ -197,18 +205,20 @@ def resolve_args(args: Args) -> Args:
         raise SystemExit(f"error: --bnn-layers must be 1, 2 or 3, got {args.bnn_layers}")
     if args.num_function_samples <= 0:
         raise SystemExit(f"error: --num-function-samples must be positive, got {args.num_function_samples}")
+    if not 0 < args.learning_rate_sigma < math.inf:
+        raise SystemExit(f"error: --learning-rate-sigma must be positive and finite, got {args.learning_rate_sigma}")
     for name in ("sigma_init", "gp_lengthscale", "gp_variance", "gp_jitter"):
         if not 0 < getattr(args, name) < math.inf:
             raise SystemExit(f"error: --{name.replace('_', '-')} must be positive and finite, got {getattr(args, name)}")
     if not 0 <= args.kl_coef < math.inf:
         raise SystemExit(f"error: --kl-coef must be >= 0 and finite, got {args.kl_coef}")
-    if args.kl_coef > 0 and args.num_function_samples < 2:
-        raise SystemExit("error: the functional KL's score estimate needs --num-function-samples >= 2")
+    if args.kl_coef > 0 and args.kl_function_samples < 2:
+        raise SystemExit("error: the functional KL's score estimate needs --kl-function-samples >= 2")
     if not 0 < args.measurement_geom_p <= 1:
         raise SystemExit(f"error: --measurement-geom-p must be in (0, 1], got {args.measurement_geom_p}")
-    if args.ssge_num_eigs is not None and not 1 <= args.ssge_num_eigs <= args.num_function_samples:
+    if args.ssge_num_eigs is not None and not 1 <= args.ssge_num_eigs <= args.kl_function_samples:
         raise SystemExit(
-            f"error: --ssge-num-eigs must be between 1 and --num-function-samples ({args.num_function_samples}), "
+            f"error: --ssge-num-eigs must be between 1 and --kl-function-samples ({args.kl_function_samples}), "
             f"got {args.ssge_num_eigs}"
         )
     if not 0 < args.ssge_eig_ratio <= 1:
@@ -418,26 +428,39 @@ class ObsNormalizer(nn.Module):
 
 class BayesianLinear(nn.Module):
     """Mean-field Gaussian linear layer, w = mu + softplus(rho) * eps (Blundell et al. 2015), applied
-    to N weight draws at once: weights [N, in, out], one batched matrix product, no Python loop."""
+    to N weight draws at once: weights [N, in, out], one batched matrix product, no Python loop.
+    Scaled per layer by fan-in: every sigma starts at sigma_init / sqrt(in_features), the same fraction
+    of each layer's prior scale 1 / sqrt(fan-in). While `noise` is set (see BNNActor.fixed_noise), the
+    draws use it instead of fresh standard-normal noise."""
 
     def __init__(self, in_features: int, out_features: int, std: float, sigma_init: float):
         super().__init__()
         init = layer_init(nn.Linear(in_features, out_features), std)
+        self.fan_in = in_features
         self.weight_mu = nn.Parameter(init.weight.detach().t().clone())
         self.bias_mu = nn.Parameter(init.bias.detach().clone())
-        rho = math.log(math.expm1(sigma_init))  # softplus(rho) = sigma_init
+        rho = math.log(math.expm1(sigma_init / math.sqrt(in_features)))  # softplus(rho) = sigma_init / sqrt(fan-in)
         self.weight_rho = nn.Parameter(torch.full_like(self.weight_mu, rho))
         self.bias_rho = nn.Parameter(torch.full_like(self.bias_mu, rho))
+        self.noise = None
 
     def mu_sigma(self):
         """(mu, sigma) of the weight and of the bias, sigma = softplus(rho)."""
         return [(self.weight_mu, F.softplus(self.weight_rho)), (self.bias_mu, F.softplus(self.bias_rho))]
 
+    def draw_noise(self, num_draws: int, device=None):
+        """Standard-normal noise for `num_draws` draws of the weight [N, in, out] and of the bias [N, 1, out]."""
+        return (
+            torch.randn((num_draws,) + self.weight_mu.shape, device=device),
+            torch.randn((num_draws, 1) + self.bias_mu.shape, device=device),
+        )
+
     def forward(self, x: torch.Tensor, num_draws: int) -> torch.Tensor:
         """x: [B, in] (shared by all draws) or [N, B, in]; returns [N, B, out]."""
         (weight_mu, weight_sigma), (bias_mu, bias_sigma) = self.mu_sigma()
-        weight = torch.addcmul(weight_mu, weight_sigma, torch.randn((num_draws,) + weight_mu.shape, device=x.device))
-        bias = torch.addcmul(bias_mu, bias_sigma, torch.randn((num_draws, 1) + bias_mu.shape, device=x.device))
+        weight_eps, bias_eps = self.draw_noise(num_draws, x.device) if self.noise is None else self.noise
+        weight = torch.addcmul(weight_mu, weight_sigma, weight_eps)
+        bias = torch.addcmul(bias_mu, bias_sigma, bias_eps)
         if x.dim() == 2:
             x = x.expand(num_draws, *x.shape)
         return torch.baddbmm(bias, x, weight)
@@ -465,6 +488,27 @@ class BNNActor(nn.Module):
 
     def bayesian_layers(self):
         return [layer for layer in self.layers if isinstance(layer, BayesianLinear)]
+
+    def sigma_parameters(self):
+        """Every rho (sigma = softplus(rho)): the optimiser gives them their own group."""
+        return [p for layer in self.bayesian_layers() for p in (layer.weight_rho, layer.bias_rho)]
+
+    def draw_noise(self, num_draws: int, device=None):
+        """The noise of `num_draws` functions, one (weight, bias) pair per Bayesian layer."""
+        return [layer.draw_noise(num_draws, device) for layer in self.bayesian_layers()]
+
+    @contextlib.contextmanager
+    def fixed_noise(self, noise):
+        """Within the block every pass draws its functions from `noise` (from `draw_noise`), so that
+        two actors given the same noise make paired functions theta_i and theta_old,i from one eps_i."""
+        layers = self.bayesian_layers()
+        for layer, eps in zip(layers, noise):
+            layer.noise = eps
+        try:
+            yield
+        finally:
+            for layer in layers:
+                layer.noise = None
 
 
 class Agent(nn.Module):
@@ -648,13 +692,22 @@ def gaussian_kl_diagnostic(f: torch.Tensor, prior_chol: torch.Tensor, jitter: fl
     return (0.5 * (trace + mahalanobis - m + logdet_prior - logdet_q)).sum().item()
 
 
-def ppo_loss(agent, obs, actions, logprobs, advantages, returns, values, args, measurement_obs=None):
+def ppo_loss(agent, obs, actions, logprobs, advantages, returns, values, args, measurement_obs=None, old_agent=None):
     """The clipped PPO loss (Schulman et al. 2017, eq. 7) averaged over `num_function_samples`
     reparameterised weight draws (paper eq. 18), the ratio of draw i being varpi(a|s; theta_i) /
-    pi_old(a|s), with clipped value loss, entropy bonus and the functional KL to the GP prior on the
+    pi_old(a|s) (`--ratio mixture`, `logprobs`) or / varpi(a|s; theta_old,i), theta_old,i drawn from
+    `old_agent` with theta_i's noise (`--ratio paired`), with clipped value loss, entropy bonus and the functional KL to the GP prior on the
     measurement set `measurement_obs` (used when kl_coef > 0), on one minibatch of normalised
     observations. Returns the loss, its logged terms and statistics."""
-    newlogprob, entropy, f = agent.draw_log_probs(obs, actions, args.num_function_samples, measurement_obs)
+    if args.ratio == "paired":
+        # theta_i and theta_old,i from the same eps_i: each function against its own old self
+        noise = agent.actor.draw_noise(args.num_function_samples, obs.device)
+        with torch.no_grad(), old_agent.actor.fixed_noise(noise):
+            logprobs, _, _ = old_agent.draw_log_probs(obs, actions, args.num_function_samples)
+        with agent.actor.fixed_noise(noise):
+            newlogprob, entropy, _ = agent.draw_log_probs(obs, actions, args.num_function_samples)
+    else:
+        newlogprob, entropy, _ = agent.draw_log_probs(obs, actions, args.num_function_samples)
     newvalue = agent.get_value(obs)
     logratio = newlogprob - logprobs
     ratio = logratio.exp()
@@ -674,13 +727,18 @@ def ppo_loss(agent, obs, actions, logprobs, advantages, returns, values, args, m
     entropy_loss = entropy.mean()
     loss = pg_loss - args.ent_coef * entropy_loss + args.vf_coef * v_loss
     terms = dict(policy_loss=pg_loss, value_loss=v_loss, entropy=entropy_loss)
+    # the parts of the loss that act on the actor, each as it enters the loss, for the gradient norms
     stats = dict(old_approx_kl=old_approx_kl, approx_kl=approx_kl, clipfrac=clipfrac)
+    stats["parts"] = dict(surrogate=pg_loss - args.ent_coef * entropy_loss)
     if args.kl_coef > 0:
+        # its own, larger draw count: SSGE's score magnitude on |S| points needs many draws
+        f = agent.actor(measurement_obs, args.kl_function_samples)
         prior_chol = gp_prior_cholesky(measurement_obs, args.gp_lengthscale, args.gp_variance, args.gp_jitter)
         surrogate, stats["ssge_num_eigs"] = functional_kl_surrogate(
             f.permute(2, 0, 1), prior_chol, args.ssge_num_eigs, args.ssge_eig_ratio
         )
-        loss = loss + args.kl_coef * surrogate
+        stats["parts"]["functional_kl"] = args.kl_coef * surrogate
+        loss = loss + stats["parts"]["functional_kl"]
     return loss, terms, stats
 
 
@@ -693,6 +751,34 @@ def function_spread(agent, obs, num_draws: int) -> float:
 def mean_weight_sigma(actor: BNNActor) -> float:
     """The mean sigma over all Bayesian weights and biases."""
     return torch.cat([sigma.flatten() for layer in actor.bayesian_layers() for _, sigma in layer.mu_sigma()]).mean().item()
+
+
+def log_sigma_std(actor: BNNActor) -> float:
+    """How far the posterior has learned which weights matter: the std of log sigma across the weights
+    and biases of each Bayesian layer about that layer's mean, pooled over layers. Zero at the start
+    (every sigma of a layer starts equal), growing as the sigmas of a layer come to differ."""
+    centred = []
+    for layer in actor.bayesian_layers():
+        log_sigma = torch.cat([sigma.flatten() for _, sigma in layer.mu_sigma()]).log()
+        centred.append(log_sigma - log_sigma.mean())
+    return torch.cat(centred).square().mean().sqrt().item()
+
+
+def actor_grad_norms(agent, parts: dict) -> dict:
+    """For each named part of the loss (the surrogate, each coefficient-weighted regulariser), the norm
+    of its gradient on all the actor's parameters, `grad_norm/<part>`, and on the rhos alone,
+    `grad_norm_sigma/<part>`: whether, and how hard, each term acts on q."""
+    params, sigmas = agent.actor_parameters(), {id(p) for p in agent.actor.sigma_parameters()}
+    norms = {}
+    for name, part in parts.items():
+        if not part.requires_grad:
+            norms[f"grad_norm/{name}"] = norms[f"grad_norm_sigma/{name}"] = 0.0
+            continue
+        grads = torch.autograd.grad(part, params, retain_graph=True, allow_unused=True)
+        squares = [(g.square().sum().item(), id(p) in sigmas) for p, g in zip(params, grads) if g is not None]
+        norms[f"grad_norm/{name}"] = math.sqrt(sum(s for s, _ in squares))
+        norms[f"grad_norm_sigma/{name}"] = math.sqrt(sum(s for s, is_sigma in squares if is_sigma))
+    return norms
 
 
 # ----------------------------------------------------------------------------------------------
@@ -799,10 +885,13 @@ def main(args: Args):
     envs = make_vec_env(args, run_name, args.seed, args.num_envs)
     obs_dim = envs.single_observation_space.shape[0]
     agent = Agent(obs_dim, envs.single_action_space, args.norm_obs, args.bnn_layers, args.sigma_init).to(device)
+    # Every rho in a group of its own, with its own learning rate and an eps far below its gradients.
+    sigma_ids = {id(p) for p in agent.actor.sigma_parameters()}
     optimizer = optim.Adam(
         [
-            dict(params=agent.actor_parameters(), lr=args.learning_rate_actor),
+            dict(params=[p for p in agent.actor_parameters() if id(p) not in sigma_ids], lr=args.learning_rate_actor),
             dict(params=agent.critic_parameters(), lr=args.learning_rate_critic),
+            dict(params=agent.actor.sigma_parameters(), lr=args.learning_rate_sigma, eps=1e-8),
         ],
         eps=1e-5,
         fused=True,
@@ -875,6 +964,7 @@ def main(args: Args):
             b_actions = actions.reshape((-1,) + envs.single_action_space.shape)
             with torch.no_grad():  # q_old: the variational parameters as the update begins
                 b_logprobs = mixture_log_prob(agent, b_obs, b_actions, args.num_function_samples)
+            old_agent = copy.deepcopy(agent) if args.ratio == "paired" else None
             b_advantages = advantages.reshape(-1)
             b_returns = returns.reshape(-1)
             b_values = values.reshape(-1)
@@ -887,8 +977,12 @@ def main(args: Args):
                     measurement_obs = b_obs[draw_measurement_set(batch_size, args)] if args.kl_coef > 0 else None
                     loss, terms, stats = ppo_loss(
                         agent, b_obs[mb], b_actions[mb], b_logprobs[mb], b_advantages[mb], b_returns[mb], b_values[mb], args,
-                        measurement_obs,
+                        measurement_obs, old_agent,
                     )
+                    # Once per update, on its last minibatch (q has moved from q_old by then): which term
+                    # acts on q, and how hard. With --target-kl any epoch may be the last, so each epoch's is.
+                    if start + minibatch_size >= batch_size and (epoch == args.update_epochs - 1 or args.target_kl is not None):
+                        grad_norms = actor_grad_norms(agent, stats["parts"])
                     # The functional KL's surrogate is in the loss only: its value is not logged as a term.
                     for name, value in dict(terms, loss=loss).items():
                         if not torch.isfinite(value):
@@ -920,8 +1014,11 @@ def main(args: Args):
             writer.add_scalar("losses/clipfrac", np.mean(clipfracs), global_step)
             writer.add_scalar("losses/explained_variance", explained_var, global_step)
             writer.add_scalar("charts/SPS", sps, global_step)
+            for name, value in grad_norms.items():
+                writer.add_scalar(name, value, global_step)
             with torch.no_grad():
                 writer.add_scalar("charts/mean_weight_sigma", mean_weight_sigma(agent.actor), global_step)
+                writer.add_scalar("charts/log_sigma_std", log_sigma_std(agent.actor), global_step)
                 # a spread needs two draws, whatever --num-function-samples is
                 spread = function_spread(agent, b_obs, max(2, args.num_function_samples))
                 writer.add_scalar("charts/function_spread", spread, global_step)

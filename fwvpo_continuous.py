@@ -15,6 +15,7 @@ actions is fwvpo_ppo.py.
 """
 
 import copy
+import contextlib
 import json
 import math
 import os
@@ -22,7 +23,7 @@ import random
 import signal
 import time
 from dataclasses import asdict, dataclass
-from typing import Optional
+from typing import Literal, Optional
 
 import gymnasium as gym
 import numpy as np
@@ -111,8 +112,12 @@ class Args:
     """how many of the actor's last linear layers are Bayesian, 1 to 3 (family default: 3 classic control, 2 MuJoCo)"""
     num_function_samples: int = 10
     """weight draws per minibatch for the surrogate and for log pi_old"""
-    sigma_init: float = 1e-2
-    """initial standard deviation of every Bayesian weight"""
+    sigma_init: float = 0.5
+    """initial standard deviation of each Bayesian weight as a fraction of its layer's prior scale: sigma_init / sqrt(fan-in)"""
+    learning_rate_sigma: float = 3e-3
+    """the learning rate of every rho (sigma = softplus(rho)), in its own Adam group with eps 1e-8 (not annealed)"""
+    ratio: Literal["mixture", "paired"] = "paired"
+    """the surrogate's ratio: varpi(a|s; theta_i) / pi_old(a|s) (mixture) or / varpi(a|s; theta_old,i), theta_i and theta_old,i from one eps_i (paired)"""
 
     # FWVPO, eq. (12)
     alpha_old: Optional[float] = None
@@ -219,6 +224,8 @@ def resolve_args(args: Args) -> Args:
         raise SystemExit(f"error: --bnn-layers must be 1, 2 or 3, got {args.bnn_layers}")
     if args.num_function_samples <= 0:
         raise SystemExit(f"error: --num-function-samples must be positive, got {args.num_function_samples}")
+    if not 0 < args.learning_rate_sigma < math.inf:
+        raise SystemExit(f"error: --learning-rate-sigma must be positive and finite, got {args.learning_rate_sigma}")
     for name in ("alpha_old", "alpha_prior", "alpha_marginal", "entropy_hinge_coef"):
         if not 0 <= getattr(args, name) < math.inf:
             raise SystemExit(f"error: --{name.replace('_', '-')} must be >= 0 and finite, got {getattr(args, name)}")
@@ -442,26 +449,39 @@ class ObsNormalizer(nn.Module):
 
 class BayesianLinear(nn.Module):
     """Mean-field Gaussian linear layer, w = mu + softplus(rho) * eps (Blundell et al. 2015), applied
-    to N weight draws at once: weights [N, in, out], one batched matrix product, no Python loop."""
+    to N weight draws at once: weights [N, in, out], one batched matrix product, no Python loop.
+    Scaled per layer by fan-in: every sigma starts at sigma_init / sqrt(in_features), the same fraction
+    of each layer's prior scale 1 / sqrt(fan-in). While `noise` is set (see BNNActor.fixed_noise), the
+    draws use it instead of fresh standard-normal noise."""
 
     def __init__(self, in_features: int, out_features: int, std: float, sigma_init: float):
         super().__init__()
         init = layer_init(nn.Linear(in_features, out_features), std)
+        self.fan_in = in_features
         self.weight_mu = nn.Parameter(init.weight.detach().t().clone())
         self.bias_mu = nn.Parameter(init.bias.detach().clone())
-        rho = math.log(math.expm1(sigma_init))  # softplus(rho) = sigma_init
+        rho = math.log(math.expm1(sigma_init / math.sqrt(in_features)))  # softplus(rho) = sigma_init / sqrt(fan-in)
         self.weight_rho = nn.Parameter(torch.full_like(self.weight_mu, rho))
         self.bias_rho = nn.Parameter(torch.full_like(self.bias_mu, rho))
+        self.noise = None
 
     def mu_sigma(self):
         """(mu, sigma) of the weight and of the bias, sigma = softplus(rho)."""
         return [(self.weight_mu, F.softplus(self.weight_rho)), (self.bias_mu, F.softplus(self.bias_rho))]
 
+    def draw_noise(self, num_draws: int, device=None):
+        """Standard-normal noise for `num_draws` draws of the weight [N, in, out] and of the bias [N, 1, out]."""
+        return (
+            torch.randn((num_draws,) + self.weight_mu.shape, device=device),
+            torch.randn((num_draws, 1) + self.bias_mu.shape, device=device),
+        )
+
     def forward(self, x: torch.Tensor, num_draws: int) -> torch.Tensor:
         """x: [B, in] (shared by all draws) or [N, B, in]; returns [N, B, out]."""
         (weight_mu, weight_sigma), (bias_mu, bias_sigma) = self.mu_sigma()
-        weight = torch.addcmul(weight_mu, weight_sigma, torch.randn((num_draws,) + weight_mu.shape, device=x.device))
-        bias = torch.addcmul(bias_mu, bias_sigma, torch.randn((num_draws, 1) + bias_mu.shape, device=x.device))
+        weight_eps, bias_eps = self.draw_noise(num_draws, x.device) if self.noise is None else self.noise
+        weight = torch.addcmul(weight_mu, weight_sigma, weight_eps)
+        bias = torch.addcmul(bias_mu, bias_sigma, bias_eps)
         if x.dim() == 2:
             x = x.expand(num_draws, *x.shape)
         return torch.baddbmm(bias, x, weight)
@@ -489,6 +509,27 @@ class BNNActor(nn.Module):
 
     def bayesian_layers(self):
         return [layer for layer in self.layers if isinstance(layer, BayesianLinear)]
+
+    def sigma_parameters(self):
+        """Every rho (sigma = softplus(rho)): the optimiser gives them their own group."""
+        return [p for layer in self.bayesian_layers() for p in (layer.weight_rho, layer.bias_rho)]
+
+    def draw_noise(self, num_draws: int, device=None):
+        """The noise of `num_draws` functions, one (weight, bias) pair per Bayesian layer."""
+        return [layer.draw_noise(num_draws, device) for layer in self.bayesian_layers()]
+
+    @contextlib.contextmanager
+    def fixed_noise(self, noise):
+        """Within the block every pass draws its functions from `noise` (from `draw_noise`), so that
+        two actors given the same noise make paired functions theta_i and theta_old,i from one eps_i."""
+        layers = self.bayesian_layers()
+        for layer, eps in zip(layers, noise):
+            layer.noise = eps
+        try:
+            yield
+        finally:
+            for layer in layers:
+                layer.noise = None
 
 
 class Agent(nn.Module):
@@ -774,11 +815,13 @@ def functional_regulariser(agent, old_actor, critics, critic_optimizer, ms: Meas
     """The regulariser of eq. (12) on the iteration's measurement set,
     alpha1 W[q_old || q]^2 + alpha2 W[q || p0]^2 + alpha3 W_Y, and the optional entropy hinge.
     Each critic first takes `critic_steps` steps on detached draws; each W is then its dual gap on
-    fresh draws, q's reparameterised, through which the actor gets its gradient. An estimate below 0
-    is sampling noise, and squared it would push q away from its target, so each W is clamped at 0.
-    `critics` is None when every alpha is 0. Returns the regulariser and its logged terms."""
+    fresh draws, q's reparameterised, through which the actor gets its gradient. A squared W's
+    estimate below 0 is sampling noise, and squared it would push q away from its target, so it is
+    clamped at 0 before squaring. W_Y is not: for a BNN it is zero in expectation, and a clamped
+    zero-mean estimate has a gradient that shrinks sigma. `critics` is None when every alpha is 0.
+    Returns the regulariser, its logged terms, and each coefficient-weighted part for the gradient norms."""
     num = args.num_function_samples
-    loss, terms = torch.zeros((), device=ms.states.device), {}
+    loss, terms, parts = torch.zeros((), device=ms.states.device), {}, {}
     f = agent.actor(ms.states, num)
     if critics is not None:
         width = critics.mask.shape[1]
@@ -787,22 +830,33 @@ def functional_regulariser(agent, old_actor, critics, critic_optimizer, ms: Meas
         _, penalty = train_critics(critics, critic_optimizer, x, y, args.critic_steps)
         w = dual_gap(critics, *critic_samples(f, agent, old_actor, ms, critics.names, width))
         for k, name in enumerate(critics.names):
-            power = 1 if name == "marginal" else 2  # eq. (12) squares the W of q_old and of p0, not W_Y
-            loss = loss + getattr(args, f"alpha_{name}") * w[k].clamp(min=0) ** power
+            # eq. (12) squares the W of q_old and of p0, not W_Y
+            parts[f"w_{name}"] = getattr(args, f"alpha_{name}") * (w[k] if name == "marginal" else w[k].clamp(min=0) ** 2)
+            loss = loss + parts[f"w_{name}"]
             terms[f"w_{name}"] = w[k].detach()
             terms[f"gradient_penalty_{name}"] = penalty[k]
     if args.entropy_hinge_coef > 0:
         terms["entropy_hinge"] = entropy_hinge(f, args.gp_variance + args.gp_jitter, args.entropy_rho)
-        loss = loss + args.entropy_hinge_coef * terms["entropy_hinge"]
-    return loss, terms
+        parts["entropy_hinge"] = args.entropy_hinge_coef * terms["entropy_hinge"]
+        loss = loss + parts["entropy_hinge"]
+    return loss, terms, parts
 
 
-def ppo_loss(agent, obs, actions, logprobs, advantages, returns, values, args):
+def ppo_loss(agent, obs, actions, logprobs, advantages, returns, values, args, old_agent=None):
     """The clipped PPO loss (Schulman et al. 2017, eq. 7) averaged over `num_function_samples`
     reparameterised weight draws (paper eq. 18), the ratio of draw i being varpi(a|s; theta_i) /
-    pi_old(a|s), with clipped value loss and entropy bonus, on one minibatch of normalised
+    pi_old(a|s) (`--ratio mixture`, `logprobs`) or / varpi(a|s; theta_old,i), theta_old,i drawn from
+    `old_agent` with theta_i's noise (`--ratio paired`), with clipped value loss and entropy bonus, on one minibatch of normalised
     observations: -E_q[J^PPO] of eq. (12). Returns the loss and its logged terms."""
-    newlogprob, entropy = agent.draw_log_probs(obs, actions, args.num_function_samples)
+    if args.ratio == "paired":
+        # theta_i and theta_old,i from the same eps_i: each function against its own old self
+        noise = agent.actor.draw_noise(args.num_function_samples, obs.device)
+        with torch.no_grad(), old_agent.actor.fixed_noise(noise):
+            logprobs, _ = old_agent.draw_log_probs(obs, actions, args.num_function_samples)
+        with agent.actor.fixed_noise(noise):
+            newlogprob, entropy = agent.draw_log_probs(obs, actions, args.num_function_samples)
+    else:
+        newlogprob, entropy = agent.draw_log_probs(obs, actions, args.num_function_samples)
     newvalue = agent.get_value(obs)
     logratio = newlogprob - logprobs
     ratio = logratio.exp()
@@ -822,7 +876,9 @@ def ppo_loss(agent, obs, actions, logprobs, advantages, returns, values, args):
     entropy_loss = entropy.mean()
     loss = pg_loss - args.ent_coef * entropy_loss + args.vf_coef * v_loss
     terms = dict(policy_loss=pg_loss, value_loss=v_loss, entropy=entropy_loss)
-    return loss, terms, dict(old_approx_kl=old_approx_kl, approx_kl=approx_kl, clipfrac=clipfrac)
+    # the part of the loss that acts on the actor, for the gradient norms
+    parts = dict(surrogate=pg_loss - args.ent_coef * entropy_loss)
+    return loss, terms, dict(old_approx_kl=old_approx_kl, approx_kl=approx_kl, clipfrac=clipfrac, parts=parts)
 
 
 def function_spread(agent, obs, num_draws: int) -> float:
@@ -834,6 +890,34 @@ def function_spread(agent, obs, num_draws: int) -> float:
 def mean_weight_sigma(actor: BNNActor) -> float:
     """The mean sigma over all Bayesian weights and biases."""
     return torch.cat([sigma.flatten() for layer in actor.bayesian_layers() for _, sigma in layer.mu_sigma()]).mean().item()
+
+
+def log_sigma_std(actor: BNNActor) -> float:
+    """How far the posterior has learned which weights matter: the std of log sigma across the weights
+    and biases of each Bayesian layer about that layer's mean, pooled over layers. Zero at the start
+    (every sigma of a layer starts equal), growing as the sigmas of a layer come to differ."""
+    centred = []
+    for layer in actor.bayesian_layers():
+        log_sigma = torch.cat([sigma.flatten() for _, sigma in layer.mu_sigma()]).log()
+        centred.append(log_sigma - log_sigma.mean())
+    return torch.cat(centred).square().mean().sqrt().item()
+
+
+def actor_grad_norms(agent, parts: dict) -> dict:
+    """For each named part of the loss (the surrogate, each coefficient-weighted regulariser), the norm
+    of its gradient on all the actor's parameters, `grad_norm/<part>`, and on the rhos alone,
+    `grad_norm_sigma/<part>`: whether, and how hard, each term acts on q."""
+    params, sigmas = agent.actor_parameters(), {id(p) for p in agent.actor.sigma_parameters()}
+    norms = {}
+    for name, part in parts.items():
+        if not part.requires_grad:
+            norms[f"grad_norm/{name}"] = norms[f"grad_norm_sigma/{name}"] = 0.0
+            continue
+        grads = torch.autograd.grad(part, params, retain_graph=True, allow_unused=True)
+        squares = [(g.square().sum().item(), id(p) in sigmas) for p, g in zip(params, grads) if g is not None]
+        norms[f"grad_norm/{name}"] = math.sqrt(sum(s for s, _ in squares))
+        norms[f"grad_norm_sigma/{name}"] = math.sqrt(sum(s for s, is_sigma in squares if is_sigma))
+    return norms
 
 
 # ----------------------------------------------------------------------------------------------
@@ -940,10 +1024,13 @@ def main(args: Args):
     envs = make_vec_env(args, run_name, args.seed, args.num_envs)
     obs_dim = envs.single_observation_space.shape[0]
     agent = Agent(obs_dim, envs.single_action_space, args.norm_obs, args.bnn_layers, args.sigma_init).to(device)
+    # Every rho in a group of its own, with its own learning rate and an eps far below its gradients.
+    sigma_ids = {id(p) for p in agent.actor.sigma_parameters()}
     optimizer = optim.Adam(
         [
-            dict(params=agent.actor_parameters(), lr=args.learning_rate_actor),
+            dict(params=[p for p in agent.actor_parameters() if id(p) not in sigma_ids], lr=args.learning_rate_actor),
             dict(params=agent.critic_parameters(), lr=args.learning_rate_critic),
+            dict(params=agent.actor.sigma_parameters(), lr=args.learning_rate_sigma, eps=1e-8),
         ],
         eps=1e-5,
         fused=True,
@@ -1031,6 +1118,7 @@ def main(args: Args):
             b_actions = actions.reshape((-1,) + envs.single_action_space.shape)
             with torch.no_grad():  # q_old: the variational parameters as the update begins
                 b_logprobs = mixture_log_prob(agent, b_obs, b_actions, args.num_function_samples)
+            old_agent = copy.deepcopy(agent) if args.ratio == "paired" else None
             b_advantages = advantages.reshape(-1)
             b_returns = returns.reshape(-1)
             b_values = values.reshape(-1)
@@ -1048,12 +1136,18 @@ def main(args: Args):
                 for start in range(0, batch_size, minibatch_size):
                     mb = b_inds[start : start + minibatch_size]
                     loss, terms, stats = ppo_loss(
-                        agent, b_obs[mb], b_actions[mb], b_logprobs[mb], b_advantages[mb], b_returns[mb], b_values[mb], args
+                        agent, b_obs[mb], b_actions[mb], b_logprobs[mb], b_advantages[mb], b_returns[mb], b_values[mb], args,
+                        old_agent,
                     )
                     if regularised and ((epoch * batch_size + start) // minibatch_size) % args.regularise_every == 0:
-                        reg_loss, reg_terms = functional_regulariser(agent, old_actor, critics, critic_optimizer, ms, args)
+                        reg_loss, reg_terms, reg_parts = functional_regulariser(agent, old_actor, critics, critic_optimizer, ms, args)
                         loss = loss + reg_loss
                         terms.update(reg_terms)
+                        stats["parts"].update(reg_parts)
+                    # Once per update, on its last minibatch (q has moved from q_old by then): which term
+                    # acts on q, and how hard. With --target-kl any epoch may be the last, so each epoch's is.
+                    if start + minibatch_size >= batch_size and (epoch == args.update_epochs - 1 or args.target_kl is not None):
+                        grad_norms = actor_grad_norms(agent, stats["parts"])
                     for name, value in terms.items():
                         if not torch.isfinite(value):
                             save_model(model_path, agent, args)
@@ -1082,8 +1176,11 @@ def main(args: Args):
             writer.add_scalar("losses/clipfrac", np.mean(clipfracs), global_step)
             writer.add_scalar("losses/explained_variance", explained_var, global_step)
             writer.add_scalar("charts/SPS", sps, global_step)
+            for name, value in grad_norms.items():
+                writer.add_scalar(name, value, global_step)
             with torch.no_grad():
                 writer.add_scalar("charts/mean_weight_sigma", mean_weight_sigma(agent.actor), global_step)
+                writer.add_scalar("charts/log_sigma_std", log_sigma_std(agent.actor), global_step)
                 # a spread needs two draws, whatever --num-function-samples is
                 spread = function_spread(agent, b_obs, max(2, args.num_function_samples))
                 writer.add_scalar("charts/function_spread", spread, global_step)

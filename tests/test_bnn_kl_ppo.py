@@ -1,6 +1,7 @@
 """Specifications of bnn_kl_ppo.py: the weight-space divergences, the mixture policy, the reduction to
 PPO with every weight sigma at zero, the gradient paths, smoke trainings, saving/loading, bad input."""
 
+import copy
 import glob
 import json
 import math
@@ -82,28 +83,47 @@ def test_gaussian_w2_summed_is_the_frechet_formula_of_appendix_g1():
 
 
 @pytest.mark.parametrize("kind", ["kl", "w2"])
-def test_weight_divergence_is_a_mean_over_every_bayesian_weight_and_zero_at_the_prior(kind):
+def test_weight_divergence_is_in_elbo_units_with_a_per_layer_prior_and_zero_at_the_prior(kind):
+    """Summed over every Bayesian weight and divided by the update's transitions; each layer's prior is
+    N(0, prior_sigma^2 / fan-in). The first Bayesian layer here has fan-in 4, the second 64."""
     agent, obs_dim, action_space = bnn_agent("CartPole-v1", bnn_layers=2, sigma_init=0.05)
     per_weight = {"kl": bnn_kl_ppo.gaussian_kl, "w2": bnn_kl_ppo.gaussian_w2}[kind]
-    layers = agent.actor.layers
-    tensors = [(l.weight_mu, l.weight_rho) for l in layers[1:]] + [(l.bias_mu, l.bias_rho) for l in layers[1:]]
-    expected = torch.cat([per_weight(mu, torch.nn.functional.softplus(rho), 0.8).flatten() for mu, rho in tensors])
+    layers = agent.actor.layers[1:]
+    assert [l.fan_in for l in layers] == [64, 64]
+    tensors = [(l.weight_mu, l.weight_rho, l.fan_in) for l in layers] + [(l.bias_mu, l.bias_rho, l.fan_in) for l in layers]
+    expected = torch.cat(
+        [per_weight(mu, torch.nn.functional.softplus(rho), 0.8 / math.sqrt(n)).flatten() for mu, rho, n in tensors]
+    )
     assert expected.numel() == 64 * 64 + 64 + 64 * 2 + 2  # the last two layers, weights and biases
-    torch.testing.assert_close(bnn_kl_ppo.weight_divergence(agent.actor, kind, 0.8), expected.mean())
+    torch.testing.assert_close(bnn_kl_ppo.weight_divergence(agent.actor, kind, 0.8, 500), expected.sum() / 500)
+    agent3, _, _ = bnn_agent("CartPole-v1", bnn_layers=3, sigma_init=0.05)
     with torch.no_grad():
-        for mu, rho in tensors:
-            mu.zero_()
-            rho.fill_(math.log(math.expm1(0.8)))
-    assert abs(bnn_kl_ppo.weight_divergence(agent.actor, kind, 0.8).item()) < 1e-6
+        for layer in agent3.actor.bayesian_layers():
+            for mu, rho in ((layer.weight_mu, layer.weight_rho), (layer.bias_mu, layer.bias_rho)):
+                mu.zero_()
+                rho.fill_(math.log(math.expm1(0.8 / math.sqrt(layer.fan_in))))
+    assert [l.fan_in for l in agent3.actor.bayesian_layers()] == [4, 64, 64]
+    assert abs(bnn_kl_ppo.weight_divergence(agent3.actor, kind, 0.8, 500).item()) < 1e-6
 
 
 # ------------------------------------------------------------------------------------------------
 # The mixture policy and the surrogate
 # ------------------------------------------------------------------------------------------------
-def test_sigma_init_and_the_logged_mean_weight_sigma():
-    agent, _, _ = bnn_agent("Hopper-v4", bnn_layers=2, sigma_init=0.03)
-    assert sum(isinstance(l, bnn_kl_ppo.BayesianLinear) for l in agent.actor.layers) == 2
-    assert bnn_kl_ppo.mean_weight_sigma(agent.actor) == pytest.approx(0.03, rel=1e-5)
+def test_sigma_init_is_a_fraction_of_each_layers_prior_scale_and_the_logged_sigma_scalars():
+    agent, _, _ = bnn_agent("CartPole-v1", bnn_layers=3, sigma_init=0.4)
+    assert sum(isinstance(l, bnn_kl_ppo.BayesianLinear) for l in agent.actor.layers) == 3
+    for layer, fan_in in zip(agent.actor.bayesian_layers(), [4, 64, 64]):
+        for _, sigma in layer.mu_sigma():
+            torch.testing.assert_close(sigma, torch.full_like(sigma, 0.4 / math.sqrt(fan_in)))
+    n = [4 * 64 + 64, 64 * 64 + 64, 64 * 2 + 2]
+    expected = (n[0] * 0.4 / 2 + (n[1] + n[2]) * 0.4 / 8) / sum(n)
+    assert bnn_kl_ppo.mean_weight_sigma(agent.actor) == pytest.approx(expected, rel=1e-5)
+    # every sigma of a layer equal: no spread of log sigma yet, though the layers differ
+    assert bnn_kl_ppo.log_sigma_std(agent.actor) < 1e-6
+    with torch.no_grad():
+        layer = agent.actor.bayesian_layers()[1]
+        layer.weight_rho.copy_(torch.log(torch.expm1(torch.rand_like(layer.weight_rho) * 0.2 + 0.01)))
+    assert bnn_kl_ppo.log_sigma_std(agent.actor) > 0.1
 
 
 @pytest.mark.parametrize("env_id, bnn_layers", [("CartPole-v1", 3), ("Hopper-v4", 2)])
@@ -144,7 +164,9 @@ def test_continuous_mixture_density_integrates_to_one():
 
 def test_surrogate_is_the_clipped_objective_averaged_over_draws_with_per_draw_ratios():
     agent, obs_dim, action_space = bnn_agent("CartPole-v1", bnn_layers=3, sigma_init=0.3)
-    args = bnn_kl_ppo.resolve_args(bnn_kl_ppo.Args(env_id="CartPole-v1", divergence="none", num_function_samples=6))
+    args = bnn_kl_ppo.resolve_args(
+        bnn_kl_ppo.Args(env_id="CartPole-v1", divergence="none", num_function_samples=6, ratio="mixture")
+    )
     obs, actions, logprobs, advantages, returns, values = random_batch(obs_dim, action_space)
     torch.manual_seed(3)
     _, terms, _ = bnn_kl_ppo.ppo_loss(agent, obs, actions, logprobs, advantages, returns, values, args)
@@ -195,7 +217,7 @@ def test_with_every_sigma_zero_the_loss_is_ppos(env_id, bnn_layers):
                 target.load_state_dict(source.state_dict())
     assert bnn_kl_ppo.mean_weight_sigma(agent.actor) == 0.0
     ppo_args = ppo.resolve_args(ppo.Args(env_id=env_id))
-    bnn_args = bnn_kl_ppo.resolve_args(bnn_kl_ppo.Args(env_id=env_id, divergence="none"))
+    bnn_args = bnn_kl_ppo.resolve_args(bnn_kl_ppo.Args(env_id=env_id, divergence="none", ratio="mixture"))
     obs, actions, _, advantages, returns, values = random_batch(obs_dim, action_space)
     with torch.no_grad():
         _, ref_logprob, _, _ = reference.get_action_and_value(obs, actions)
@@ -215,12 +237,12 @@ def test_with_every_sigma_zero_the_loss_is_ppos(env_id, bnn_layers):
 # ------------------------------------------------------------------------------------------------
 # Gradients
 # ------------------------------------------------------------------------------------------------
-@pytest.mark.parametrize("env_id, divergence", [("CartPole-v1", "kl"), ("Hopper-v4", "w2")])
-def test_the_gradient_reaches_every_mu_and_rho(env_id, divergence):
+@pytest.mark.parametrize("env_id, divergence, ratio", [("CartPole-v1", "kl", "paired"), ("Hopper-v4", "w2", "mixture")])
+def test_the_gradient_reaches_every_mu_and_rho(env_id, divergence, ratio):
     torch.manual_seed(0)
     agent, obs_dim, action_space = bnn_agent(env_id, bnn_layers=3)
-    args = bnn_kl_ppo.resolve_args(bnn_kl_ppo.Args(env_id=env_id, divergence=divergence))
-    loss, terms, _ = bnn_kl_ppo.ppo_loss(agent, *random_batch(obs_dim, action_space), args)
+    args = bnn_kl_ppo.resolve_args(bnn_kl_ppo.Args(env_id=env_id, divergence=divergence, ratio=ratio))
+    loss, terms, _ = bnn_kl_ppo.ppo_loss(agent, *random_batch(obs_dim, action_space), args, copy.deepcopy(agent))
     assert terms["divergence"] > 0
     loss.backward()
     names = [name for name, _ in agent.actor.named_parameters()]
@@ -235,15 +257,124 @@ def test_minimising_the_divergence_alone_shrinks_sigma_towards_a_small_prior_but
     agent, _, _ = bnn_agent("CartPole-v1", bnn_layers=2, sigma_init=0.5)
     prior_sigma = 1e-3  # far below the start: an unconstrained sigma would step through zero
     optimizer = torch.optim.Adam(agent.actor.parameters(), lr=0.05)
-    start = bnn_kl_ppo.weight_divergence(agent.actor, kind, prior_sigma).item()
+    start = bnn_kl_ppo.weight_divergence(agent.actor, kind, prior_sigma, 1).item()
     for _ in range(400):
         optimizer.zero_grad()
-        bnn_kl_ppo.weight_divergence(agent.actor, kind, prior_sigma).backward()
+        bnn_kl_ppo.weight_divergence(agent.actor, kind, prior_sigma, 1).backward()
         optimizer.step()
         sigmas = [s for layer in agent.actor.bayesian_layers() for _, s in layer.mu_sigma()]
         assert all((s > 0).all() for s in sigmas)
-    assert bnn_kl_ppo.weight_divergence(agent.actor, kind, prior_sigma).item() < start
-    assert bnn_kl_ppo.mean_weight_sigma(agent.actor) < 0.1
+    assert bnn_kl_ppo.weight_divergence(agent.actor, kind, prior_sigma, 1).item() < start
+    assert bnn_kl_ppo.mean_weight_sigma(agent.actor) < 0.01
+
+
+def actor_grads(agent, loss):
+    return torch.cat([g.flatten() for g in torch.autograd.grad(loss, agent.actor_parameters(), retain_graph=True)])
+
+
+@pytest.mark.parametrize("ratio", ["mixture", "paired"])
+@pytest.mark.parametrize("divergence", ["kl", "w2"])
+def test_the_loss_gradient_is_the_surrogates_plus_coefficient_times_the_divergences(divergence, ratio):
+    """Term by term: the same draws with the divergence off give the surrogate's gradient, and the
+    difference is div_coef times the gradient of the divergence computed on its own."""
+    torch.manual_seed(0)
+    agent, obs_dim, action_space = bnn_agent("CartPole-v1", bnn_layers=3, sigma_init=0.5)
+    batch = random_batch(obs_dim, action_space)
+    old = copy.deepcopy(agent)
+    args = bnn_kl_ppo.resolve_args(bnn_kl_ppo.Args(env_id="CartPole-v1", divergence=divergence, div_coef=3.0, ratio=ratio))
+    off = bnn_kl_ppo.resolve_args(bnn_kl_ppo.Args(env_id="CartPole-v1", divergence="none", ratio=ratio))
+    torch.manual_seed(1)
+    loss, _, stats = bnn_kl_ppo.ppo_loss(agent, *batch, args, old)
+    torch.manual_seed(1)
+    loss_off, _, _ = bnn_kl_ppo.ppo_loss(agent, *batch, off, old)
+    divergence_alone = bnn_kl_ppo.weight_divergence(agent.actor, divergence, args.prior_sigma, args.num_envs * args.num_steps)
+    expected = actor_grads(agent, divergence_alone) * 3.0
+    assert expected.norm() > 1e-3 * actor_grads(agent, loss_off).norm()  # the term is not negligible here
+    torch.testing.assert_close(actor_grads(agent, loss) - actor_grads(agent, loss_off), expected, rtol=1e-4, atol=1e-7)
+    # the logged parts are the same terms
+    torch.testing.assert_close(actor_grads(agent, stats["parts"][divergence]), expected, rtol=1e-5, atol=1e-8)
+    norms = bnn_kl_ppo.actor_grad_norms(agent, stats["parts"])
+    assert norms[f"grad_norm/{divergence}"] == pytest.approx(expected.norm().item(), rel=1e-4)
+
+
+@pytest.mark.parametrize("ratio", ["mixture", "paired"])
+def test_rho_gets_a_gradient_from_the_surrogate_alone(ratio):
+    """Every regulariser off, the entropy bonus too: the clipped surrogate itself reaches every rho."""
+    torch.manual_seed(0)
+    agent, obs_dim, action_space = bnn_agent("CartPole-v1", bnn_layers=3, sigma_init=0.5)
+    args = bnn_kl_ppo.resolve_args(bnn_kl_ppo.Args(env_id="CartPole-v1", divergence="none", ent_coef=0.0, ratio=ratio))
+    obs, actions, logprobs, advantages, returns, values = random_batch(obs_dim, action_space)
+    old = copy.deepcopy(agent)
+    with torch.no_grad():  # q_old a step away, so that the paired ratio is not 1 everywhere
+        for p in old.actor.parameters():
+            p.add_(torch.randn_like(p) * 0.05)
+    _, terms, _ = bnn_kl_ppo.ppo_loss(agent, obs, actions, logprobs, advantages, returns, values, args, old)
+    grads = torch.autograd.grad(terms["policy_loss"], agent.actor.sigma_parameters())
+    assert len(grads) == 6
+    for g in grads:
+        assert torch.isfinite(g).all() and g.abs().mean() > 1e-7
+
+
+def test_the_paired_ratio_is_one_at_the_updates_start_and_pairs_each_draw_with_its_old_self():
+    torch.manual_seed(0)
+    agent, obs_dim, action_space = bnn_agent("CartPole-v1", bnn_layers=3, sigma_init=1.0)
+    args = bnn_kl_ppo.resolve_args(bnn_kl_ppo.Args(env_id="CartPole-v1", divergence="none", num_function_samples=5))
+    assert args.ratio == "paired"
+    obs, actions, logprobs, advantages, returns, values = random_batch(obs_dim, action_space)
+    _, _, stats = bnn_kl_ppo.ppo_loss(agent, obs, actions, logprobs, advantages, returns, values, args, copy.deepcopy(agent))
+    assert stats["clipfrac"] == 0 and abs(stats["approx_kl"]) < 1e-7
+    old = copy.deepcopy(agent)
+    with torch.no_grad():
+        for p in agent.actor.parameters():
+            p.add_(torch.randn_like(p) * 0.05)
+    torch.manual_seed(4)
+    _, terms, _ = bnn_kl_ppo.ppo_loss(agent, obs, actions, logprobs, advantages, returns, values, args, old)
+    torch.manual_seed(4)
+    noise = agent.actor.draw_noise(5)
+    with torch.no_grad(), agent.actor.fixed_noise(noise):
+        new, _ = agent.draw_log_probs(obs, actions, 5)
+    with torch.no_grad(), old.actor.fixed_noise(noise):
+        before, _ = old.draw_log_probs(obs, actions, 5)
+    ratio = (new - before).exp()
+    adv = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+    expected = torch.max(-adv * ratio, -adv * ratio.clamp(0.8, 1.2)).mean()
+    torch.testing.assert_close(terms["policy_loss"], expected)
+
+
+def sigma_optimizer(agent, args):
+    """The actor's part of the optimiser main builds: every rho in its own group."""
+    sigma_ids = {id(p) for p in agent.actor.sigma_parameters()}
+    return torch.optim.Adam(
+        [
+            dict(params=[p for p in agent.actor_parameters() if id(p) not in sigma_ids], lr=args.learning_rate_actor),
+            dict(params=agent.actor.sigma_parameters(), lr=args.learning_rate_sigma, eps=1e-8),
+        ],
+        eps=1e-5,
+    )
+
+
+def layer_log_sigmas(actor):
+    return torch.tensor([torch.cat([s.flatten() for _, s in l.mu_sigma()]).log().mean().item() for l in actor.bayesian_layers()])
+
+
+@pytest.mark.parametrize("kind", ["kl", "w2"])
+@pytest.mark.parametrize("prior_sigma", [2.0, 0.1])
+def test_the_divergence_alone_moves_sigma_towards_a_wider_or_a_narrower_prior(kind, prior_sigma):
+    """Surrogate off, the divergence in its ELBO units at the CartPole batch size, the default optimiser
+    settings: within 600 steps each layer's log sigma closes at least half its gap to the prior's
+    (sigma starts at 0.5 of the prior scale; the priors are 4x wider and 5x narrower than that)."""
+    torch.manual_seed(0)
+    agent, _, _ = bnn_agent("CartPole-v1", bnn_layers=3, sigma_init=0.5)
+    args = bnn_kl_ppo.resolve_args(bnn_kl_ppo.Args(env_id="CartPole-v1", divergence=kind, prior_sigma=prior_sigma))
+    target = torch.tensor([math.log(prior_sigma / math.sqrt(l.fan_in)) for l in agent.actor.bayesian_layers()])
+    gap = target - layer_log_sigmas(agent.actor)
+    optimizer = sigma_optimizer(agent, args)
+    for _ in range(600):
+        optimizer.zero_grad()
+        (args.div_coef * bnn_kl_ppo.weight_divergence(agent.actor, kind, prior_sigma, args.num_envs * args.num_steps)).backward()
+        optimizer.step()
+    moved = layer_log_sigmas(agent.actor) - (target - gap)
+    assert (moved / gap > 0.5).all(), (moved, gap)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -257,13 +388,17 @@ def test_smoke_training_logs_the_bnn_scalars(env_id, divergence, tmp_path, monke
     (run_dir,) = glob.glob("runs/*")
     logged = scalar_tags(run_dir)
     assert len(logged["charts/episodic_return"]) > 0
-    for tag in ("losses/policy_loss", "losses/approx_kl", "charts/mean_weight_sigma", "charts/function_spread"):
+    tags = ("losses/policy_loss", "losses/approx_kl", "charts/mean_weight_sigma", "charts/log_sigma_std",
+            "charts/function_spread", "grad_norm/surrogate", "grad_norm_sigma/surrogate")
+    for tag in tags:
         assert len(logged[tag]) == 2, tag
     assert all(v > 0 for v in logged["charts/mean_weight_sigma"] + logged["charts/function_spread"])
+    assert all(v > 0 for v in logged["grad_norm/surrogate"] + logged["grad_norm_sigma/surrogate"])
     if divergence == "none":
-        assert "losses/divergence" not in logged
+        assert "losses/divergence" not in logged and not any(t.endswith(("/kl", "/w2")) for t in logged)
     else:
         assert len(logged["losses/divergence"]) == 2 and all(v > 0 for v in logged["losses/divergence"])
+        assert all(v > 0 for v in logged[f"grad_norm/{divergence}"] + logged[f"grad_norm_sigma/{divergence}"])
 
 
 def test_a_saved_model_loads_and_evaluates_and_a_ppo_model_is_refused(tmp_path, monkeypatch, capsys):

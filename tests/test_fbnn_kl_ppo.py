@@ -1,6 +1,7 @@
 """Specifications of fbnn_kl_ppo.py: the spectral Stein gradient estimator, the functional-KL
 surrogate's gradient, the measurement sets, the reduction to PPO, smoke trainings and input checks."""
 
+import copy
 import glob
 import math
 
@@ -44,6 +45,21 @@ def test_ssge_estimates_the_score_of_a_gaussian(d, bound):
         assert 1 <= int(num_kept) <= 100
         cosines.append(cosine(estimate, score(x)))
     assert np.mean(cosines) > bound, cosines
+
+
+def test_ssge_with_the_operating_draw_count_has_the_scores_direction_and_magnitude_at_d64():
+    """|S| = 64 points, --kl-function-samples draws (the default): mean cosine over five sample sets
+    above 0.8, and the estimate's norm within 30 % of the exact score's."""
+    n = fbnn_kl_ppo.Args().kl_function_samples
+    cosines, ratios = [], []
+    for seed in range(5):
+        x, score = gaussian_samples(64, n, seed)
+        estimate, _ = fbnn_kl_ppo.ssge_score(x)
+        exact = score(x)
+        cosines.append(cosine(estimate, exact))
+        ratios.append(float(estimate.norm() / exact.norm()))
+    assert np.mean(cosines) > 0.8, cosines
+    assert 0.7 <= np.mean(ratios) <= 1.3, ratios
 
 
 def test_ssge_keeps_the_largest_eigenpairs(monkeypatch):
@@ -157,7 +173,7 @@ def test_measurement_sets_follow_the_shifted_capped_geometric():
 def test_zero_sigma_and_no_kl_is_ppo(env_id):
     """All weight sigmas at 0 and --kl-coef 0: the same loss, terms and gradients as ppo.py on the
     same batch and weights (BayesianLinear stores its weights transposed, [in, out])."""
-    args = fbnn_kl_ppo.resolve_args(fbnn_kl_ppo.Args(env_id=env_id, kl_coef=0.0))
+    args = fbnn_kl_ppo.resolve_args(fbnn_kl_ppo.Args(env_id=env_id, kl_coef=0.0, ratio="mixture"))
     ppo_args = ppo.resolve_args(ppo.Args(env_id=env_id))
     env = gym.make(env_id)
     obs_dim, space = env.observation_space.shape[0], env.action_space
@@ -199,6 +215,92 @@ def test_zero_sigma_and_no_kl_is_ppo(env_id):
         torch.testing.assert_close(layer.bias_mu.grad, linear.bias.grad)
 
 
+def cartpole_agent(sigma_init=0.5):
+    env = gym.make("CartPole-v1")
+    obs_dim, space = env.observation_space.shape[0], env.action_space
+    env.close()
+    return fbnn_kl_ppo.Agent(obs_dim, space, False, 3, sigma_init), obs_dim
+
+
+def random_batch(obs_dim, n=64):
+    return (torch.randn(n, obs_dim), torch.randint(0, 2, (n,)), torch.randn(n) * 0.3 - 0.7, torch.randn(n),
+            torch.randn(n), torch.randn(n))
+
+
+def actor_grads(agent, loss):
+    return torch.cat([g.flatten() for g in torch.autograd.grad(loss, agent.actor_parameters(), retain_graph=True)])
+
+
+@pytest.mark.parametrize("ratio", ["mixture", "paired"])
+def test_the_loss_gradient_is_the_surrogates_plus_coefficient_times_the_functional_kls(ratio):
+    """The same draws with --kl-coef 0 give the surrogate's gradient; the difference is kl_coef times
+    the gradient of the functional-KL surrogate on --kl-function-samples draws of their own on S."""
+    torch.manual_seed(0)
+    agent, obs_dim = cartpole_agent()
+    old = copy.deepcopy(agent)
+    batch, ms = random_batch(obs_dim), torch.randn(40, obs_dim)
+    args = fbnn_kl_ppo.resolve_args(fbnn_kl_ppo.Args(env_id="CartPole-v1", kl_coef=0.05, ratio=ratio, kl_function_samples=64))
+    off = fbnn_kl_ppo.resolve_args(fbnn_kl_ppo.Args(env_id="CartPole-v1", kl_coef=0.0, ratio=ratio))
+    torch.manual_seed(1)
+    loss, _, stats = fbnn_kl_ppo.ppo_loss(agent, *batch, args, ms, old)
+    torch.manual_seed(1)
+    loss_off, _, _ = fbnn_kl_ppo.ppo_loss(agent, *batch, off, None, old)
+    torch.manual_seed(1)
+    agent.actor.draw_noise(args.num_function_samples)  # the surrogate's draws come first
+    f = agent.actor(ms, 64)
+    chol = fbnn_kl_ppo.gp_prior_cholesky(ms, args.gp_lengthscale, args.gp_variance, args.gp_jitter)
+    kl_surrogate, _ = fbnn_kl_ppo.functional_kl_surrogate(f.permute(2, 0, 1), chol, None, args.ssge_eig_ratio)
+    expected = 0.05 * actor_grads(agent, kl_surrogate)
+    assert expected.norm() > 1e-3 * actor_grads(agent, loss_off).norm()
+    torch.testing.assert_close(actor_grads(agent, loss) - actor_grads(agent, loss_off), expected, rtol=1e-4, atol=1e-7)
+    torch.testing.assert_close(actor_grads(agent, stats["parts"]["functional_kl"]), expected, rtol=1e-4, atol=1e-7)
+
+
+@pytest.mark.parametrize("ratio", ["mixture", "paired"])
+def test_rho_gets_a_gradient_from_the_surrogate_alone(ratio):
+    torch.manual_seed(0)
+    agent, obs_dim = cartpole_agent()
+    old = copy.deepcopy(agent)
+    with torch.no_grad():
+        for p in old.actor.parameters():
+            p.add_(torch.randn_like(p) * 0.05)
+    args = fbnn_kl_ppo.resolve_args(fbnn_kl_ppo.Args(env_id="CartPole-v1", kl_coef=0.0, ent_coef=0.0, ratio=ratio))
+    _, terms, _ = fbnn_kl_ppo.ppo_loss(agent, *random_batch(obs_dim), args, None, old)
+    for g in torch.autograd.grad(terms["policy_loss"], agent.actor.sigma_parameters()):
+        assert torch.isfinite(g).all() and g.abs().mean() > 1e-7
+
+
+@pytest.mark.parametrize("gp_variance, direction", [(1.0, "up"), (1e-4, "down")])
+def test_the_functional_kl_alone_moves_the_function_spread_towards_the_gp_priors(gp_variance, direction):
+    """Surrogate off, the optimiser's settings of main (every rho in its own group): within 300 steps
+    the spread of f on S rises at least 1.5x towards a GP prior of std 1, or falls at least 1.5x
+    towards one of std 0.01 (it starts near 0.15)."""
+    torch.manual_seed(0)
+    agent, obs_dim = cartpole_agent()
+    args = fbnn_kl_ppo.resolve_args(fbnn_kl_ppo.Args(env_id="CartPole-v1", gp_variance=gp_variance))
+    ms = torch.randn(64, obs_dim)
+    chol = fbnn_kl_ppo.gp_prior_cholesky(ms, args.gp_lengthscale, args.gp_variance, args.gp_jitter)
+    sigma_ids = {id(p) for p in agent.actor.sigma_parameters()}
+    optimizer = torch.optim.Adam(
+        [
+            dict(params=[p for p in agent.actor_parameters() if id(p) not in sigma_ids], lr=args.learning_rate_actor),
+            dict(params=agent.actor.sigma_parameters(), lr=args.learning_rate_sigma, eps=1e-8),
+        ],
+        eps=1e-5,
+    )
+    with torch.no_grad():
+        start = fbnn_kl_ppo.function_spread(agent, ms, 200)
+    for _ in range(300):
+        f = agent.actor(ms, args.kl_function_samples)
+        surrogate, _ = fbnn_kl_ppo.functional_kl_surrogate(f.permute(2, 0, 1), chol, None, args.ssge_eig_ratio)
+        optimizer.zero_grad()
+        (args.kl_coef * surrogate).backward()
+        optimizer.step()
+    with torch.no_grad():
+        end = fbnn_kl_ppo.function_spread(agent, ms, 200)
+    assert (end > 1.5 * start) if direction == "up" else (end < start / 1.5), (start, end)
+
+
 # ----------------------------------------------------------------------------------------------
 # Smoke trainings
 # ----------------------------------------------------------------------------------------------
@@ -227,7 +329,10 @@ def test_smoke_training_logs_the_functional_kl_diagnostics(env_id, extra, tmp_pa
     for tag in ("losses/gaussian_kl_diagnostic", "charts/ssge_num_eigs", "charts/function_spread", "charts/mean_weight_sigma"):
         assert len(logged[tag]) == 2, tag  # once an iteration
         assert all(math.isfinite(v) for v in logged[tag]), tag
-    assert all(1 <= v <= args.num_function_samples for v in logged["charts/ssge_num_eigs"])
+    assert all(1 <= v <= args.kl_function_samples for v in logged["charts/ssge_num_eigs"])
+    for tag in ("charts/log_sigma_std", "grad_norm/surrogate", "grad_norm/functional_kl", "grad_norm_sigma/functional_kl"):
+        assert len(logged[tag]) == 2 and all(math.isfinite(v) for v in logged[tag]), tag
+    assert all(v > 0 for v in logged["grad_norm/functional_kl"])
     assert all(v > 0 for v in logged["charts/function_spread"] + logged["charts/mean_weight_sigma"])
     assert all(v >= 0 for v in logged["losses/gaussian_kl_diagnostic"])
 
@@ -263,8 +368,9 @@ def test_a_saved_model_loads_with_its_own_architecture(tmp_path, monkeypatch):
         (dict(ssge_eig_ratio=0.0), "--ssge-eig-ratio"),
         (dict(ssge_eig_ratio=1.5), "--ssge-eig-ratio"),
         (dict(ssge_num_eigs=0), "--ssge-num-eigs"),
-        (dict(ssge_num_eigs=11), "--ssge-num-eigs"),
-        (dict(num_function_samples=1), "--num-function-samples >= 2"),
+        (dict(ssge_num_eigs=257), "--ssge-num-eigs"),
+        (dict(kl_function_samples=1), "--kl-function-samples >= 2"),
+        (dict(learning_rate_sigma=0.0), "--learning-rate-sigma"),
     ],
 )
 def test_bad_flags_give_one_line_errors(flags, message):
@@ -274,6 +380,6 @@ def test_bad_flags_give_one_line_errors(flags, message):
     assert text.startswith("error: ") and "\n" not in text and message in text, text
 
 
-def test_one_function_draw_is_fine_without_the_kl():
-    args = fbnn_kl_ppo.resolve_args(fbnn_kl_ppo.Args(env_id="CartPole-v1", num_function_samples=1, kl_coef=0.0))
-    assert args.num_function_samples == 1
+def test_one_function_draw_is_fine_for_the_surrogate_the_kl_has_its_own():
+    args = fbnn_kl_ppo.resolve_args(fbnn_kl_ppo.Args(env_id="CartPole-v1", num_function_samples=1))
+    assert args.num_function_samples == 1 and args.kl_function_samples >= 2

@@ -108,7 +108,7 @@ def test_w_marginal_is_zero_when_both_groups_come_from_q():
     args.num_function_samples = 50
     w_prior, w_marginal = [], []
     for _ in range(40):  # q stays as it is: both of W_Y's groups are draws of one q
-        _, terms = fw.functional_regulariser(agent, old_actor, critics, optimizer, ms, args)
+        _, terms, _ = fw.functional_regulariser(agent, old_actor, critics, optimizer, ms, args)
         w_prior.append(terms["w_prior"].item())
         w_marginal.append(terms["w_marginal"].item())
     # the same critics and draws tell q from the prior, but not q on (Y, U) restricted to Y from q on Y
@@ -150,10 +150,10 @@ def test_sigma_zero_and_alphas_zero_give_ppo_loss(fw, bnn_layers):
     ppo_args = ppo.Args(ent_coef=0.01)
     expected, _, _ = ppo.ppo_loss(ppo_agent, obs, actions, logprobs, advantages, returns, values, ppo_args)
     args, critics, optimizer, old_actor = regulariser_setup(fw, agent, 32)
-    args.ent_coef = 0.01
+    args.ent_coef, args.ratio = 0.01, "mixture"
     assert critics is None and old_actor is None
     loss, _, _ = fw.ppo_loss(agent, obs, actions, logprobs, advantages, returns, values, args)
-    reg, terms = fw.functional_regulariser(agent, old_actor, critics, optimizer, measurement_set(fw), args)
+    reg, terms, _ = fw.functional_regulariser(agent, old_actor, critics, optimizer, measurement_set(fw), args)
     assert terms == {}
     torch.testing.assert_close(loss + reg, expected)
 
@@ -167,13 +167,109 @@ def test_regulariser_sends_gradient_to_every_mu_and_rho(fw, bnn_layers):
             p.add_(0.2 * torch.randn_like(p))
     ms = measurement_set(fw)
     for _ in range(5):
-        reg, terms = fw.functional_regulariser(agent, old_actor, critics, optimizer, ms, args)
+        reg, terms, _ = fw.functional_regulariser(agent, old_actor, critics, optimizer, ms, args)
     assert terms["w_prior"] > 0 and terms["w_old"] > 0
     agent.zero_grad()
     reg.backward()
     for name, p in agent.actor.named_parameters():
         assert p.grad is not None and torch.isfinite(p.grad).all() and p.grad.abs().sum() > 0, name
     assert all(p.grad is None for p in old_actor.parameters())
+
+
+def fixed_critics(fw, monkeypatch):
+    """train_critics made a no-op: the critics stay as they are, so a test can redo the regulariser's draws."""
+    monkeypatch.setattr(fw, "train_critics", lambda critics, opt, x, y, steps: (torch.zeros(x.shape[0]), torch.zeros(x.shape[0])))
+
+
+def actor_grads(agent, loss):
+    grads = torch.autograd.grad(loss, agent.actor_parameters(), retain_graph=True, allow_unused=True)
+    return torch.cat([(torch.zeros_like(p) if g is None else g).flatten() for p, g in zip(agent.actor_parameters(), grads)])
+
+
+@pytest.mark.parametrize("fw", [fwvpo_ppo, fwvpo_continuous])
+def test_the_regulariser_gradient_is_each_alpha_times_its_ws_term_by_term(fw, monkeypatch):
+    """alpha1 max(W_old, 0)^2 + alpha2 max(W_prior, 0)^2 + alpha3 W_Y on the same draws, each term's
+    gradient on its own; W_Y is negative here and still has its gradient (it is not clamped)."""
+    agent = make_agent(fw, 3 if fw is fwvpo_ppo else 2, sigma_init=0.5)
+    args, critics, optimizer, old_actor = regulariser_setup(fw, agent, 32, old=0.7, prior=0.3, marginal=2.0)
+    with torch.no_grad():
+        for p in agent.actor.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+    ms = measurement_set(fw)
+    for _ in range(10):  # critics trained as in main, then held fixed
+        fw.functional_regulariser(agent, old_actor, critics, optimizer, ms, args)
+    fixed_critics(fw, monkeypatch)
+    num, width = args.num_function_samples, critics.mask.shape[1]
+    for seed in range(20):  # the first seed whose W_Y estimate is negative
+        torch.manual_seed(seed)
+        reg, terms, parts = fw.functional_regulariser(agent, old_actor, critics, optimizer, ms, args)
+        torch.manual_seed(seed)
+        f = agent.actor(ms.states, num)
+        with torch.no_grad():
+            fw.critic_samples(agent.actor(ms.states, num), agent, old_actor, ms, critics.names, width)
+        w = dict(zip(critics.names, fw.dual_gap(critics, *fw.critic_samples(f, agent, old_actor, ms, critics.names, width))))
+        if w["marginal"] < 0:
+            break
+    assert w["marginal"] < 0 and w["old"] > 0 and w["prior"] > 0, w
+    expected = {
+        "w_old": 0.7 * actor_grads(agent, w["old"] ** 2),
+        "w_prior": 0.3 * actor_grads(agent, w["prior"] ** 2),
+        "w_marginal": 2.0 * actor_grads(agent, w["marginal"]),
+    }
+    for name, grad in expected.items():
+        assert grad.norm() > 0, name
+        torch.testing.assert_close(actor_grads(agent, parts[name]), grad, rtol=1e-4, atol=1e-8)
+    torch.testing.assert_close(actor_grads(agent, reg), sum(expected.values()), rtol=1e-4, atol=1e-8)
+
+
+@pytest.mark.parametrize("ratio", ["mixture", "paired"])
+@pytest.mark.parametrize("fw", [fwvpo_ppo, fwvpo_continuous])
+def test_rho_gets_a_gradient_from_the_surrogate_alone(fw, ratio):
+    agent = make_agent(fw, 3 if fw is fwvpo_ppo else 2, sigma_init=0.5)
+    old = copy.deepcopy(agent)
+    with torch.no_grad():
+        for p in old.actor.parameters():
+            p.add_(torch.randn_like(p) * 0.05)
+    args = fw.Args(ent_coef=0.0, ratio=ratio)
+    n = 64
+    obs = torch.randn(n, OBS_DIM)
+    with torch.no_grad():
+        actions = agent.get_action_and_value(obs)[0]
+        logprobs = fw.mixture_log_prob(agent, obs, actions, 10) - 0.1 * torch.rand(n)
+    _, terms, _ = fw.ppo_loss(agent, obs, actions, logprobs, torch.randn(n), torch.randn(n), torch.randn(n), args, old)
+    for g in torch.autograd.grad(terms["policy_loss"], agent.actor.sigma_parameters()):
+        assert torch.isfinite(g).all() and g.abs().mean() > 1e-7
+
+
+@pytest.mark.parametrize("gp_variance, direction", [(1.0, "up"), (1e-4, "down")])
+def test_w_to_the_gp_prior_alone_moves_the_function_spread_towards_the_priors(gp_variance, direction):
+    """Surrogate off, alpha2 W[q || p0]^2 alone with its critic trained as in main, every rho in its own
+    Adam group as main builds it: within 300 actor steps the spread on S (about 0.27 at the start)
+    rises at least 1.5x towards a GP prior of std 1, or falls at least 10 % towards one of std 0.01
+    (measured: 0.27 -> 0.47 and 0.27 -> 0.22; it goes on falling, 0.17 after 600 steps)."""
+    fw = fwvpo_ppo
+    agent = make_agent(fw, 3, sigma_init=0.5)
+    args, critics, critic_optimizer, old_actor = regulariser_setup(fw, agent, 32, prior=1.0)
+    states = torch.randn(32, OBS_DIM)
+    ms = fw.MeasurementSet(states, torch.arange(16), fw.gp_prior_cholesky(states, None, gp_variance, 1e-6))
+    sigma_ids = {id(p) for p in agent.actor.sigma_parameters()}
+    optimizer = torch.optim.Adam(
+        [
+            dict(params=[p for p in agent.actor_parameters() if id(p) not in sigma_ids], lr=args.learning_rate_actor),
+            dict(params=agent.actor.sigma_parameters(), lr=args.learning_rate_sigma, eps=1e-8),
+        ],
+        eps=1e-5,
+    )
+    with torch.no_grad():
+        start = fw.function_spread(agent, states, 200)
+    for _ in range(300):
+        reg, _, _ = fw.functional_regulariser(agent, old_actor, critics, critic_optimizer, ms, args)
+        optimizer.zero_grad()
+        reg.backward()
+        optimizer.step()
+    with torch.no_grad():
+        end = fw.function_spread(agent, states, 200)
+    assert (end > 1.5 * start) if direction == "up" else (end < 0.9 * start), (start, end)
 
 
 class Untouchable(torch.nn.Module):
@@ -197,7 +293,7 @@ def test_alpha_zero_removes_its_critic_and_its_work(off):
         ms.prior_chol = None  # a prior draw would fail on it
     actor_forward = agent.actor.forward
     agent.actor.forward = lambda x, n: calls.append(len(x)) or actor_forward(x, n)
-    _, terms = fw.functional_regulariser(agent, old_actor, critics, optimizer, ms, args)
+    _, terms, _ = fw.functional_regulariser(agent, old_actor, critics, optimizer, ms, args)
     assert f"w_{off}" not in terms and f"gradient_penalty_{off}" not in terms
     assert all(f"w_{k}" in terms and f"gradient_penalty_{k}" in terms for k in critics.names)
     # q on Y alone is drawn (for the critics' steps, then for the actor's) only for W_Y
@@ -242,8 +338,14 @@ def test_smoke_training_logs_w_and_penalties(fw, env_id, tmp_path, monkeypatch):
     for name in ("old", "prior", "marginal"):
         for tag in (f"losses/w_{name}", f"losses/gradient_penalty_{name}"):
             assert len(logged[tag]) == 2 and np.isfinite(logged[tag]).all(), tag
-    for tag in ("charts/function_spread", "charts/mean_weight_sigma", "losses/policy_loss"):
+    for tag in ("charts/function_spread", "charts/mean_weight_sigma", "charts/log_sigma_std", "losses/policy_loss"):
         assert len(logged[tag]) == 2 and np.isfinite(logged[tag]).all(), tag
+    for name in ("surrogate", "w_old", "w_prior", "w_marginal"):
+        for tag in (f"grad_norm/{name}", f"grad_norm_sigma/{name}"):
+            assert len(logged[tag]) == 2 and np.isfinite(logged[tag]).all(), tag
+    # a squared W's estimate below 0 is clamped, and then sends no gradient; W_Y and the surrogate always do
+    for name in ("surrogate", "w_marginal"):
+        assert all(v > 0 for v in logged[f"grad_norm/{name}"]), name
 
 
 def test_regularise_every_spaces_the_regularised_steps_and_all_alphas_zero_skip_them(tmp_path, monkeypatch):
