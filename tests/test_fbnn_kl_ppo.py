@@ -60,6 +60,8 @@ def test_ssge_with_the_operating_draw_count_has_the_scores_direction_and_magnitu
         ratios.append(float(estimate.norm() / exact.norm()))
     assert np.mean(cosines) > 0.8, cosines
     assert 0.7 <= np.mean(ratios) <= 1.3, ratios
+    # measured 1.02 at 256 draws: a bound this tight also fails an estimate scaled by 0.8 or 1.2
+    assert 0.85 <= np.mean(ratios) <= 1.2, ratios
 
 
 def test_ssge_keeps_the_largest_eigenpairs(monkeypatch):
@@ -272,13 +274,14 @@ def test_rho_gets_a_gradient_from_the_surrogate_alone(ratio):
 
 @pytest.mark.parametrize("gp_variance, direction", [(1.0, "up"), (1e-4, "down")])
 def test_the_functional_kl_alone_moves_the_function_spread_towards_the_gp_priors(gp_variance, direction):
-    """Surrogate off, the optimiser's settings of main (every rho in its own group): within 300 steps
-    the spread of f on S rises at least 1.5x towards a GP prior of std 1, or falls at least 1.5x
-    towards one of std 0.01 (it starts near 0.15)."""
+    """Surrogate off, the optimiser's settings of main (every rho in its own group), 128 draws on 32
+    points: within 150 steps the spread of f on S (about 0.27 at the start) rises at least 1.5x
+    towards a GP prior of std 1, or falls at least 1.5x towards one of std 0.01, and the mean sigma
+    with it (measured: 0.27 -> 0.46 and 0.27 -> 0.17)."""
     torch.manual_seed(0)
     agent, obs_dim = cartpole_agent()
-    args = fbnn_kl_ppo.resolve_args(fbnn_kl_ppo.Args(env_id="CartPole-v1", gp_variance=gp_variance))
-    ms = torch.randn(64, obs_dim)
+    args = fbnn_kl_ppo.resolve_args(fbnn_kl_ppo.Args(env_id="CartPole-v1", gp_variance=gp_variance, kl_function_samples=128))
+    ms = torch.randn(32, obs_dim)
     chol = fbnn_kl_ppo.gp_prior_cholesky(ms, args.gp_lengthscale, args.gp_variance, args.gp_jitter)
     sigma_ids = {id(p) for p in agent.actor.sigma_parameters()}
     optimizer = torch.optim.Adam(
@@ -289,16 +292,17 @@ def test_the_functional_kl_alone_moves_the_function_spread_towards_the_gp_priors
         eps=1e-5,
     )
     with torch.no_grad():
-        start = fbnn_kl_ppo.function_spread(agent, ms, 200)
-    for _ in range(300):
+        start, start_sigma = fbnn_kl_ppo.function_spread(agent, ms, 200), fbnn_kl_ppo.mean_weight_sigma(agent.actor)
+    for _ in range(150):
         f = agent.actor(ms, args.kl_function_samples)
         surrogate, _ = fbnn_kl_ppo.functional_kl_surrogate(f.permute(2, 0, 1), chol, None, args.ssge_eig_ratio)
         optimizer.zero_grad()
         (args.kl_coef * surrogate).backward()
         optimizer.step()
     with torch.no_grad():
-        end = fbnn_kl_ppo.function_spread(agent, ms, 200)
+        end, end_sigma = fbnn_kl_ppo.function_spread(agent, ms, 200), fbnn_kl_ppo.mean_weight_sigma(agent.actor)
     assert (end > 1.5 * start) if direction == "up" else (end < start / 1.5), (start, end)
+    assert (end_sigma > start_sigma) if direction == "up" else (end_sigma < start_sigma), (start_sigma, end_sigma)
 
 
 # ----------------------------------------------------------------------------------------------
