@@ -119,8 +119,8 @@ class Args:
     """weight-space divergence to the prior: none (BNN-PPO), kl (BNN-KL-PPO), w2 (BNN-W-PPO)"""
     prior_sigma: float = 1.0
     """scale of the weight prior, per layer by fan-in: N(0, prior_sigma^2 / fan-in) for a layer's weights and biases"""
-    div_coef: float = 1.0
-    """coefficient of the divergence, in evidence-lower-bound units (summed over weights, divided by the update's transitions)"""
+    div_coef: Optional[float] = None
+    """coefficient of the divergence, in evidence-lower-bound units (summed over weights, divided by the update's transitions; default: 0.1 for kl, 1 for w2)"""
 
     # Evaluation
     eval_episodes: int = 10
@@ -193,6 +193,8 @@ def resolve_args(args: Args) -> Args:
     for name in ("sigma_init", "prior_sigma"):
         if not 0 < getattr(args, name) < math.inf:
             raise SystemExit(f"error: --{name.replace('_', '-')} must be positive and finite, got {getattr(args, name)}")
+    if args.div_coef is None:  # by divergence, from a CartPole sweep (README, "Weight-space baselines")
+        args.div_coef = {"kl": 0.1, "w2": 1.0}.get(args.divergence, 0.0)
     if not args.div_coef >= 0:
         raise SystemExit(f"error: --div-coef must be >= 0, got {args.div_coef}")
     if args.eval_episodes < 0:

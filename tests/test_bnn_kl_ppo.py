@@ -445,3 +445,9 @@ def test_bad_bnn_flags_give_a_one_line_error_before_training(flags, flag_name, t
     message = str(e.value)
     assert message.startswith("error:") and flag_name in message and "\n" not in message
     assert not glob.glob("runs/*")
+
+
+def test_the_divergence_coefficient_defaults_by_divergence_and_a_given_one_is_kept():
+    coef = {d: bnn_kl_ppo.resolve_args(bnn_kl_ppo.Args(divergence=d)).div_coef for d in ("none", "kl", "w2")}
+    assert coef == {"none": 0.0, "kl": 0.1, "w2": 1.0}
+    assert bnn_kl_ppo.resolve_args(bnn_kl_ppo.Args(divergence="w2", div_coef=0.3)).div_coef == 0.3
