@@ -261,7 +261,8 @@ BUDGETS: Dict[str, Budget] = {b.name: b for b in [
                 "3 seeds; gmm_toy.py at its defaults, 5 seeds"),
     Budget("smoke", {"default": (1,)}, {"classic": 512, "mujoco": 512},
            flags=SMOKE_TRAIN, script_flags={"fwvpo_ppo.py": ("--pool-size", "256"),
-                                            "fwvpo_continuous.py": ("--pool-size", "256")},
+                                            "fwvpo_continuous.py": ("--pool-size", "256"),
+                                            "fbnn_kl_ppo.py": ("--measurement-max", "64")},
            toy_flags=("--steps", "10", "--critic-steps", "1", "--num-samples", "16"),
            first_env_only=True, window=5, grid=4, reps=200,
            note="seconds: the first env only, seed 1, 512 steps of 128-step rollouts, 2 epochs, 1 evaluation episode; "

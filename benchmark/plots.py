@@ -24,11 +24,14 @@ def curves(path, title, panels):
         for arm, (grid, est) in arms.items():
             line, = ax.plot(grid, est[0], label=arm)
             ax.fill_between(grid, est[1], est[2], color=line.get_color(), alpha=0.2, linewidth=0)
+        if not arms:
+            ax.text(0.5, 0.5, "no results stored", ha="center", va="center", transform=ax.transAxes)
         ax.set_title(ptitle)
         ax.set_xlabel("time steps")
         ax.set_ylabel("episode return (IQM, 95 % CI)")
         ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 0))
-        ax.legend(fontsize=7)
+        if arms:
+            ax.legend(fontsize=7)
     for ax in list(axes.flat)[len(panels):]:
         ax.axis("off")
     fig.suptitle(title)

@@ -9,7 +9,8 @@ then compute its statistics, draw its figure and regenerate the report.
 
 Claims (benchmark/claims.py): fig1 fig5 fig2 fig6 fig3 fig7 fig4 fig8 fig9. Budgets: paper, local,
 smoke. Results: one small JSON per run under benchmark/results/<claim>/<budget>/; figures next to
-them (<base>.png); the report in REPRODUCTION.md. `--base` is passed to every training script:
+them (<base>.png); the report in REPRODUCTION.md (the smoke budget's under runs/reproduce_smoke/,
+which git ignores: they test the machinery, not the paper). `--base` is passed to every training script:
 `paper` (default), `cleanrl`, or `both` (each run made under each base, reported separately).
 A run interrupted (Ctrl-C, a lost worker) leaves no result and runs again from its start.
 """
@@ -28,6 +29,16 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from claims import BUDGETS, CLAIMS, envs_of  # noqa: E402
 import runner  # noqa: E402
 from runner import RESULTS, ROOT, load, runs_of  # noqa: E402
+
+
+MIN_SEEDS = 3  # seeds each arm needs before a comparison can hold or fail
+
+
+def _std(x):
+    import stats
+
+    v = stats.sample_std(x)
+    return "–" if np.isnan(v) else f"{v:.1f}"
 
 
 def _fmt(est, digits=1):
@@ -118,7 +129,7 @@ def analyse(claim, budget, base, results_dir, figure_path):
                 seed += 1
                 est = stats.iqm_mean(s["final"][:, None], budget.reps, seed)
                 out["rows"].append(dict(env=env, arm=arm.label, n=len(results), iqm=_fmt(est["iqm"]),
-                                        mean=_fmt(est["mean"]), std=f"{stats.sample_std(s['final']):.1f}",
+                                        mean=_fmt(est["mean"]), std=_std(s["final"]),
                                         auc=f"{np.mean(s['auc']):.1f}"))
             else:
                 evals = [res.get("eval") for res in results]
@@ -134,7 +145,7 @@ def analyse(claim, budget, base, results_dir, figure_path):
                 for j, name in enumerate(names):
                     out["rows"].append(dict(env=env, arm=arm.label, n=len(evals), variant=name,
                                             mean=_fmt(est["mean"][:, j]), iqm=_fmt(est["iqm"][:, j]),
-                                            std=f"{stats.sample_std(matrix[:, j]):.1f}"))
+                                            std=_std(matrix[:, j])))
         if claim.kind == "curves":
             for panel in (claim.panels or [None]):
                 arms = panel.arms if panel and panel.arms else tuple(env_curves)
@@ -162,9 +173,12 @@ def analyse(claim, budget, base, results_dir, figure_path):
                 seed += 1
                 p = stats.probability_of_improvement(x, y, budget.reps, seed)
                 v = stats.verdict(test.kind, p[1], p[2])
+                if min(len(x), len(y)) < MIN_SEEDS:
+                    v = "inconclusive"  # a bootstrap over one or two seeds decides nothing
                 out["tests"].append(dict(says=test.says, env=env if variant is None else f"{env}, {variant}",
                                          text=f"P({test.x} > {test.y}) on {test.score if variant is None else 'eval'}"
-                                              f" = {_fmt(p, 2)} ({test.kind})",
+                                              f" = {_fmt(p, 2)} ({test.kind}); {int((x > np.mean(y)).sum())} of "
+                                              f"{len(x)} seeds of {test.x} above {test.y}'s mean",
                                          verdict=v, decides=test.decides))
     if stale:
         (plots.curves if claim.kind == "curves" else plots.variants)(figure_path, title, panels)
@@ -184,7 +198,7 @@ def report(path, analyses, results_dir):
              "over a grid of fixed steps (`auc`), and each variant's evaluation. Intervals: 95 % stratified "
              "bootstrap across seeds (rliable); std: sample std. A comparison P(X > Y) holds when its interval "
              "lies above 0.5, does not hold when it lies below; `similar` holds when it lies within "
-             "[0.25, 0.75]; otherwise inconclusive at this budget. A claim holds when all its deciding "
+             "[0.25, 0.75]; otherwise, or with fewer than 3 seeds an arm, inconclusive at this budget. A claim holds when all its deciding "
              "comparisons hold.", ""]
     budgets = sorted({a["budget"].name for a in analyses})
     for b in budgets:
@@ -261,15 +275,19 @@ def main(argv=None):
                         help="runs at a time on this machine (also the CPUs of a --ray local instance)")
     parser.add_argument("--ray", metavar="ADDRESS", default=None,
                         help="each run a Ray task of one CPU: a cluster's address, auto, or local (started here)")
-    parser.add_argument("--results-dir", default=RESULTS)
-    parser.add_argument("--report", default=os.path.join(ROOT, "REPRODUCTION.md"))
+    parser.add_argument("--results-dir", default=None,
+                        help="default benchmark/results; for --budget smoke runs/reproduce_smoke/results, never committed")
+    parser.add_argument("--report", default=None,
+                        help="default REPRODUCTION.md; for --budget smoke runs/reproduce_smoke/REPRODUCTION.md")
     parser.add_argument("--no-run", action="store_true", help="only the statistics, figures and report")
     parser.add_argument("--progress-every", type=float, default=30.0, help="seconds between progress lines")
     parser.add_argument("--list", action="store_true", help="the claims and budgets, then exit")
     opts = parser.parse_args(argv)
     if opts.list:
         for c in CLAIMS.values():
-            print(f"{c.name:5} {c.figure:9} {c.kind:8} {', '.join(c.envs)}: {len(c.arms)} arms")
+            counts = ", ".join(f"{b} {len(runs_of(c, BUDGETS[b], _bases(c, ['paper'])))}" for b in BUDGETS)
+            print(f"{c.name:5} {c.figure:9} {c.kind:8} {', '.join(c.envs)}: {len(c.arms)} arms; runs per base: {counts}"
+                  + (f" ({c.runs_from}'s)" if c.runs_from else ""))
         for b in BUDGETS.values():
             print(f"budget {b.name}: {b.note}")
         return 0
@@ -283,7 +301,13 @@ def main(argv=None):
         parser.error("--jobs must be positive")
     budget = BUDGETS[opts.budget]
     bases = ["paper", "cleanrl"] if opts.base == "both" else [opts.base]
+    smoke_dir = os.path.join(ROOT, "runs", "reproduce_smoke")
+    if opts.results_dir is None:
+        opts.results_dir = os.path.join(smoke_dir, "results") if opts.budget == "smoke" else RESULTS
+    if opts.report is None:
+        opts.report = os.path.join(smoke_dir if opts.budget == "smoke" else ROOT, "REPRODUCTION.md")
     results_dir = os.path.abspath(opts.results_dir)
+    os.makedirs(os.path.dirname(os.path.abspath(opts.report)), exist_ok=True)
 
     runs = {}
     for n in names:

@@ -333,7 +333,7 @@ def run_ray(todo: List[Run], results_dir: str, address: str, progress_every: flo
     else:
         ray.init(address=address, runtime_env=runtime_env, log_to_driver=False)
     try:
-        task = ray.remote(num_cpus=1, max_retries=0)(_ray_task)
+        task = ray.remote(num_cpus=1, max_retries=2)(_ray_task)  # a lost worker: the run again
         cpus = int(ray.cluster_resources().get("CPU", 1))
         progress = Progress(len(todo), min(cpus, len(todo)), progress_every)
         refs = {task.remote(run.spec()): run for run in todo}
