@@ -116,6 +116,7 @@ class Budget:
     steps: Dict[str, int]  # family, or "claim:family"
     flags: Tuple[str, ...] = ()  # added to every training run
     script_flags: Dict[str, Tuple[str, ...]] = field(default_factory=dict)
+    claim_flags: Dict[str, Tuple[str, ...]] = field(default_factory=dict)  # last, so they win
     toy_flags: Tuple[str, ...] = ()
     first_env_only: bool = False
     window: int = 20  # training episodes averaged into a score
@@ -260,9 +261,10 @@ BUDGETS: Dict[str, Budget] = {b.name: b for b in [
                 "(fig8 3 seeds, fig9 100k steps and 3 seeds), Hopper-v4 only of the MuJoCo envs at 300k steps and "
                 "3 seeds; gmm_toy.py at its defaults, 5 seeds"),
     Budget("smoke", {"default": (1,)}, {"classic": 512, "mujoco": 512},
-           flags=SMOKE_TRAIN, script_flags={"fwvpo_ppo.py": ("--pool-size", "256"),
-                                            "fwvpo_continuous.py": ("--pool-size", "256"),
+           flags=SMOKE_TRAIN, script_flags={"fwvpo_ppo.py": ("--pool-size", "512"),
+                                            "fwvpo_continuous.py": ("--pool-size", "512"),
                                             "fbnn_kl_ppo.py": ("--measurement-max", "64")},
+           claim_flags={"fig9": ("--num-steps", "512")},  # a rollout that holds a measurement set of 512
            toy_flags=("--steps", "10", "--critic-steps", "1", "--num-samples", "16"),
            first_env_only=True, window=5, grid=4, reps=200,
            note="seconds: the first env only, seed 1, 512 steps of 128-step rollouts, 2 epochs, 1 evaluation episode; "

@@ -321,7 +321,7 @@ def main(argv=None):
         log_dir = os.path.join(ROOT, "runs", "reproduce_logs")
         begin = time.time()
         # A SIGTERM stops the driver as Ctrl-C does: its runs are stopped, what finished is stored.
-        signal.signal(signal.SIGTERM, signal.default_int_handler)
+        previous = signal.signal(signal.SIGTERM, signal.default_int_handler)
         try:
             if opts.ray:
                 stored, failures = runner.run_ray(todo, results_dir, opts.ray, opts.progress_every, opts.jobs)
@@ -330,6 +330,8 @@ def main(argv=None):
         except KeyboardInterrupt:
             print("stopped: the runs that finished are stored; the others run again next time", flush=True)
             return 130
+        finally:
+            signal.signal(signal.SIGTERM, previous)
         print(f"ran {stored} runs in {time.time() - begin:.0f} s", flush=True)
     else:
         print("ran 0 runs", flush=True)

@@ -79,7 +79,8 @@ def runs_of(claim, budget, bases) -> List[Run]:
                         args = ("--env-id", env_id, "--seed", str(seed),
                                 "--total-timesteps", str(budget.steps_for(owner.name, env_id)),
                                 *(("--base", base) if arm.base_flag else ()), *arm.flags, *owner.flags,
-                                *budget.flags, *budget.script_flags.get(script, ()))
+                                *budget.flags, *budget.script_flags.get(script, ()),
+                                *budget.claim_flags.get(owner.name, ()))
                         run_base = base
                     runs.append(Run(owner.name, budget.name, run_base, env_id, arm.label, arm.slug, seed, script, args))
     unique = {}
@@ -260,15 +261,16 @@ def run_local(todo: List[Run], results_dir: str, jobs: int, log_dir: str, progre
         begin = time.time()
         try:
             result = execute(run.spec(), ROOT, ROOT, log_path, on_start=lambda p: procs.__setitem__(run.name, p))
-        except RuntimeError as e:
+            path = store(result, run, results_dir)
+        except Exception as e:  # the script failed, or its logs could not be read: no result, run again next time
             with lock:
-                failures.append(f"{run.name}: {str(e).splitlines()[0]} (log {os.path.relpath(log_path, ROOT)})")
+                first = (str(e).splitlines() or [type(e).__name__])[0]
+                failures.append(f"{run.name}: {first} (log {os.path.relpath(log_path, ROOT)})")
                 progress.failed += 1
                 progress.running -= 1
             return
         finally:
             procs.pop(run.name, None)
-        path = store(result, run, results_dir)
         with lock:
             stored += 1
             progress.done += 1
