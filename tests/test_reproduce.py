@@ -1,7 +1,9 @@
 """benchmark/reproduce.py end to end at the smoke budget, through the local runner and through a
 local Ray instance, and its statistics against hand-checked values."""
 
+import contextlib
 import glob
+import io
 import json
 import os
 import shutil
@@ -18,14 +20,6 @@ import reproduce  # noqa: E402
 import stats  # noqa: E402
 
 CLAIMS = ["fig1", "fig6"]
-
-
-def _invoke(capsys, results, *extra):
-    rc = reproduce.main([*CLAIMS, "--budget", "smoke", "--results-dir", str(results),
-                         "--report", str(results / "REPRODUCTION.md"), "--progress-every", "5", *extra])
-    out = capsys.readouterr().out
-    assert rc == 0, out
-    return out
 
 
 def _stored(results):
@@ -59,27 +53,40 @@ def _check_written(results, n_runs):
     return stored
 
 
+def _main(results, *extra):
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        rc = reproduce.main([*CLAIMS, "--budget", "smoke", "--results-dir", str(results),
+                             "--report", str(results / "REPRODUCTION.md"), "--progress-every", "5", *extra])
+    assert rc == 0, out.getvalue()
+    return out.getvalue()
+
+
 @pytest.fixture(scope="module")
-def local_results(tmp_path_factory):
+def local_run(tmp_path_factory):
+    """The first invocation, through the local runner: (results folder, what it printed)."""
     results = tmp_path_factory.mktemp("reproduce_local")
-    yield results
-    for path in glob.glob(str(results / "*" / "smoke" / "*__seed*.json")):  # the run folders the local runs left in runs/
-        with open(path) as f:
-            res = json.load(f)
-        spec = res["spec"]
-        shutil.rmtree(os.path.join(ROOT, res["run_dir"]), ignore_errors=True)
-        log = os.path.join(ROOT, "runs", "reproduce_logs", spec["claim"], "smoke", os.path.basename(path)[:-5] + ".log")
-        if os.path.isfile(log):
-            os.remove(log)
+    try:
+        yield results, _main(results)
+    finally:
+        for path in glob.glob(str(results / "*" / "smoke" / "*__seed*.json")):  # the run folders left in runs/
+            with open(path) as f:
+                res = json.load(f)
+            spec = res["spec"]
+            shutil.rmtree(os.path.join(ROOT, res["run_dir"]), ignore_errors=True)
+            log = os.path.join(ROOT, "runs", "reproduce_logs", spec["claim"], "smoke",
+                               os.path.basename(path)[:-5] + ".log")
+            if os.path.isfile(log):
+                os.remove(log)
 
 
-def test_smoke_local_then_nothing_new(local_results, capsys):
-    out = _invoke(capsys, local_results)
+def test_smoke_local_then_nothing_new(local_run):
+    results, out = local_run
     assert "3 runs, 0 stored, 3 to run" in out and "ran 3 runs" in out
-    stored = _check_written(local_results, 3)
-    out = _invoke(capsys, local_results)
+    stored = _check_written(results, 3)
+    out = _main(results)
     assert "3 runs, 3 stored, 0 to run" in out and "ran 0 runs" in out
-    assert _stored(local_results) == stored  # no result rewritten
+    assert _stored(results) == stored  # no result rewritten
 
 
 def _loopback_only():
@@ -93,13 +100,13 @@ def _loopback_only():
     return prefix if ok else None
 
 
-def test_smoke_ray_runs_what_is_missing(local_results, tmp_path, capsys):
+def test_smoke_ray_runs_what_is_missing(local_run, tmp_path):
     pytest.importorskip("ray")
     prefix = _loopback_only()
     if prefix is None:
         pytest.skip("no network namespace here (unshare -rn) to keep the test's Ray instance on loopback")
     results = tmp_path / "results"
-    shutil.copytree(local_results, results)
+    shutil.copytree(local_run[0], results)
     # One run of each claim is missing: the Ray tasks make them and return them to the driver.
     missing = glob.glob(str(results / "fig1" / "smoke" / "*seed1.json")) + \
         glob.glob(str(results / "fig6" / "smoke" / "*__ppo__seed1.json"))
@@ -116,7 +123,7 @@ def test_smoke_ray_runs_what_is_missing(local_results, tmp_path, capsys):
     for p in missing:  # made in a worker's temporary folder, gone now: only the returned result is here
         with open(p) as f:
             assert not os.path.exists(os.path.join(ROOT, json.load(f)["run_dir"]))
-    out = _invoke(capsys, results, "--ray", "local")
+    out = _main(results, "--ray", "local")
     assert "0 to run" in out and "ran 0 runs" in out
     assert _stored(results) == stored
 
