@@ -207,7 +207,8 @@ def report(path, analyses, results_dir):
               "|---|---|---|---|---|---|---|"]
     for a in analyses:
         dec = [t["verdict"] for t in a["tests"] if t["decides"]]
-        counts = ", ".join(f"{dec.count(v)} {v}" for v in ("holds", "does not hold", "inconclusive") if dec.count(v))
+        counts = ", ".join(f"{dec.count(v)} {v}" for v in ("holds", "does not hold", "inconclusive")
+                           if dec.count(v)) or "none computed yet"
         lines.append(f"| {a['claim'].name} | {a['claim'].figure} | {a['budget'].name} | {a['base']} | "
                      f"**{a['verdict']}** | {counts} | {a['stored']}/{a['runs']} |")
     for a in analyses:
