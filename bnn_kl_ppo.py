@@ -27,6 +27,7 @@ from dataclasses import asdict, dataclass
 from typing import Literal, Optional
 
 import gymnasium as gym
+import mujoco
 import numpy as np
 import torch
 import torch.nn as nn
@@ -59,6 +60,10 @@ class Args:
     """if toggled, save weights, observation statistics and args to `runs/<run_name>/<script>.model`"""
     load_model: Optional[str] = None
     """skip training: load this model file and only evaluate it"""
+    checkpoint_every: int = 10
+    """write the whole training state to `runs/<run>/checkpoint.pt` every this many iterations and at the end (0: never)"""
+    resume: Optional[str] = None
+    """go on with the run in this folder from its checkpoint, with the run's own flags, in the same folder and log"""
 
     # Environment
     env_id: str = "CartPole-v1"
@@ -239,6 +244,8 @@ def resolve_base(args: Args, family: str):
                 raise SystemExit(f"error: --{name.replace('_', '-')} applies to continuous actions; {args.env_id} has discrete ones")
     if args.norm_returns and args.advantage == "gae":
         raise SystemExit("error: --norm-returns needs --advantage mc; GAE's returns are the critic's own targets")
+    if args.checkpoint_every < 0:
+        raise SystemExit(f"error: --checkpoint-every must be >= 0, got {args.checkpoint_every}")
     if not 0 < args.adam_eps < 1:
         raise SystemExit(f"error: --adam-eps must be in (0, 1), got {args.adam_eps}")
     for name in ("ent_coef", "vf_coef", "max_grad_norm"):
@@ -841,6 +848,87 @@ def new_run_dir(run_name: str) -> str:
         except FileExistsError:
             continue
 
+# Attributes of an env or wrapper that are its make-up, not its state: a checkpoint leaves them out.
+NOT_ENV_STATE = {
+    "env", "_saved_kwargs", "_action_space", "_observation_space", "action_space", "observation_space",
+    "_metadata", "metadata", "_cached_spec", "spec", "render_mode", "model", "data", "mujoco_renderer",
+    "func", "_update_running_mean",
+}
+
+
+def env_state(envs) -> list:
+    """What each env needs to go on exactly where it is: the attributes of every wrapper and of the env
+    itself (step counters, running statistics, random generators, CartPole's state), MuJoCo's whole
+    integration state, and the action space's generator."""
+    states = []
+    for env in envs.envs:
+        layers, layer = [], env
+        while layer is not None:
+            layers.append({k: copy.deepcopy(v) for k, v in vars(layer).items() if k not in NOT_ENV_STATE and not callable(v)})
+            layer = getattr(layer, "env", None)
+        base, physics = env.unwrapped, None
+        if hasattr(base, "model") and hasattr(base, "data"):
+            physics = np.empty(mujoco.mj_stateSize(base.model, mujoco.mjtState.mjSTATE_INTEGRATION))
+            mujoco.mj_getState(base.model, base.data, physics, mujoco.mjtState.mjSTATE_INTEGRATION)
+        states.append(dict(layers=layers, physics=physics, action_rng=copy.deepcopy(env.action_space.np_random)))
+    return states
+
+
+def restore_env_state(envs, states: list):
+    """Puts back what env_state took, into envs made and reset as the run first made them."""
+    for env, state in zip(envs.envs, states):
+        layer = env
+        for saved in state["layers"]:
+            for k, v in saved.items():
+                setattr(layer, k, copy.deepcopy(v))
+            layer = getattr(layer, "env", None)
+        if state["physics"] is not None:
+            base = env.unwrapped
+            mujoco.mj_setState(base.model, base.data, state["physics"], mujoco.mjtState.mjSTATE_INTEGRATION)
+        env.action_space._np_random = copy.deepcopy(state["action_rng"])
+
+
+def rng_state() -> dict:
+    return dict(python=random.getstate(), numpy=np.random.get_state(), torch=torch.get_rng_state())
+
+
+def restore_rng_state(state: dict):
+    random.setstate(state["python"])
+    np.random.set_state(state["numpy"])
+    torch.set_rng_state(state["torch"])
+
+
+def save_checkpoint(path: str, state: dict):
+    """The whole training state, written to a temporary file and renamed, and only while every parameter
+    is finite: the checkpoint on disk is always one a run can go on from."""
+    bad = next((name for name, p in state["agent"].items() if p.is_floating_point() and not torch.isfinite(p).all()), None)
+    if bad is not None:
+        raise SystemExit(f"error: non-finite {bad} at step {state['global_step']}; {last_good(path)}")
+    torch.save(state, path + ".tmp")
+    os.replace(path + ".tmp", path)
+
+
+def read_checkpoint(run_dir: str) -> dict:
+    """A run folder's checkpoint. It is pickled Python (it holds the envs' state): resume only your own runs."""
+    path = os.path.join(run_dir, "checkpoint.pt")
+    if not os.path.isfile(path):
+        raise SystemExit(f"error: no checkpoint in {run_dir} (it is written every --checkpoint-every iterations)")
+    try:
+        ckpt = torch.load(path, weights_only=False)
+    except Exception as e:  # a file torch cannot read is a user error, not a crash
+        raise SystemExit(f"error: {path} is not a checkpoint ({type(e).__name__})")
+    if not isinstance(ckpt, dict) or ckpt.get("script") != SCRIPT:
+        raise SystemExit(f"error: {path} was not written by {SCRIPT}.py")
+    return ckpt
+
+
+def last_good(checkpoint_path: str) -> str:
+    """Where a stopped run can go on from, for its last line."""
+    if not os.path.isfile(checkpoint_path):
+        return "no checkpoint was written yet"
+    step = torch.load(checkpoint_path, weights_only=False)["global_step"]
+    return f"the last good checkpoint (step {step}) goes on with --resume {os.path.dirname(checkpoint_path)}"
+
 def save_model(path: str, agent: Agent, args: Args):
     """Written to a temporary file in the same folder, then renamed: a model file is whole or absent."""
     torch.save({"script": SCRIPT, "env_id": args.env_id, "args": asdict(args), "model": agent.state_dict()}, path + ".tmp")
@@ -923,6 +1011,13 @@ def evaluate_all(agent: Agent, args: Args, writer: SummaryWriter, run_dir: str, 
 # Main
 # ----------------------------------------------------------------------------------------------
 def main(args: Args):
+    resumed = None
+    if args.resume is not None:
+        resumed = read_checkpoint(args.resume)
+        given = [k for k, v in asdict(args).items() if k != "resume" and v != getattr(Args(), k)]
+        if given:
+            raise SystemExit(f"error: --resume goes on with the run's own flags; drop {', '.join('--' + k.replace('_', '-') for k in given)}")
+        args = Args(**dict(resumed["args"], resume=args.resume))
     args = resolve_args(args)
     # Argument checks on every distribution built in the hot loops cost more than the networks.
     torch.distributions.Distribution.set_default_validate_args(False)
@@ -943,14 +1038,16 @@ def main(args: Args):
 
     # A model that cannot be loaded is refused before anything is written.
     loaded = load_model(args.load_model, args, device) if args.load_model else None
-    run_dir = new_run_dir(run_name)
+    run_dir = args.resume if resumed is not None else new_run_dir(run_name)
     print(f"run folder {run_dir} (tensorboard --logdir runs)")
-    writer = SummaryWriter(run_dir)
-    writer.add_text("base", f"{args.base}: {base_values}")
-    writer.add_text(
-        "hyperparameters",
-        "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{key}|{value}|" for key, value in asdict(args).items()])),
-    )
+    # On resuming, the log goes on in the same folder; what it held past the checkpoint is dropped.
+    writer = SummaryWriter(run_dir, purge_step=resumed["global_step"] + 1 if resumed is not None else None)
+    if resumed is None:
+        writer.add_text("base", f"{args.base}: {base_values}")
+        writer.add_text(
+            "hyperparameters",
+            "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{key}|{value}|" for key, value in asdict(args).items()])),
+        )
     if loaded is not None:
         evaluate_all(loaded, args, writer, run_dir, device, 0)
         writer.close()
@@ -988,14 +1085,23 @@ def main(args: Args):
     final_values = torch.zeros((T, E), device=device)
     values = torch.zeros((T, E), device=device)
 
-    global_step = 0
-    start_time = last_print = time.time()
-    last_print_step = 0
+    global_step, first_iteration = 0, 1
     recent_returns = []
     next_obs_raw, _ = envs.reset(seed=args.seed)
     next_obs_raw = torch.tensor(next_obs_raw, device=device)
+    checkpoint_path = os.path.join(run_dir, "checkpoint.pt")
+    if resumed is not None:
+        agent.load_state_dict(resumed["agent"])
+        optimizer.load_state_dict(resumed["optimizer"])
+        restore_env_state(envs, resumed["envs"])
+        next_obs_raw, recent_returns = resumed["next_obs_raw"], resumed["recent_returns"]
+        global_step, first_iteration = resumed["global_step"], resumed["iteration"] + 1
+        restore_rng_state(resumed["rng"])
+        print(f"resumed at step {global_step}, iteration {first_iteration} of {num_iterations}")
+    start_time = last_print = time.time()
+    start_step = last_print_step = global_step
     try:
-        for iteration in range(1, num_iterations + 1):
+        for iteration in range(first_iteration, num_iterations + 1):
             if args.anneal_lr:
                 frac = 1.0 - (iteration - 1.0) / num_iterations
                 for group, lr in zip(optimizer.param_groups, base_lrs):
@@ -1039,6 +1145,8 @@ def main(args: Args):
                 else:  # ppo_loss takes the advantage against the critic's current value at every epoch
                     returns = compute_mc_returns(r, term, trunc, final_values, args.gamma, args.norm_returns)
                     advantages = returns - values
+            if not torch.isfinite(r).all():
+                raise SystemExit(f"error: {args.env_id} returned a non-finite reward before step {global_step}; {last_good(checkpoint_path)}")
 
             # Update
             b_obs = obs.reshape((-1, obs_dim))
@@ -1063,12 +1171,9 @@ def main(args: Args):
                     # acts on q, and how hard. With --target-kl any epoch may be the last, so each epoch's is.
                     if start + minibatch_size >= batch_size and (epoch == args.update_epochs - 1 or args.target_kl is not None):
                         grad_norms = actor_grad_norms(agent, stats["parts"])
-                    for name, value in terms.items():
-                        if not torch.isfinite(value):
-                            save_model(model_path, agent, args)
-                            raise SystemExit(
-                                f"error: non-finite {name} at step {global_step}; the last good model is in {model_path}"
-                            )
+                    bad = next((name for name, value in dict(terms, loss=loss).items() if not torch.isfinite(value)), None)
+                    if bad is not None:
+                        raise SystemExit(f"error: non-finite {bad} at step {global_step}; {last_good(checkpoint_path)}")
                     clipfracs.append(stats["clipfrac"].item())
                     optimizer.zero_grad()
                     loss.backward()
@@ -1082,7 +1187,7 @@ def main(args: Args):
             var_y = np.var(y_true)
             explained_var = np.nan if var_y == 0 else 1 - np.var(y_true - y_pred) / var_y
 
-            sps = int(global_step / (time.time() - start_time))
+            sps = int((global_step - start_step) / (time.time() - start_time))
             writer.add_scalar("charts/learning_rate_actor", optimizer.param_groups[0]["lr"], global_step)
             writer.add_scalar("charts/learning_rate_critic", optimizer.param_groups[1]["lr"], global_step)
             if args.fixed_action_std:
@@ -1113,6 +1218,13 @@ def main(args: Args):
                     f"| SPS {recent_sps:.0f} | return (last 20) {recent} | ETA {eta / 60:.1f} min",
                     flush=True,
                 )
+            if args.checkpoint_every > 0 and (iteration % args.checkpoint_every == 0 or iteration == num_iterations):
+                writer.flush()  # the log up to the checkpoint is on disk with it
+                save_checkpoint(checkpoint_path, dict(
+                    script=SCRIPT, args=asdict(args), iteration=iteration, global_step=global_step,
+                    agent=agent.state_dict(), optimizer=optimizer.state_dict(), envs=env_state(envs),
+                    next_obs_raw=next_obs_raw, recent_returns=recent_returns, rng=rng_state(),
+                ))
     except KeyboardInterrupt as stop:
         # A second signal while the files are written is ignored: they are written whole.
         signal.signal(signal.SIGINT, signal.SIG_IGN)

@@ -34,6 +34,15 @@ class NanRewardCartPole(CartPoleEnv):
         return obs, float("nan"), terminated, truncated, info
 
 
+class HugeRewardCartPole(CartPoleEnv):
+    """Rewards of 3e38 after its 300th step: their discounted sum overflows float32."""
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = super().step(action)
+        self.calls = getattr(self, "calls", 0) + 1
+        return obs, (3e38 if self.calls > 300 else reward), terminated, truncated, info
+
+
 class NanObservationCartPole(CartPoleEnv):
     def step(self, action):
         obs, reward, terminated, truncated, info = super().step(action)
@@ -52,6 +61,7 @@ class DictObservations(gym.Env):
 
 
 gym.register("TestNanReward-v0", entry_point=NanRewardCartPole, max_episode_steps=500)
+gym.register("TestHugeReward-v0", entry_point=HugeRewardCartPole, max_episode_steps=500)
 gym.register("TestNanObservation-v0", entry_point=NanObservationCartPole, max_episode_steps=500)
 gym.register("TestMultiDiscrete-v0", entry_point=MultiDiscreteActions)
 gym.register("TestDictObs-v0", entry_point=DictObservations)
@@ -312,13 +322,21 @@ def test_model_from_another_script_or_env_is_refused(tmp_path, monkeypatch):
 
 
 @pytest.mark.filterwarnings("ignore:.*reward is a NaN value")
-def test_non_finite_loss_stops_naming_the_term_and_keeps_the_last_good_model(tmp_path, monkeypatch):
+def test_a_non_finite_reward_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    with pytest.raises(SystemExit, match="non-finite policy_loss at step 128") as e:
+    with pytest.raises(SystemExit, match="TestNanReward-v0 returned a non-finite reward before step 128; no checkpoint"):
         ppo.main(ppo.Args(env_id="TestNanReward-v0", total_timesteps=512, **TINY))
-    model = str(e.value).split("the last good model is in ")[1]
-    ckpt = torch.load(model, weights_only=False)
-    assert all(torch.isfinite(v).all() for v in ckpt["model"].values())
+
+
+def test_a_non_finite_loss_names_its_term_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit, match=r"non-finite policy_loss at step 384; the last good checkpoint \(step 256\)") as e:
+        ppo.main(ppo.Args(env_id="TestHugeReward-v0", checkpoint_every=1, total_timesteps=128 * 6, **TINY))
+    (checkpoint,) = glob.glob("runs/*/checkpoint.pt")
+    assert f"--resume {os.path.dirname(checkpoint)}" in str(e.value)
+    ckpt = torch.load(checkpoint, weights_only=False)
+    assert ckpt["global_step"] == 256
+    assert all(torch.isfinite(v).all() for v in ckpt["agent"].values() if v.is_floating_point())
 
 
 def test_a_non_finite_observation_is_refused_where_the_env_makes_it(tmp_path, monkeypatch):
