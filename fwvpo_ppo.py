@@ -285,11 +285,32 @@ def resolve_base(args: Args, family: str):
         if not 0 <= getattr(args, name) < math.inf:
             raise SystemExit(f"error: --{name.replace('_', '-')} must be >= 0 and finite, got {getattr(args, name)}")
 
+def check_sizes_and_rates(args: Args):
+    """Bounds past which a flag is a typo, not an experiment: each gets a one-line error, not a crash,
+    an allocation failure or a run that silently diverges."""
+    if not 0 <= args.seed < 2**32:  # numpy's and the envs' seeds
+        raise SystemExit(f"error: --seed must be in [0, 2^32), got {args.seed}")
+    if args.num_threads > (os.cpu_count() or 1):
+        raise SystemExit(f"error: --num-threads {args.num_threads} is more than this machine's {os.cpu_count()} cores")
+    for name, most in (("total_timesteps", 10**10), ("num_envs", 1024), ("num_steps", 10**6), ("eval_episodes", 10**5)):
+        if getattr(args, name) > most:
+            raise SystemExit(f"error: --{name.replace('_', '-')} {getattr(args, name)} is past any sensible size ({most})")
+    for name in ("learning_rate_actor", "learning_rate_critic"):
+        if not 0 < getattr(args, name) <= 1:
+            raise SystemExit(f"error: --{name.replace('_', '-')} must be in (0, 1], got {getattr(args, name)}")
+    if not 0 < args.clip_coef <= 1:
+        raise SystemExit(f"error: --clip-coef must be in (0, 1], got {args.clip_coef}")
+    if args.target_kl is not None and not 0 < args.target_kl < math.inf:
+        raise SystemExit(f"error: --target-kl must be positive and finite, got {args.target_kl}")
+
 def resolve_args(args: Args) -> Args:
     """Fill every `None` default from the env's family and check the input, before any training."""
     if args.env_id not in gym.registry:
         raise SystemExit(f"error: unknown env id '{args.env_id}' (see gymnasium.registry for the ids)")
-    probe = gym.make(args.env_id)
+    try:
+        probe = gym.make(args.env_id)
+    except (ImportError, gym.error.Error) as e:  # registered, but its extra or its package is missing
+        raise SystemExit(f"error: {args.env_id} cannot be made here: {str(e).splitlines()[0]}")
     obs_space, act_space = probe.observation_space, probe.action_space
     probe.close()
     if not (isinstance(obs_space, gym.spaces.Box) and len(obs_space.shape) == 1):
@@ -318,8 +339,10 @@ def resolve_args(args: Args) -> Args:
         raise SystemExit(f"error: need 0 < gamma <= 1 and 0 <= gae-lambda <= 1, got {args.gamma}, {args.gae_lambda}")
     if not 1 <= args.bnn_layers <= 3:
         raise SystemExit(f"error: --bnn-layers must be 1, 2 or 3, got {args.bnn_layers}")
-    if args.num_function_samples <= 0:
-        raise SystemExit(f"error: --num-function-samples must be positive, got {args.num_function_samples}")
+    if not 1 <= args.num_function_samples <= 1000:
+        raise SystemExit(f"error: --num-function-samples must be in [1, 1000], got {args.num_function_samples}")
+    if not 0 < args.sigma_init <= 10:  # a fraction of the prior's scale: past 10 the network is noise
+        raise SystemExit(f"error: --sigma-init must be in (0, 10], got {args.sigma_init}")
     if not 0 < args.learning_rate_sigma < math.inf:
         raise SystemExit(f"error: --learning-rate-sigma must be positive and finite, got {args.learning_rate_sigma}")
     for name in ("alpha_old", "alpha_prior", "alpha_marginal", "entropy_hinge_coef"):
@@ -331,6 +354,9 @@ def resolve_args(args: Args) -> Args:
     for name in ("critic_steps", "critic_width", "regularise_every", "measurement_size"):
         if getattr(args, name) <= 0:
             raise SystemExit(f"error: --{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    for name, most in (("critic_steps", 1000), ("critic_width", 4096), ("measurement_size", 10_000), ("pool_capacity", 10**7)):
+        if getattr(args, name) > most:
+            raise SystemExit(f"error: --{name.replace('_', '-')} {getattr(args, name)} is past any sensible size ({most})")
     if args.gp_lengthscale is not None and not 0 < args.gp_lengthscale < math.inf:
         raise SystemExit(f"error: --gp-lengthscale must be positive and finite, got {args.gp_lengthscale}")
     if not args.measurement_size <= args.pool_size <= args.pool_capacity:
@@ -347,6 +373,7 @@ def resolve_args(args: Args) -> Args:
         raise SystemExit("error: the entropy hinge needs --num-function-samples >= 2 (a spread across draws)")
     if args.eval_episodes < 0:
         raise SystemExit(f"error: --eval-episodes must be >= 0, got {args.eval_episodes}")
+    check_sizes_and_rates(args)
     batch_size = args.num_envs * args.num_steps
     if batch_size % args.num_minibatches != 0:
         raise SystemExit(
@@ -1118,9 +1145,20 @@ def model_head(a: dict) -> dict:
 
 
 def adopt_base(args: Args, a: dict):
-    """Evaluate a loaded model as it was trained: its base, and every value that base set, replace this run's."""
+    """Evaluate a loaded model as it was trained: its base and every value that base set replace this
+    run's, and so does its observation noise unless this command gives one."""
     for name in ["base", "family", *BASE_DEFAULTS[a["base"]][a["family"]]]:
         setattr(args, name, a[name])
+    if not args.paper_obs_noise and args.obs_noise_var is None:
+        args.paper_obs_noise, args.obs_noise_var = a["paper_obs_noise"], a["obs_noise_var"]
+
+
+# The flags that apply to evaluating a loaded model; any other is the model's own.
+EVALUATION_FLAGS = {
+    "exp_name", "seed", "torch_deterministic", "cuda", "num_threads", "capture_video", "load_model", "env_id",
+    "paper_obs_noise", "obs_noise_var", "eval_episodes", "eval_variants", "family",
+}
+
 
 def new_run_dir(run_name: str) -> str:
     """A folder of the run's own under runs/: a run never writes into another's, not even into that of
@@ -1214,9 +1252,11 @@ def last_good(checkpoint_path: str) -> str:
     step = torch.load(checkpoint_path, weights_only=False)["global_step"]
     return f"the last good checkpoint (step {step}) goes on with --resume {os.path.dirname(checkpoint_path)}"
 
-def save_model(path: str, agent: Agent, args: Args):
+def save_model(path: str, agent: Agent, args: Args, global_step: int, finished: bool):
     """Written to a temporary file in the same folder, then renamed: a model file is whole or absent."""
-    torch.save({"script": SCRIPT, "env_id": args.env_id, "args": asdict(args), "model": agent.state_dict()}, path + ".tmp")
+    model = dict(script=SCRIPT, env_id=args.env_id, args=asdict(args), model=agent.state_dict(),
+                 global_step=global_step, finished=finished)
+    torch.save(model, path + ".tmp")
     os.replace(path + ".tmp", path)
 
 
@@ -1237,6 +1277,9 @@ def load_model(path: str, args: Args, device) -> Agent:
         raise SystemExit(f"error: {path} is not a model file ({type(e).__name__})")
     if not isinstance(ckpt, dict) or ckpt.get("script") != SCRIPT:
         raise SystemExit(f"error: {path} was written by {ckpt.get('script') if isinstance(ckpt, dict) else 'something else'}.py, not {SCRIPT}.py")
+    missing = {"env_id", "args", "model", "global_step", "finished"} - ckpt.keys()
+    if missing:
+        raise SystemExit(f"error: {path} lacks {', '.join(sorted(missing))}; it was written by an older {SCRIPT}.py")
     if ckpt["env_id"] != args.env_id:
         raise SystemExit(f"error: {path} was trained on {ckpt['env_id']}, not {args.env_id}")
     probe = gym.make(args.env_id)
@@ -1247,7 +1290,12 @@ def load_model(path: str, args: Args, device) -> Agent:
         raise SystemExit(f"error: {path} predates --base; retrain it")
     agent = Agent(obs_dim, action_space, a["norm_obs"], a["bnn_layers"], a["sigma_init"], **model_head(a)).to(device)
     adopt_base(args, a)
-    agent.load_state_dict(ckpt["model"])
+    try:
+        agent.load_state_dict(ckpt["model"])
+    except RuntimeError as e:
+        raise SystemExit(f"error: {path}'s weights do not fit its own flags: {str(e).splitlines()[0]}")
+    state = "finished" if ckpt["finished"] else "stopped before the end"
+    print(f"loaded {path}: trained {ckpt['global_step']} steps ({state}), base {a['base']}")
     return agent
 
 
@@ -1303,6 +1351,12 @@ def main(args: Args):
         if given:
             raise SystemExit(f"error: --resume goes on with the run's own flags; drop {', '.join('--' + k.replace('_', '-') for k in given)}")
         args = Args(**dict(resumed["args"], resume=args.resume))
+    if args.load_model is not None:
+        given = [k for k, v in asdict(args).items() if k not in EVALUATION_FLAGS and v != getattr(Args(), k)]
+        if given:
+            raise SystemExit(
+                f"error: --load-model evaluates the model as it was trained; drop {', '.join('--' + k.replace('_', '-') for k in given)}"
+            )
     args = resolve_args(args)
     # Argument checks on every distribution built in the hot loops cost more than the networks.
     torch.distributions.Distribution.set_default_validate_args(False)
@@ -1550,7 +1604,7 @@ def main(args: Args):
         signal.signal(signal.SIGINT, signal.SIG_IGN)
         signal.signal(signal.SIGTERM, signal.SIG_IGN)
         if args.save_model:
-            save_model(model_path, agent, args)
+            save_model(model_path, agent, args, global_step, finished=False)
         writer.close()
         envs.close()
         saved = f", the model in {model_path}" if args.save_model else " (no model: --save-model was not given)"
@@ -1558,7 +1612,7 @@ def main(args: Args):
         raise
 
     if args.save_model:
-        save_model(model_path, agent, args)
+        save_model(model_path, agent, args, global_step, finished=True)
         print(f"model saved to {model_path}")
     evaluate_all(agent, args, writer, run_dir, device, global_step)
     envs.close()

@@ -419,7 +419,7 @@ def test_a_saved_model_loads_and_evaluates_and_a_ppo_model_is_refused(tmp_path, 
 
     obs_dim, action_space = spaces("CartPole-v1")
     ppo_args = ppo.resolve_args(ppo.Args())
-    ppo.save_model("ppo.model", ppo.Agent(obs_dim, action_space, False), ppo_args)
+    ppo.save_model("ppo.model", ppo.Agent(obs_dim, action_space, False), ppo_args, 0, finished=True)
     with pytest.raises(SystemExit) as e:
         bnn_kl_ppo.main(bnn_kl_ppo.Args(env_id="CartPole-v1", load_model="ppo.model"))
     message = str(e.value)

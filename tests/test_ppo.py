@@ -297,6 +297,17 @@ def test_mujoco_variants_set_the_documented_weights(env_id, attrs):
         (dict(obs_noise_var=(1.0, 2.0)), "2 noise variances given for a 4-dimensional observation"),
         (dict(obs_noise_var=(-1.0,)), "must be finite and >= 0"),
         (dict(env_id="MountainCar-v0", paper_obs_noise=True), "gives no observation noise for MountainCar-v0"),
+        (dict(env_id="LunarLander-v3"), "LunarLander-v3 cannot be made here: Box2D is not installed"),
+        (dict(env_id="Hopper-v3"), "Hopper-v3 cannot be made here: The mujoco v2 and v3"),
+        (dict(seed=-1), "--seed must be in [0, 2^32)"),
+        (dict(num_threads=100_000), "--num-threads 100000 is more than this machine's"),
+        (dict(learning_rate_actor=1e10), "--learning-rate-actor must be in (0, 1]"),
+        (dict(learning_rate_critic=float("inf")), "--learning-rate-critic must be in (0, 1]"),
+        (dict(target_kl=float("nan")), "--target-kl must be positive and finite"),
+        (dict(ent_coef=float("nan")), "--ent-coef must be >= 0 and finite"),
+        (dict(vf_coef=-1.0), "--vf-coef must be >= 0 and finite"),
+        (dict(checkpoint_every=-1), "--checkpoint-every must be >= 0"),
+        (dict(total_timesteps=10**11), "--total-timesteps 100000000000 is past any sensible size"),
     ],
 )
 def test_bad_input_gets_a_one_line_error(kwargs, message):
@@ -362,3 +373,19 @@ def test_loading_a_crafted_pickle_runs_none_of_its_code(tmp_path, monkeypatch):
     with pytest.raises(SystemExit, match="is not a model file"):
         ppo.load_model("crafted.model", ppo.resolve_args(ppo.Args()), torch.device("cpu"))
     assert not os.path.exists("code_ran")
+
+
+def test_a_loaded_model_keeps_its_noise_records_its_steps_and_refuses_training_flags(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    ppo.main(ppo.Args(env_id="CartPole-v1", obs_noise_var=(4.0,), save_model=True, total_timesteps=256, **TINY))
+    model = os.path.join(only_run_dir(), "ppo.model")
+    ckpt = torch.load(model, weights_only=True)
+    assert ckpt["global_step"] == 256 and ckpt["finished"]
+    args = ppo.resolve_args(ppo.Args(env_id="CartPole-v1"))
+    ppo.load_model(model, args, torch.device("cpu"))
+    assert args.obs_noise_var == (4.0,)  # evaluated on the noise it was trained with
+    args = ppo.resolve_args(ppo.Args(env_id="CartPole-v1", obs_noise_var=(0.0,)))
+    ppo.load_model(model, args, torch.device("cpu"))
+    assert args.obs_noise_var == (0.0,)  # unless the command says otherwise
+    with pytest.raises(SystemExit, match="--load-model evaluates the model as it was trained; drop --learning-rate-actor"):
+        ppo.main(ppo.Args(env_id="CartPole-v1", load_model=model, learning_rate_actor=1e-3))

@@ -18,8 +18,8 @@ SHARED = {
         for name in (
             "PAPER_OBS_NOISE", "env_family", "obs_noise_variances", "GaussianObsNoise", "FiniteObservations", "CartPoleVariant",
             "VARIANTS", "make_base_env", "make_env", "make_vec_env", "layer_init", "ObsNormalizer",
-            "compute_gae", "compute_mc_returns", "action_std_at", "BASE_DEFAULTS", "resolve_base", "model_head",
-            "adopt_base", "new_run_dir", "save_model", "NOT_ENV_STATE", "env_state", "restore_env_state",
+            "compute_gae", "compute_mc_returns", "action_std_at", "BASE_DEFAULTS", "resolve_base", "check_sizes_and_rates", "model_head",
+            "adopt_base", "EVALUATION_FLAGS", "new_run_dir", "save_model", "NOT_ENV_STATE", "env_state", "restore_env_state",
             "rng_state", "restore_rng_state", "save_checkpoint", "read_checkpoint", "last_good", "write_json", "newer_env_version", "Stopped", "stop_on_signal", "signal_name",
             "evaluate_all",
         )
