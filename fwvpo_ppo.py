@@ -25,7 +25,7 @@ import signal
 import time
 import warnings
 from dataclasses import asdict, dataclass
-from typing import Literal, Optional
+from typing import Annotated, Literal, Optional
 
 import gymnasium as gym
 import mujoco
@@ -43,6 +43,10 @@ from torch.utils.tensorboard import SummaryWriter
 SCRIPT = "fwvpo_ppo"
 # The env family this script trains (discrete actions); the other one has its own script.
 FAMILY, OTHER_SCRIPT = "classic", "fwvpo_continuous"
+
+
+# --help shows a flag's default as None where --base and the env's family set it: say so instead.
+FROM_BASE = tyro.conf.arg(help_behavior_hint="(default: by --base and the env's family, as above)")
 
 
 @dataclass
@@ -71,7 +75,7 @@ class Args:
     # Environment
     env_id: str = "CartPole-v1"
     """the id of the environment"""
-    total_timesteps: Optional[int] = None
+    total_timesteps: Annotated[Optional[int], FROM_BASE] = None
     """total timesteps of training (family default: 500k classic control, 1M MuJoCo)"""
     num_envs: int = 1
     """the number of parallel environments"""
@@ -83,63 +87,63 @@ class Args:
     # PPO: each flag whose default is None takes its value from --base and the env's family
     base: Literal["paper", "cleanrl"] = "paper"
     """the PPO base: `paper` is Barhate's PPO-PyTorch as the paper used it (appendix G.1), `cleanrl` is CleanRL's PPO"""
-    num_steps: Optional[int] = None
+    num_steps: Annotated[Optional[int], FROM_BASE] = None
     """steps per env per rollout (paper: 2000 classic control, 10240 MuJoCo; cleanrl: 2000, 2048)"""
     learning_rate_actor: float = 3e-4
     """the actor's learning rate"""
-    learning_rate_critic: Optional[float] = None
+    learning_rate_critic: Annotated[Optional[float], FROM_BASE] = None
     """the critic's learning rate (both bases: 1e-3 classic control, 3e-4 MuJoCo)"""
-    anneal_lr: Optional[bool] = None
+    anneal_lr: Annotated[Optional[bool], FROM_BASE] = None
     """anneal both learning rates linearly to zero (paper: off; cleanrl: on)"""
-    adam_eps: Optional[float] = None
+    adam_eps: Annotated[Optional[float], FROM_BASE] = None
     """Adam's epsilon (paper: 1e-8, PyTorch's default; cleanrl: 1e-5)"""
     gamma: float = 0.99
     """the discount factor"""
-    advantage: Optional[Literal["mc", "gae"]] = None
+    advantage: Annotated[Optional[Literal["mc", "gae"]], FROM_BASE] = None
     """`mc`: the Monte-Carlo return less the critic's current value, at every epoch (Barhate); `gae`: generalised
     advantage estimation (paper: mc; cleanrl: gae)"""
     gae_lambda: float = 0.95
     """the lambda of generalised advantage estimation (with --advantage gae)"""
-    norm_returns: Optional[bool] = None
+    norm_returns: Annotated[Optional[bool], FROM_BASE] = None
     """normalise the Monte-Carlo returns by the batch's mean and std (paper: on; cleanrl: off; needs --advantage mc)"""
-    bootstrap_truncation: Optional[bool] = None
+    bootstrap_truncation: Annotated[Optional[bool], FROM_BASE] = None
     """bootstrap a time-limit truncation with the value of its final observation; off: it ends the episode like a
     termination (paper: off; cleanrl: on)"""
-    num_minibatches: Optional[int] = None
+    num_minibatches: Annotated[Optional[int], FROM_BASE] = None
     """minibatches per epoch (paper: 1, full batch; cleanrl: 4 classic control, 32 MuJoCo)"""
-    update_epochs: Optional[int] = None
+    update_epochs: Annotated[Optional[int], FROM_BASE] = None
     """epochs per update (both bases: 80 classic control, 10 MuJoCo)"""
-    norm_adv: Optional[bool] = None
+    norm_adv: Annotated[Optional[bool], FROM_BASE] = None
     """normalise advantages per minibatch (paper: off; cleanrl: on)"""
     clip_coef: float = 0.2
     """the surrogate clipping coefficient"""
-    clip_vloss: Optional[bool] = None
+    clip_vloss: Annotated[Optional[bool], FROM_BASE] = None
     """clip the value loss as the surrogate is clipped (paper: off; cleanrl: on)"""
-    ent_coef: Optional[float] = None
+    ent_coef: Annotated[Optional[float], FROM_BASE] = None
     """the entropy coefficient (paper: 0.01; cleanrl: 0.01 classic control, 0.0 MuJoCo)"""
-    vf_coef: Optional[float] = None
+    vf_coef: Annotated[Optional[float], FROM_BASE] = None
     """the coefficient of the value loss 0.5 * MSE (paper: 1.0; cleanrl: 0.5)"""
-    max_grad_norm: Optional[float] = None
+    max_grad_norm: Annotated[Optional[float], FROM_BASE] = None
     """the maximum norm for gradient clipping, 0 for none (paper: 0; cleanrl: 0.5)"""
     target_kl: Optional[float] = None
     """stop an update's epochs early once the approximate KL exceeds this"""
-    orthogonal_init: Optional[bool] = None
+    orthogonal_init: Annotated[Optional[bool], FROM_BASE] = None
     """orthogonal layer initialisation; off: PyTorch's default (paper: off; cleanrl: on)"""
-    norm_obs: Optional[bool] = None
+    norm_obs: Annotated[Optional[bool], FROM_BASE] = None
     """normalise observations with running statistics (paper: off; cleanrl: off classic control, on MuJoCo)"""
-    norm_reward: Optional[bool] = None
+    norm_reward: Annotated[Optional[bool], FROM_BASE] = None
     """scale rewards by a running std of the discounted return and clip them to [-10, 10] (paper: off; cleanrl: off
     classic control, on MuJoCo)"""
-    clip_action: Optional[bool] = None
+    clip_action: Annotated[Optional[bool], FROM_BASE] = None
     """continuous actions: clip actions to the action space before the env sees them (paper: off; cleanrl: on)"""
-    tanh_mean: Optional[bool] = None
+    tanh_mean: Annotated[Optional[bool], FROM_BASE] = None
     """continuous actions: squash the action mean with tanh (paper: on; cleanrl: off)"""
-    fixed_action_std: Optional[bool] = None
+    fixed_action_std: Annotated[Optional[bool], FROM_BASE] = None
     """continuous actions: a fixed action std, 0.6 lowered by 0.05 every 250k steps to 0.1 (Barhate); off: a learned
     state-independent log-std (paper: on; cleanrl: off)"""
 
     # Bayesian actor
-    bnn_layers: Optional[int] = None
+    bnn_layers: Annotated[Optional[int], FROM_BASE] = None
     """how many of the actor's last linear layers are Bayesian, 1 to 3 (family default: 3 classic control, 2 MuJoCo)"""
     num_function_samples: int = 10
     """weight draws per minibatch for the surrogate and for log pi_old"""
@@ -151,12 +155,12 @@ class Args:
     """the surrogate's ratio: varpi(a|s; theta_i) / pi_old(a|s) (mixture) or / varpi(a|s; theta_old,i), theta_i and theta_old,i from one eps_i (paired)"""
 
     # FWVPO, eq. (12)
-    alpha_old: Optional[float] = None
-    """alpha1, the coefficient of W[q_old || q]^2 (0: off, with its critic; family default: FAMILY_DEFAULTS)"""
-    alpha_prior: Optional[float] = None
-    """alpha2, the coefficient of W[q || p0]^2 (0: off, with its critic; family default: FAMILY_DEFAULTS)"""
-    alpha_marginal: Optional[float] = None
-    """alpha3, the coefficient of W_Y, eq. (11) (0: off, with its critic; family default: FAMILY_DEFAULTS)"""
+    alpha_old: Annotated[Optional[float], FROM_BASE] = None
+    """alpha1, the coefficient of W[q_old || q]^2 (0: off, with its critic; default 0.1 classic control and MuJoCo)"""
+    alpha_prior: Annotated[Optional[float], FROM_BASE] = None
+    """alpha2, the coefficient of W[q || p0]^2 (0: off, with its critic; default 0.01 classic control and MuJoCo)"""
+    alpha_marginal: Annotated[Optional[float], FROM_BASE] = None
+    """alpha3, the coefficient of W_Y, eq. (11) (0: off, with its critic; default 0.1 classic control and MuJoCo)"""
     entropy_hinge_coef: float = 0.0
     """coefficient of a hinge proxy for the entropy condition of eq. (12) (0: off)"""
     entropy_rho: float = 1.0
