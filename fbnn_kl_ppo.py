@@ -187,13 +187,17 @@ class Args:
 FAMILY_DEFAULTS = {
     # The paper's Table 2 (classic control).
     "classic": dict(
-        total_timesteps=500_000, learning_rate_critic=1e-3,
-        update_epochs=80, bnn_layers=3,
+        total_timesteps=500_000,
+        learning_rate_critic=1e-3,
+        update_epochs=80,
+        bnn_layers=3,
     ),
     # The paper's Table 3 (MuJoCo).
     "mujoco": dict(
-        total_timesteps=1_000_000, learning_rate_critic=3e-4,
-        update_epochs=10, bnn_layers=2,
+        total_timesteps=1_000_000,
+        learning_rate_critic=3e-4,
+        update_epochs=10,
+        bnn_layers=2,
     ),
 }
 
@@ -203,29 +207,81 @@ BASE_DEFAULTS = {
     # "update every 5 episodes" of at most 2048 steps is Barhate's interval of 5 x the longest episode.
     "paper": {
         "classic": dict(
-            num_steps=2000, anneal_lr=False, adam_eps=1e-8, advantage="mc", norm_returns=True,
-            bootstrap_truncation=False, num_minibatches=1, norm_adv=False, clip_vloss=False, ent_coef=0.01,
-            vf_coef=1.0, max_grad_norm=0.0, orthogonal_init=False, norm_obs=False, norm_reward=False,
+            num_steps=2000,
+            anneal_lr=False,
+            adam_eps=1e-8,
+            advantage="mc",
+            norm_returns=True,
+            bootstrap_truncation=False,
+            num_minibatches=1,
+            norm_adv=False,
+            clip_vloss=False,
+            ent_coef=0.01,
+            vf_coef=1.0,
+            max_grad_norm=0.0,
+            orthogonal_init=False,
+            norm_obs=False,
+            norm_reward=False,
         ),
         "mujoco": dict(
-            num_steps=10240, anneal_lr=False, adam_eps=1e-8, advantage="mc", norm_returns=True,
-            bootstrap_truncation=False, num_minibatches=1, norm_adv=False, clip_vloss=False, ent_coef=0.01,
-            vf_coef=1.0, max_grad_norm=0.0, orthogonal_init=False, norm_obs=False, norm_reward=False,
-            clip_action=False, tanh_mean=True, fixed_action_std=True,
+            num_steps=10240,
+            anneal_lr=False,
+            adam_eps=1e-8,
+            advantage="mc",
+            norm_returns=True,
+            bootstrap_truncation=False,
+            num_minibatches=1,
+            norm_adv=False,
+            clip_vloss=False,
+            ent_coef=0.01,
+            vf_coef=1.0,
+            max_grad_norm=0.0,
+            orthogonal_init=False,
+            norm_obs=False,
+            norm_reward=False,
+            clip_action=False,
+            tanh_mean=True,
+            fixed_action_std=True,
         ),
     },
     # CleanRL's ppo.py and ppo_continuous_action.py.
     "cleanrl": {
         "classic": dict(
-            num_steps=2000, anneal_lr=True, adam_eps=1e-5, advantage="gae", norm_returns=False,
-            bootstrap_truncation=True, num_minibatches=4, norm_adv=True, clip_vloss=True, ent_coef=0.01,
-            vf_coef=0.5, max_grad_norm=0.5, orthogonal_init=True, norm_obs=False, norm_reward=False,
+            num_steps=2000,
+            anneal_lr=True,
+            adam_eps=1e-5,
+            advantage="gae",
+            norm_returns=False,
+            bootstrap_truncation=True,
+            num_minibatches=4,
+            norm_adv=True,
+            clip_vloss=True,
+            ent_coef=0.01,
+            vf_coef=0.5,
+            max_grad_norm=0.5,
+            orthogonal_init=True,
+            norm_obs=False,
+            norm_reward=False,
         ),
         "mujoco": dict(
-            num_steps=2048, anneal_lr=True, adam_eps=1e-5, advantage="gae", norm_returns=False,
-            bootstrap_truncation=True, num_minibatches=32, norm_adv=True, clip_vloss=True, ent_coef=0.0,
-            vf_coef=0.5, max_grad_norm=0.5, orthogonal_init=True, norm_obs=True, norm_reward=True,
-            clip_action=True, tanh_mean=False, fixed_action_std=False,
+            num_steps=2048,
+            anneal_lr=True,
+            adam_eps=1e-5,
+            advantage="gae",
+            norm_returns=False,
+            bootstrap_truncation=True,
+            num_minibatches=32,
+            norm_adv=True,
+            clip_vloss=True,
+            ent_coef=0.0,
+            vf_coef=0.5,
+            max_grad_norm=0.5,
+            orthogonal_init=True,
+            norm_obs=True,
+            norm_reward=True,
+            clip_action=True,
+            tanh_mean=False,
+            fixed_action_std=False,
         ),
     },
 }
@@ -245,13 +301,13 @@ def env_family(env_id: str) -> str:
     return env_id.split("/")[-1].split("-")[0]
 
 
-
 def newer_env_version(env_id: str) -> Optional[str]:
     """The id of the newest registered version of this env, if it is newer than env_id."""
     spec = gym.spec(env_id)
     versions = [s for s in gym.registry.values() if (s.namespace, s.name) == (spec.namespace, spec.name) and s.version]
     newest = max(versions, key=lambda s: s.version, default=spec)
     return newest.id if spec.version is not None and newest.version > spec.version else None
+
 
 def resolve_base(args: Args, family: str):
     """Fill every `None` PPO flag from the base for this env's family and check the PPO flags."""
@@ -262,7 +318,9 @@ def resolve_base(args: Args, family: str):
     if family == "classic":
         for name in ("clip_action", "tanh_mean", "fixed_action_std"):
             if getattr(args, name) is not None:
-                raise SystemExit(f"error: --{name.replace('_', '-')} applies to continuous actions; {args.env_id} has discrete ones")
+                raise SystemExit(
+                    f"error: --{name.replace('_', '-')} applies to continuous actions; {args.env_id} has discrete ones"
+                )
     if args.norm_returns and args.advantage == "gae":
         raise SystemExit("error: --norm-returns needs --advantage mc; GAE's returns are the critic's own targets")
     if args.checkpoint_every < 0:
@@ -272,6 +330,7 @@ def resolve_base(args: Args, family: str):
     for name in ("ent_coef", "vf_coef", "max_grad_norm"):
         if not 0 <= getattr(args, name) < math.inf:
             raise SystemExit(f"error: --{name.replace('_', '-')} must be >= 0 and finite, got {getattr(args, name)}")
+
 
 def check_sizes_and_rates(args: Args):
     """Bounds past which a flag is a typo, not an experiment: each gets a one-line error, not a crash,
@@ -290,6 +349,7 @@ def check_sizes_and_rates(args: Args):
         raise SystemExit(f"error: --clip-coef must be in (0, 1], got {args.clip_coef}")
     if args.target_kl is not None and not 0 < args.target_kl < math.inf:
         raise SystemExit(f"error: --target-kl must be positive and finite, got {args.target_kl}")
+
 
 def resolve_args(args: Args) -> Args:
     """Fill every `None` default from the env's family and check the input, before any training."""
@@ -414,7 +474,9 @@ class FiniteObservations(gym.Wrapper):
 
     def check(self, obs):
         if not np.all(np.isfinite(obs)):
-            raise SystemExit(f"error: {self.env.spec.id if self.env.spec else self.env} returned a non-finite observation at its step {self.steps}: {obs}")
+            raise SystemExit(
+                f"error: {self.env.spec.id if self.env.spec else self.env} returned a non-finite observation at its step {self.steps}: {obs}"
+            )
         return obs
 
     def reset(self, **kwargs):
@@ -502,8 +564,19 @@ def make_base_env(env_id: str, variant: Optional[dict] = None, render_mode: Opti
     return gym.make(env_id, render_mode=render_mode, **(variant or {}))
 
 
-def make_env(env_id, idx, capture_video, run_name, gamma, noise_var, seed, variant=None, train=True,
-             norm_reward=False, clip_action=False):
+def make_env(
+    env_id,
+    idx,
+    capture_video,
+    run_name,
+    gamma,
+    noise_var,
+    seed,
+    variant=None,
+    train=True,
+    norm_reward=False,
+    clip_action=False,
+):
     def thunk():
         if capture_video and idx == 0:
             env = make_base_env(env_id, variant, render_mode="rgb_array")
@@ -531,8 +604,17 @@ def make_vec_env(args: Args, run_name: str, seed: int, num_envs: int, variant=No
     return gym.vector.SyncVectorEnv(
         [
             make_env(
-                args.env_id, i, args.capture_video and train, run_name, args.gamma, noise_var, seed + i, variant, train,
-                bool(args.norm_reward), bool(args.clip_action),
+                args.env_id,
+                i,
+                args.capture_video and train,
+                run_name,
+                args.gamma,
+                noise_var,
+                seed + i,
+                variant,
+                train,
+                bool(args.norm_reward),
+                bool(args.clip_action),
             )
             for i in range(num_envs)
         ],
@@ -671,16 +753,26 @@ class BNNActor(nn.Module):
 
 class Agent(nn.Module):
     def __init__(
-        self, obs_dim: int, action_space: gym.Space, norm_obs: bool, bnn_layers: int, sigma_init: float, *,
-        orthogonal_init: bool = True, tanh_mean: bool = False, fixed_action_std: bool = False,
+        self,
+        obs_dim: int,
+        action_space: gym.Space,
+        norm_obs: bool,
+        bnn_layers: int,
+        sigma_init: float,
+        *,
+        orthogonal_init: bool = True,
+        tanh_mean: bool = False,
+        fixed_action_std: bool = False,
     ):
         super().__init__()
         self.continuous = isinstance(action_space, gym.spaces.Box)
         act_dim = action_space.shape[0] if self.continuous else action_space.n
         self.obs_normalizer = ObsNormalizer(obs_dim, norm_obs)
         self.critic = nn.Sequential(
-            layer_init(nn.Linear(obs_dim, 64), orthogonal=orthogonal_init), nn.Tanh(),
-            layer_init(nn.Linear(64, 64), orthogonal=orthogonal_init), nn.Tanh(),
+            layer_init(nn.Linear(obs_dim, 64), orthogonal=orthogonal_init),
+            nn.Tanh(),
+            layer_init(nn.Linear(64, 64), orthogonal=orthogonal_init),
+            nn.Tanh(),
             layer_init(nn.Linear(64, 1), std=1.0, orthogonal=orthogonal_init),
         )
         self.actor = BNNActor(obs_dim, act_dim, bnn_layers, sigma_init, orthogonal_init)
@@ -807,8 +899,9 @@ def gp_prior_cholesky(states: torch.Tensor, lengthscale: float, variance: float,
     return torch.linalg.cholesky(K)
 
 
-def ssge_score(samples: torch.Tensor, points: Optional[torch.Tensor] = None, num_eigs: Optional[int] = None,
-               eig_ratio: float = 0.99) -> tuple[torch.Tensor, torch.Tensor]:
+def ssge_score(
+    samples: torch.Tensor, points: Optional[torch.Tensor] = None, num_eigs: Optional[int] = None, eig_ratio: float = 0.99
+) -> tuple[torch.Tensor, torch.Tensor]:
     """The spectral Stein gradient estimate of grad_x log q(x) (Shi, Sun and Zhu 2018), from
     `samples` [..., N, d] of q, at `points` [..., P, d] (default: the samples themselves).
 
@@ -841,8 +934,9 @@ def ssge_score(samples: torch.Tensor, points: Optional[torch.Tensor] = None, num
     return psi @ beta, num_kept
 
 
-def functional_kl_surrogate(f: torch.Tensor, prior_chol: torch.Tensor, num_eigs: Optional[int],
-                            eig_ratio: float) -> tuple[torch.Tensor, torch.Tensor]:
+def functional_kl_surrogate(
+    f: torch.Tensor, prior_chol: torch.Tensor, num_eigs: Optional[int], eig_ratio: float
+) -> tuple[torch.Tensor, torch.Tensor]:
     """A surrogate whose gradient is that of KL[q(f(S)) || p0(f(S))], the functional KL of paper eq. 4
     on a measurement set S (grid functional KL, Ma and Hernandez-Lobato 2021). For reparameterised
     draws f_i(S), `f` [out, N, |S|]: mean_i sum stopgrad(s_q(f_i) - s_p(f_i)) . f_i, with the score
@@ -977,7 +1071,9 @@ def actor_grad_norms(agent, parts: dict) -> dict:
 def model_head(a: dict) -> dict:
     """The Agent's base-dependent construction arguments from a model's (or this run's) args."""
     return dict(
-        orthogonal_init=bool(a["orthogonal_init"]), tanh_mean=bool(a["tanh_mean"]), fixed_action_std=bool(a["fixed_action_std"])
+        orthogonal_init=bool(a["orthogonal_init"]),
+        tanh_mean=bool(a["tanh_mean"]),
+        fixed_action_std=bool(a["fixed_action_std"]),
     )
 
 
@@ -992,8 +1088,19 @@ def adopt_base(args: Args, a: dict):
 
 # The flags that apply to evaluating a loaded model; any other is the model's own.
 EVALUATION_FLAGS = {
-    "exp_name", "seed", "torch_deterministic", "cuda", "num_threads", "capture_video", "load_model", "env_id",
-    "paper_obs_noise", "obs_noise_var", "eval_episodes", "eval_variants", "family",
+    "exp_name",
+    "seed",
+    "torch_deterministic",
+    "cuda",
+    "num_threads",
+    "capture_video",
+    "load_model",
+    "env_id",
+    "paper_obs_noise",
+    "obs_noise_var",
+    "eval_episodes",
+    "eval_variants",
+    "family",
 }
 
 
@@ -1008,11 +1115,25 @@ def new_run_dir(run_name: str) -> str:
         except FileExistsError:
             continue
 
+
 # Attributes of an env or wrapper that are its make-up, not its state: a checkpoint leaves them out.
 NOT_ENV_STATE = {
-    "env", "_saved_kwargs", "_action_space", "_observation_space", "action_space", "observation_space",
-    "_metadata", "metadata", "_cached_spec", "spec", "render_mode", "model", "data", "mujoco_renderer",
-    "func", "_update_running_mean",
+    "env",
+    "_saved_kwargs",
+    "_action_space",
+    "_observation_space",
+    "action_space",
+    "observation_space",
+    "_metadata",
+    "metadata",
+    "_cached_spec",
+    "spec",
+    "render_mode",
+    "model",
+    "data",
+    "mujoco_renderer",
+    "func",
+    "_update_running_mean",
 }
 
 
@@ -1089,10 +1210,17 @@ def last_good(checkpoint_path: str) -> str:
     step = torch.load(checkpoint_path, weights_only=False)["global_step"]
     return f"the last good checkpoint (step {step}) goes on with --resume {os.path.dirname(checkpoint_path)}"
 
+
 def save_model(path: str, agent: Agent, args: Args, global_step: int, finished: bool):
     """Written to a temporary file in the same folder, then renamed: a model file is whole or absent."""
-    model = dict(script=SCRIPT, env_id=args.env_id, args=asdict(args), model=agent.state_dict(),
-                 global_step=global_step, finished=finished)
+    model = dict(
+        script=SCRIPT,
+        env_id=args.env_id,
+        args=asdict(args),
+        model=agent.state_dict(),
+        global_step=global_step,
+        finished=finished,
+    )
     torch.save(model, path + ".tmp")
     os.replace(path + ".tmp", path)
 
@@ -1113,7 +1241,9 @@ def load_model(path: str, args: Args, device) -> Agent:
     except Exception as e:  # a file torch cannot read is a user error, not a crash
         raise SystemExit(f"error: {path} is not a model file ({type(e).__name__})")
     if not isinstance(ckpt, dict) or ckpt.get("script") != SCRIPT:
-        raise SystemExit(f"error: {path} was written by {ckpt.get('script') if isinstance(ckpt, dict) else 'something else'}.py, not {SCRIPT}.py")
+        raise SystemExit(
+            f"error: {path} was written by {ckpt.get('script') if isinstance(ckpt, dict) else 'something else'}.py, not {SCRIPT}.py"
+        )
     missing = {"env_id", "args", "model", "global_step", "finished"} - ckpt.keys()
     if missing:
         raise SystemExit(f"error: {path} lacks {', '.join(sorted(missing))}; it was written by an older {SCRIPT}.py")
@@ -1186,7 +1316,9 @@ def main(args: Args):
         resumed = read_checkpoint(args.resume)
         given = [k for k, v in asdict(args).items() if k != "resume" and v != getattr(Args(), k)]
         if given:
-            raise SystemExit(f"error: --resume goes on with the run's own flags; drop {', '.join('--' + k.replace('_', '-') for k in given)}")
+            raise SystemExit(
+                f"error: --resume goes on with the run's own flags; drop {', '.join('--' + k.replace('_', '-') for k in given)}"
+            )
         args = Args(**dict(resumed["args"], resume=args.resume))
     if args.load_model is not None:
         given = [k for k, v in asdict(args).items() if k not in EVALUATION_FLAGS and v != getattr(Args(), k)]
@@ -1304,12 +1436,16 @@ def main(args: Args):
                     if args.bootstrap_truncation and ended.any():
                         final_obs = torch.tensor(np.stack(infos["final_obs"][ended]), device=device, dtype=torch.float32)
                         with torch.no_grad():
-                            final_values[step, torch.tensor(ended, device=device)] = agent.get_value(agent.obs_normalizer(final_obs)).flatten()
+                            final_values[step, torch.tensor(ended, device=device)] = agent.get_value(
+                                agent.obs_normalizer(final_obs)
+                            ).flatten()
                     episode = infos["final_info"].get("episode")
                     if episode is not None:
-                        for r, l in zip(episode["r"][infos["final_info"]["_episode"]], episode["l"][infos["final_info"]["_episode"]]):
+                        for r, length in zip(
+                            episode["r"][infos["final_info"]["_episode"]], episode["l"][infos["final_info"]["_episode"]]
+                        ):
                             writer.add_scalar("charts/episodic_return", r, global_step)
-                            writer.add_scalar("charts/episodic_length", l, global_step)
+                            writer.add_scalar("charts/episodic_length", length, global_step)
                             recent_returns = (recent_returns + [float(r)])[-20:]
                 next_obs_raw = torch.tensor(next_obs_np, device=device, dtype=torch.float32)
 
@@ -1317,12 +1453,16 @@ def main(args: Args):
                 r, term, trunc = (torch.tensor(x, device=device) for x in (rewards, terminations, truncations))
                 if args.advantage == "gae":
                     next_value = agent.get_value(agent.obs_normalizer(next_obs_raw)).reshape(1, -1)
-                    advantages, returns = compute_gae(r, values, term, trunc, final_values, next_value, args.gamma, args.gae_lambda)
+                    advantages, returns = compute_gae(
+                        r, values, term, trunc, final_values, next_value, args.gamma, args.gae_lambda
+                    )
                 else:  # ppo_loss takes the advantage against the critic's current value at every epoch
                     returns = compute_mc_returns(r, term, trunc, final_values, args.gamma, args.norm_returns)
                     advantages = returns - values
             if not torch.isfinite(r).all():
-                raise SystemExit(f"error: {args.env_id} returned a non-finite reward before step {global_step}; {last_good(checkpoint_path)}")
+                raise SystemExit(
+                    f"error: {args.env_id} returned a non-finite reward before step {global_step}; {last_good(checkpoint_path)}"
+                )
 
             # Update
             b_obs = obs.reshape((-1, obs_dim))
@@ -1341,12 +1481,22 @@ def main(args: Args):
                     mb = b_inds[start : start + minibatch_size]
                     measurement_obs = b_obs[draw_measurement_set(batch_size, args)] if args.kl_coef > 0 else None
                     loss, terms, stats = ppo_loss(
-                        agent, b_obs[mb], b_actions[mb], b_logprobs[mb], b_advantages[mb], b_returns[mb], b_values[mb], args,
-                        measurement_obs, old_agent,
+                        agent,
+                        b_obs[mb],
+                        b_actions[mb],
+                        b_logprobs[mb],
+                        b_advantages[mb],
+                        b_returns[mb],
+                        b_values[mb],
+                        args,
+                        measurement_obs,
+                        old_agent,
                     )
                     # Once per update, on its last minibatch (q has moved from q_old by then): which term
                     # acts on q, and how hard. With --target-kl any epoch may be the last, so each epoch's is.
-                    if start + minibatch_size >= batch_size and (epoch == args.update_epochs - 1 or args.target_kl is not None):
+                    if start + minibatch_size >= batch_size and (
+                        epoch == args.update_epochs - 1 or args.target_kl is not None
+                    ):
                         grad_norms = actor_grad_norms(agent, stats["parts"])
                     # The functional KL's surrogate is in the loss only: its value is not logged as a term.
                     bad = next((name for name, value in dict(terms, loss=loss).items() if not torch.isfinite(value)), None)
@@ -1391,7 +1541,9 @@ def main(args: Args):
                 diag_obs = b_obs[np.random.choice(batch_size, args.measurement_max, replace=False)]
                 diag_chol = gp_prior_cholesky(diag_obs, args.gp_lengthscale, args.gp_variance, args.gp_jitter)
                 diag_f = agent.actor(diag_obs, 100).permute(2, 0, 1)
-                writer.add_scalar("losses/gaussian_kl_diagnostic", gaussian_kl_diagnostic(diag_f, diag_chol, args.gp_jitter), global_step)
+                writer.add_scalar(
+                    "losses/gaussian_kl_diagnostic", gaussian_kl_diagnostic(diag_f, diag_chol, args.gp_jitter), global_step
+                )
             if num_eigs:
                 writer.add_scalar("charts/ssge_num_eigs", np.mean(num_eigs), global_step)
             if time.time() - last_print > 10 or iteration == num_iterations:
@@ -1407,11 +1559,21 @@ def main(args: Args):
                 )
             if args.checkpoint_every > 0 and (iteration % args.checkpoint_every == 0 or iteration == num_iterations):
                 writer.flush()  # the log up to the checkpoint is on disk with it
-                save_checkpoint(checkpoint_path, dict(
-                    script=SCRIPT, args=asdict(args), iteration=iteration, global_step=global_step,
-                    agent=agent.state_dict(), optimizer=optimizer.state_dict(), envs=env_state(envs),
-                    next_obs_raw=next_obs_raw, recent_returns=recent_returns, rng=rng_state(),
-                ))
+                save_checkpoint(
+                    checkpoint_path,
+                    dict(
+                        script=SCRIPT,
+                        args=asdict(args),
+                        iteration=iteration,
+                        global_step=global_step,
+                        agent=agent.state_dict(),
+                        optimizer=optimizer.state_dict(),
+                        envs=env_state(envs),
+                        next_obs_raw=next_obs_raw,
+                        recent_returns=recent_returns,
+                        rng=rng_state(),
+                    ),
+                )
     except KeyboardInterrupt as stop:
         # A second signal while the files are written is ignored: they are written whole.
         signal.signal(signal.SIGINT, signal.SIG_IGN)

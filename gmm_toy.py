@@ -68,9 +68,7 @@ Q_VARIANCE = 5.0
 def mixture_log_prob(x: torch.Tensor) -> torch.Tensor:
     """log p(x) of the target mixture, eq. (13), exactly, by a log-sum-exp over components."""
     diff = x[:, None, :] - MEANS[None]
-    log_normal = -0.5 * (
-        (diff**2 / VARIANCES).sum(-1) + torch.log(2 * math.pi * VARIANCES).sum(-1)
-    )
+    log_normal = -0.5 * ((diff**2 / VARIANCES).sum(-1) + torch.log(2 * math.pi * VARIANCES).sum(-1))
     return torch.logsumexp(torch.log(WEIGHTS) + log_normal, dim=1)
 
 
@@ -95,9 +93,7 @@ def kl_loss(mu: torch.Tensor, num_samples: int, generator: torch.Generator) -> t
 
 def make_critic(hidden: int) -> nn.Module:
     """The Lipschitz function phi of eq. (7): a two-hidden-layer MLP on R^2."""
-    return nn.Sequential(
-        nn.Linear(2, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, 1)
-    )
+    return nn.Sequential(nn.Linear(2, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, 1))
 
 
 def dual_objective(critic: nn.Module, q_samples: torch.Tensor, p_samples: torch.Tensor) -> torch.Tensor:
@@ -105,9 +101,7 @@ def dual_objective(critic: nn.Module, q_samples: torch.Tensor, p_samples: torch.
     return critic(q_samples).mean() - critic(p_samples).mean()
 
 
-def gradient_penalty(
-    critic: nn.Module, real: torch.Tensor, fake: torch.Tensor, generator: torch.Generator
-) -> torch.Tensor:
+def gradient_penalty(critic: nn.Module, real: torch.Tensor, fake: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
     """WGAN-GP penalty E[(||grad phi(x_hat)|| - 1)^2] on random interpolates x_hat between
     samples of p and q (Gulrajani et al. 2017), which the paper uses to keep phi 1-Lipschitz."""
     t = torch.rand(real.shape[0], 1, generator=generator)
@@ -116,9 +110,7 @@ def gradient_penalty(
     return ((grad.norm(dim=1) - 1) ** 2).mean()
 
 
-def w1_estimate(
-    critic: nn.Module, q_samples: torch.Tensor, p_samples: torch.Tensor, generator: torch.Generator
-) -> float:
+def w1_estimate(critic: nn.Module, q_samples: torch.Tensor, p_samples: torch.Tensor, generator: torch.Generator) -> float:
     """W1 by eq. (7) from a gradient-penalised critic, rescaled by the critic's mean gradient
     norm on interpolates. The soft penalty lets phi's slope exceed 1 (by W1 / (2 * gp_coef)
     between two shifted Gaussians), which inflates the raw dual by the same factor."""
@@ -255,8 +247,15 @@ def main(args: Args) -> list:
             path = fit(start, args, f"{loss} from {start_name}")
             mode, distance = nearest_mode(path[-1])
             runs.append(
-                dict(loss=loss, start_name=start_name, start=list(start), end=path[-1],
-                     nearest_mode=mode, mode_distance=distance, path=path)
+                dict(
+                    loss=loss,
+                    start_name=start_name,
+                    start=list(start),
+                    end=path[-1],
+                    nearest_mode=mode,
+                    mode_distance=distance,
+                    path=path,
+                )
             )
 
     print(f"\n{'loss':<5}{'start':>18}{'end mu':>20}{'nearest mode':>18}{'distance':>10}")

@@ -19,7 +19,6 @@ import subprocess
 import sys
 import time
 
-
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
@@ -61,8 +60,19 @@ def train_cost(script_path, env_id, steps, seed, extra):
     """Training SPS (the script's own `charts/SPS`, start-up excluded) and peak RSS in MiB."""
     exp_name = f"benchmark_{os.path.basename(script_path)[:-3]}_{int(time.time() * 1000)}"
     cmd = [
-        sys.executable, script_path, "--env-id", env_id, "--total-timesteps", str(steps),
-        "--seed", str(seed), "--exp-name", exp_name, "--eval-episodes", "0", *extra,
+        sys.executable,
+        script_path,
+        "--env-id",
+        env_id,
+        "--total-timesteps",
+        str(steps),
+        "--seed",
+        str(seed),
+        "--exp-name",
+        exp_name,
+        "--eval-episodes",
+        "0",
+        *extra,
     ]
     env = dict(os.environ, OMP_NUM_THREADS="1")
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)

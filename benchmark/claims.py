@@ -17,7 +17,7 @@ it learns) or a variant's evaluation (mean over its episodes, per seed).
 """
 
 from dataclasses import dataclass, field
-from typing import Dict, List, Optional, Tuple
+from typing import Dict, Optional, Tuple
 
 CLASSIC = ("CartPole-v1", "Acrobot-v1")
 MUJOCO = ("Hopper-v4", "Walker2d-v4", "HalfCheetah-v4", "Humanoid-v4")
@@ -138,14 +138,22 @@ LEARNING_TESTS_CLASSIC = (
     Test("PPO", "BNN-PPO", score="auc", says="BNN-PPO had a slow convergence rate compared with PPO"),
     Test("BNN-W-PPO", "BNN-PPO", says="BNN-W-PPO was better than both of them"),
     Test("BNN-W-PPO", "PPO", says="BNN-W-PPO was better than both of them"),
-    *(Test(f, b, says="the functional BNN-based algorithms better than all parametric BNN-based ones")
-      for f in ("fBNN-KL-PPO", "FWVPO") for b in ("BNN-PPO", "BNN-KL-PPO", "BNN-W-PPO")),
+    *(
+        Test(f, b, says="the functional BNN-based algorithms better than all parametric BNN-based ones")
+        for f in ("fBNN-KL-PPO", "FWVPO")
+        for b in ("BNN-PPO", "BNN-KL-PPO", "BNN-W-PPO")
+    ),
     Test("FWVPO", "fBNN-KL-PPO", says="fBNN-W-PPO was slightly better than fBNN-KL-PPO"),
     Test("FWVPO", "PPO", decides=False, says="(reported) FWVPO against PPO"),
 )
 LEARNING_TESTS_MUJOCO = (
-    Test("BNN-PPO", "PPO", kind="not_less", score="auc",
-         says="in MuJoCo the convergence rate [of BNN-PPO] is not worse than PPO"),
+    Test(
+        "BNN-PPO",
+        "PPO",
+        kind="not_less",
+        score="auc",
+        says="in MuJoCo the convergence rate [of BNN-PPO] is not worse than PPO",
+    ),
     *LEARNING_TESTS_CLASSIC[1:],
 )
 ALL_SIX = (PPO, BNN_PPO, BNN_KL, BNN_W, FBNN_KL, FWVPO)
@@ -169,107 +177,205 @@ def _sens_tests():
     ms = lambda v: f"measurement size {v}"  # noqa: E731
     tests = [Test(ms(a), ms(b), says="256 and 512 were better than 32 and 64") for a in (256, 512) for b in (32, 64)]
     tests.append(Test(ms(256), ms(512), kind="similar", says="not much difference between 256 and 512"))
-    tests += [Test("BNN layers 3", "BNN layers 1", says="the three-layer one was better"),
-              Test("BNN layers 1", "BNN layers 2", says="one and three layers better than the other options"),
-              Test("BNN layers 3", "BNN layers 2", says="one and three layers better than the other options")]
-    tests += [Test("function samples 10", f"function samples {v}", says="10 is the best among all options")
-              for v in (2, 5, 20)]
+    tests += [
+        Test("BNN layers 3", "BNN layers 1", says="the three-layer one was better"),
+        Test("BNN layers 1", "BNN layers 2", says="one and three layers better than the other options"),
+        Test("BNN layers 3", "BNN layers 2", says="one and three layers better than the other options"),
+    ]
+    tests += [
+        Test("function samples 10", f"function samples {v}", says="10 is the best among all options") for v in (2, 5, 20)
+    ]
     return tuple(tests)
 
 
-CLAIMS: Dict[str, Claim] = {c.name: c for c in [
-    Claim("fig1", "Figure 1",
-          "KL divergence is sensitive to the initialization [...] the results from Wasserstein distance are the "
-          "same under different initializations; Wasserstein could jump out of the local optimum and move close "
-          "to the global optimal mode (appendix A).",
-          "toy", ("toy",), (GMM_TOY,), compares_ppo=False),
-    Claim("fig5", "Figure 5",
-          "Compared with PPO, BNN-PPO had a slow convergence rate [...] BNN-W-PPO was better than both of them [...] "
-          "Two functional BNN-based algorithms achieved better performances than all parametric BNN-based ones, "
-          "where fBNN-W-PPO was slightly better than fBNN-KL-PPO (Section 5.2, CartPole).",
-          "curves", ("CartPole-v1",), ALL_SIX, VARIANTS_FLAGS, LEARNING_TESTS_CLASSIC,
-          (Panel("CartPole-v1", ()),)),
-    Claim("fig2", "Figure 2",
-          "In the more complex MuJoCo environments, the convergence rate [of BNN-PPO] is not worse than PPO [...] "
-          "BNN-W-PPO was better than both of them [...] Two functional BNN-based algorithms achieved better "
-          "performances than all parametric BNN-based ones (Section 5.2).",
-          "curves", MUJOCO, ALL_SIX, VARIANTS_FLAGS, LEARNING_TESTS_MUJOCO, local_envs=("Hopper-v4",)),
-    Claim("fig6", "Figure 6",
-          "the rewards from PPO dramatically dropped [with the noise ...] It not only converged to a higher reward "
-          "than PPO but also obtained a faster convergence rate on Acrobot and a comparable rate on CartPole "
-          "(Section 5.3).",
-          "curves", CLASSIC, (PPO, FWVPO), NOISE,
-          (Test("FWVPO", "PPO", says="FWVPO converged to a higher reward than PPO with noise"),
-           Test("FWVPO", "PPO", score="auc", envs=("Acrobot-v1",), says="a faster convergence rate on Acrobot"),
-           Test("FWVPO", "PPO", kind="similar", score="auc", envs=("CartPole-v1",),
-                says="a comparable rate on CartPole"))),
-    Claim("fig3", "Figure 3",
-          "On MuJoCo environments, we can also observe that our FWVPO could obtain consistently higher rewards when "
-          "facing the same noises as PPO in all four environments (Section 5.3).",
-          "curves", MUJOCO, (PPO, FWVPO), NOISE,
-          (Test("FWVPO", "PPO", says="FWVPO consistently higher rewards than PPO with noise"),),
-          local_envs=("Hopper-v4",)),
-    Claim("fig7", "Figure 7",
-          "the rewards from PPO dramatically dropped from 500 (original environment) to around 300 starting from "
-          "the first variation [...] our FWVPO was still very stable and obtained high rewards in variated "
-          "environments (Section 5.4; the models of Figure 5).",
-          "variants", ("CartPole-v1",), (PPO, FWVPO), VARIANTS_FLAGS,
-          (Test("FWVPO", "PPO", score="variants", says="FWVPO higher than PPO on the variants"),),
-          runs_from="fig5"),
-    Claim("fig4", "Figure 4",
-          "FWVPO consistently outperformed PPO on all four environments in terms of all variants (Section 5.4; the "
-          "models of Figure 2).",
-          "variants", MUJOCO, (PPO, FWVPO), VARIANTS_FLAGS,
-          (Test("FWVPO", "PPO", score="variants", says="FWVPO higher than PPO on every variant"),),
-          runs_from="fig2", local_envs=("Hopper-v4",)),
-    Claim("fig8", "Figure 8",
-          "removing distance with the old posterior or distance between marginal distributions decreased the "
-          "performance and the importance of distance with the old posterior was slightly higher than the "
-          "marginal one [...] removing distance with prior did not decrease but slightly improved the performance "
-          "(Section 5.5; the paper's text does not name the env: CartPole here).",
-          "curves", ("CartPole-v1",),
-          (FWVPO, fwvpo("no old posterior (alpha-old 0)", "--alpha-old", "0"),
-           fwvpo("no prior (alpha-prior 0)", "--alpha-prior", "0"),
-           fwvpo("no marginal (alpha-marginal 0)", "--alpha-marginal", "0")), (),
-          (Test("FWVPO", "no old posterior (alpha-old 0)", says="removing the old posterior decreased the performance"),
-           Test("FWVPO", "no marginal (alpha-marginal 0)", says="removing the marginal term decreased the performance"),
-           Test("no marginal (alpha-marginal 0)", "no old posterior (alpha-old 0)",
-                says="the old posterior slightly more important than the marginal"),
-           Test("no prior (alpha-prior 0)", "FWVPO", says="removing the prior slightly improved the performance")),
-          compares_ppo=False),
-    Claim("fig9", "Figure 9",
-          "256 and 512 were better than 32 and 64, while there is not much difference between 256 and 512 [...] "
-          "the performance of one and three layers was better than the other options within 2e6 steps [...] the "
-          "three-layer one was better [...] 10 is the best among all options [function samples] (appendix H; "
-          "the env is not named: CartPole here; the options of 9c are not given: 2, 5, 10, 20 here).",
-          "curves", ("CartPole-v1",), _sens_arms(), (), _sens_tests(),
-          tuple(Panel(t, tuple(f"{t} {v}" for v in vals)) for t, (_, vals) in SENSITIVITY.items()),
-          compares_ppo=False),
-]}
+CLAIMS: Dict[str, Claim] = {
+    c.name: c
+    for c in [
+        Claim(
+            "fig1",
+            "Figure 1",
+            "KL divergence is sensitive to the initialization [...] the results from Wasserstein distance are the "
+            "same under different initializations; Wasserstein could jump out of the local optimum and move close "
+            "to the global optimal mode (appendix A).",
+            "toy",
+            ("toy",),
+            (GMM_TOY,),
+            compares_ppo=False,
+        ),
+        Claim(
+            "fig5",
+            "Figure 5",
+            "Compared with PPO, BNN-PPO had a slow convergence rate [...] BNN-W-PPO was better than both of them [...] "
+            "Two functional BNN-based algorithms achieved better performances than all parametric BNN-based ones, "
+            "where fBNN-W-PPO was slightly better than fBNN-KL-PPO (Section 5.2, CartPole).",
+            "curves",
+            ("CartPole-v1",),
+            ALL_SIX,
+            VARIANTS_FLAGS,
+            LEARNING_TESTS_CLASSIC,
+            (Panel("CartPole-v1", ()),),
+        ),
+        Claim(
+            "fig2",
+            "Figure 2",
+            "In the more complex MuJoCo environments, the convergence rate [of BNN-PPO] is not worse than PPO [...] "
+            "BNN-W-PPO was better than both of them [...] Two functional BNN-based algorithms achieved better "
+            "performances than all parametric BNN-based ones (Section 5.2).",
+            "curves",
+            MUJOCO,
+            ALL_SIX,
+            VARIANTS_FLAGS,
+            LEARNING_TESTS_MUJOCO,
+            local_envs=("Hopper-v4",),
+        ),
+        Claim(
+            "fig6",
+            "Figure 6",
+            "the rewards from PPO dramatically dropped [with the noise ...] It not only converged to a higher reward "
+            "than PPO but also obtained a faster convergence rate on Acrobot and a comparable rate on CartPole "
+            "(Section 5.3).",
+            "curves",
+            CLASSIC,
+            (PPO, FWVPO),
+            NOISE,
+            (
+                Test("FWVPO", "PPO", says="FWVPO converged to a higher reward than PPO with noise"),
+                Test("FWVPO", "PPO", score="auc", envs=("Acrobot-v1",), says="a faster convergence rate on Acrobot"),
+                Test("FWVPO", "PPO", kind="similar", score="auc", envs=("CartPole-v1",), says="a comparable rate on CartPole"),
+            ),
+        ),
+        Claim(
+            "fig3",
+            "Figure 3",
+            "On MuJoCo environments, we can also observe that our FWVPO could obtain consistently higher rewards when "
+            "facing the same noises as PPO in all four environments (Section 5.3).",
+            "curves",
+            MUJOCO,
+            (PPO, FWVPO),
+            NOISE,
+            (Test("FWVPO", "PPO", says="FWVPO consistently higher rewards than PPO with noise"),),
+            local_envs=("Hopper-v4",),
+        ),
+        Claim(
+            "fig7",
+            "Figure 7",
+            "the rewards from PPO dramatically dropped from 500 (original environment) to around 300 starting from "
+            "the first variation [...] our FWVPO was still very stable and obtained high rewards in variated "
+            "environments (Section 5.4; the models of Figure 5).",
+            "variants",
+            ("CartPole-v1",),
+            (PPO, FWVPO),
+            VARIANTS_FLAGS,
+            (Test("FWVPO", "PPO", score="variants", says="FWVPO higher than PPO on the variants"),),
+            runs_from="fig5",
+        ),
+        Claim(
+            "fig4",
+            "Figure 4",
+            "FWVPO consistently outperformed PPO on all four environments in terms of all variants (Section 5.4; the "
+            "models of Figure 2).",
+            "variants",
+            MUJOCO,
+            (PPO, FWVPO),
+            VARIANTS_FLAGS,
+            (Test("FWVPO", "PPO", score="variants", says="FWVPO higher than PPO on every variant"),),
+            runs_from="fig2",
+            local_envs=("Hopper-v4",),
+        ),
+        Claim(
+            "fig8",
+            "Figure 8",
+            "removing distance with the old posterior or distance between marginal distributions decreased the "
+            "performance and the importance of distance with the old posterior was slightly higher than the "
+            "marginal one [...] removing distance with prior did not decrease but slightly improved the performance "
+            "(Section 5.5; the paper's text does not name the env: CartPole here).",
+            "curves",
+            ("CartPole-v1",),
+            (
+                FWVPO,
+                fwvpo("no old posterior (alpha-old 0)", "--alpha-old", "0"),
+                fwvpo("no prior (alpha-prior 0)", "--alpha-prior", "0"),
+                fwvpo("no marginal (alpha-marginal 0)", "--alpha-marginal", "0"),
+            ),
+            (),
+            (
+                Test("FWVPO", "no old posterior (alpha-old 0)", says="removing the old posterior decreased the performance"),
+                Test("FWVPO", "no marginal (alpha-marginal 0)", says="removing the marginal term decreased the performance"),
+                Test(
+                    "no marginal (alpha-marginal 0)",
+                    "no old posterior (alpha-old 0)",
+                    says="the old posterior slightly more important than the marginal",
+                ),
+                Test("no prior (alpha-prior 0)", "FWVPO", says="removing the prior slightly improved the performance"),
+            ),
+            compares_ppo=False,
+        ),
+        Claim(
+            "fig9",
+            "Figure 9",
+            "256 and 512 were better than 32 and 64, while there is not much difference between 256 and 512 [...] "
+            "the performance of one and three layers was better than the other options within 2e6 steps [...] the "
+            "three-layer one was better [...] 10 is the best among all options [function samples] (appendix H; "
+            "the env is not named: CartPole here; the options of 9c are not given: 2, 5, 10, 20 here).",
+            "curves",
+            ("CartPole-v1",),
+            _sens_arms(),
+            (),
+            _sens_tests(),
+            tuple(Panel(t, tuple(f"{t} {v}" for v in vals)) for t, (_, vals) in SENSITIVITY.items()),
+            compares_ppo=False,
+        ),
+    ]
+}
 
 SMOKE_TRAIN = ("--num-steps", "128", "--update-epochs", "2", "--eval-episodes", "1")
 
-BUDGETS: Dict[str, Budget] = {b.name: b for b in [
-    Budget("paper", {"default": tuple(range(1, 11))},
-           {"classic": 3_000_000, "mujoco": 3_000_000, "fig9:classic": 2_000_000, "fig9:mujoco": 2_000_000},
-           note="the paper's steps (its curves run to several million steps; Figure 9 within 2e6), 10 seeds; "
-                "hundreds of CPU-hours: run it on a Ray cluster"),
-    Budget("local", {"default": (1, 2, 3, 4, 5), "fig2": (1, 2, 3), "fig3": (1, 2, 3), "fig4": (1, 2, 3),
-                     "fig8": (1, 2, 3), "fig9": (1, 2, 3)},
-           {"classic": 150_000, "mujoco": 300_000, "fig9:classic": 100_000},
-           note="a few hours per claim on a 2-core machine with --jobs 2: classic control 150k steps and 5 seeds "
-                "(fig8 3 seeds, fig9 100k steps and 3 seeds), Hopper-v4 only of the MuJoCo envs at 300k steps and "
-                "3 seeds; gmm_toy.py at its defaults, 5 seeds"),
-    Budget("smoke", {"default": (1,)}, {"classic": 512, "mujoco": 512},
-           flags=SMOKE_TRAIN, script_flags={"fwvpo_ppo.py": ("--pool-size", "512"),
-                                            "fwvpo_continuous.py": ("--pool-size", "512"),
-                                            "fbnn_kl_ppo.py": ("--measurement-max", "64")},
-           claim_flags={"fig9": ("--num-steps", "512")},  # a rollout that holds a measurement set of 512
-           toy_flags=("--steps", "10", "--critic-steps", "1", "--num-samples", "16"),
-           first_env_only=True, window=5, grid=4, reps=200,
-           note="seconds: the first env only, seed 1, 512 steps of 128-step rollouts, 2 epochs, 1 evaluation episode; "
-                "it tests the machinery, not the paper"),
-]}
+BUDGETS: Dict[str, Budget] = {
+    b.name: b
+    for b in [
+        Budget(
+            "paper",
+            {"default": tuple(range(1, 11))},
+            {"classic": 3_000_000, "mujoco": 3_000_000, "fig9:classic": 2_000_000, "fig9:mujoco": 2_000_000},
+            note="the paper's steps (its curves run to several million steps; Figure 9 within 2e6), 10 seeds; "
+            "hundreds of CPU-hours: run it on a Ray cluster",
+        ),
+        Budget(
+            "local",
+            {
+                "default": (1, 2, 3, 4, 5),
+                "fig2": (1, 2, 3),
+                "fig3": (1, 2, 3),
+                "fig4": (1, 2, 3),
+                "fig8": (1, 2, 3),
+                "fig9": (1, 2, 3),
+            },
+            {"classic": 150_000, "mujoco": 300_000, "fig9:classic": 100_000},
+            note="a few hours per claim on a 2-core machine with --jobs 2: classic control 150k steps and 5 seeds "
+            "(fig8 3 seeds, fig9 100k steps and 3 seeds), Hopper-v4 only of the MuJoCo envs at 300k steps and "
+            "3 seeds; gmm_toy.py at its defaults, 5 seeds",
+        ),
+        Budget(
+            "smoke",
+            {"default": (1,)},
+            {"classic": 512, "mujoco": 512},
+            flags=SMOKE_TRAIN,
+            script_flags={
+                "fwvpo_ppo.py": ("--pool-size", "512"),
+                "fwvpo_continuous.py": ("--pool-size", "512"),
+                "fbnn_kl_ppo.py": ("--measurement-max", "64"),
+            },
+            claim_flags={"fig9": ("--num-steps", "512")},  # a rollout that holds a measurement set of 512
+            toy_flags=("--steps", "10", "--critic-steps", "1", "--num-samples", "16"),
+            first_env_only=True,
+            window=5,
+            grid=4,
+            reps=200,
+            note="seconds: the first env only, seed 1, 512 steps of 128-step rollouts, 2 epochs, 1 evaluation episode; "
+            "it tests the machinery, not the paper",
+        ),
+    ]
+}
 
 
 def envs_of(claim: Claim, budget: Budget) -> Tuple[str, ...]:

@@ -66,8 +66,19 @@ def main():
         while (pending or running) and failure is None:
             while pending and len(running) < opts.jobs:
                 seed = pending.pop(0)
-                cmd = [sys.executable, opts.script, "--env-id", opts.env_id, "--seed", str(seed),
-                       "--total-timesteps", str(opts.total_timesteps), "--exp-name", exp, *extra]
+                cmd = [
+                    sys.executable,
+                    opts.script,
+                    "--env-id",
+                    opts.env_id,
+                    "--seed",
+                    str(seed),
+                    "--total-timesteps",
+                    str(opts.total_timesteps),
+                    "--exp-name",
+                    exp,
+                    *extra,
+                ]
                 log_path = os.path.join(logs, f"{exp}_seed{seed}.log")
                 with open(log_path, "w") as log:
                     proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
@@ -89,8 +100,12 @@ def main():
                 run_dir = glob.glob(os.path.join(ROOT, "runs", f"{opts.env_id}__{exp}__{seed}__*"))[0]
                 curve = episode_returns(run_dir)
                 r = curve[:, 1]
-                runs[seed] = dict(run_dir=os.path.relpath(run_dir, ROOT), episodes=len(r), last=float(r[-opts.last :].mean()),
-                                  curve=[[int(step), float(ret)] for step, ret in curve])
+                runs[seed] = dict(
+                    run_dir=os.path.relpath(run_dir, ROOT),
+                    episodes=len(r),
+                    last=float(r[-opts.last :].mean()),
+                    curve=[[int(step), float(ret)] for step, ret in curve],
+                )
                 eval_path = os.path.join(run_dir, "eval.json")
                 if os.path.isfile(eval_path):
                     with open(eval_path) as f:
@@ -106,10 +121,16 @@ def main():
 
     finished = [s for s in opts.seeds if s in runs]
     lasts = np.array([runs[s]["last"] for s in finished])
-    summary = dict(script=opts.script, env_id=opts.env_id, total_timesteps=opts.total_timesteps, extra=extra,
-                   seeds=runs, complete=failure is None,
-                   mean=float(lasts.mean()) if len(lasts) else None,
-                   std=float(lasts.std(ddof=1)) if len(lasts) > 1 else None)
+    summary = dict(
+        script=opts.script,
+        env_id=opts.env_id,
+        total_timesteps=opts.total_timesteps,
+        extra=extra,
+        seeds=runs,
+        complete=failure is None,
+        mean=float(lasts.mean()) if len(lasts) else None,
+        std=float(lasts.std(ddof=1)) if len(lasts) > 1 else None,
+    )
     suffix = "" if failure is None else "_incomplete"
     path = os.path.join(logs, f"{opts.script[:-3]}_{opts.env_id}_{opts.tag}{suffix}.json")
     with open(path + ".tmp", "w") as f:
@@ -117,8 +138,10 @@ def main():
     os.replace(path + ".tmp", path)
     if len(lasts):
         spread = f" ± {summary['std']:.1f} (sample std)" if len(lasts) > 1 else ""
-        print(f"{opts.script} {opts.env_id} {opts.total_timesteps} steps {' '.join(extra)}: "
-              f"{lasts.mean():.1f}{spread} over seeds {finished} ({', '.join(f'{x:.1f}' for x in lasts)})")
+        print(
+            f"{opts.script} {opts.env_id} {opts.total_timesteps} steps {' '.join(extra)}: "
+            f"{lasts.mean():.1f}{spread} over seeds {finished} ({', '.join(f'{x:.1f}' for x in lasts)})"
+        )
     print(f"written to {os.path.relpath(path, ROOT)}")
     if failure is not None:
         raise SystemExit(f"error: {failure}; the seeds that finished are in {os.path.relpath(path, ROOT)}")

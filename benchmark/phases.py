@@ -23,14 +23,29 @@ import torch
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # Each script's phases in the order main() reaches them, (depth, name): a module-level function of
 # the script, or `acting` and `backward`.
-FWVPO = [(0, "acting"), (0, "mixture_log_prob"), (0, "draw_measurement_set"), (0, "ppo_loss"),
-         (0, "functional_regulariser"), (1, "train_critics"), (1, "critic_samples"), (0, "backward")]
+FWVPO = [
+    (0, "acting"),
+    (0, "mixture_log_prob"),
+    (0, "draw_measurement_set"),
+    (0, "ppo_loss"),
+    (0, "functional_regulariser"),
+    (1, "train_critics"),
+    (1, "critic_samples"),
+    (0, "backward"),
+]
 PHASES = {
     "ppo.py": [(0, "acting"), (0, "ppo_loss"), (0, "backward")],
     "bnn_kl_ppo.py": [(0, "acting"), (0, "mixture_log_prob"), (0, "ppo_loss"), (1, "weight_divergence"), (0, "backward")],
     # gp_prior_cholesky also serves the logged diagnostic, once an iteration
-    "fbnn_kl_ppo.py": [(0, "acting"), (0, "mixture_log_prob"), (0, "ppo_loss"), (1, "gp_prior_cholesky"),
-                       (1, "functional_kl_surrogate"), (0, "backward"), (0, "gaussian_kl_diagnostic")],
+    "fbnn_kl_ppo.py": [
+        (0, "acting"),
+        (0, "mixture_log_prob"),
+        (0, "ppo_loss"),
+        (1, "gp_prior_cholesky"),
+        (1, "functional_kl_surrogate"),
+        (0, "backward"),
+        (0, "gaussian_kl_diagnostic"),
+    ],
     "fwvpo_ppo.py": FWVPO,
     "fwvpo_continuous.py": FWVPO,
 }

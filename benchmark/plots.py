@@ -22,7 +22,7 @@ def curves(path, title, panels):
     fig, axes = plt.subplots(rows, cols, figsize=(4.6 * cols, 3.6 * rows), squeeze=False)
     for ax, (ptitle, arms) in zip(axes.flat, panels):
         for arm, (grid, est) in arms.items():
-            line, = ax.plot(grid, est[0], label=arm)
+            (line,) = ax.plot(grid, est[0], label=arm)
             ax.fill_between(grid, est[1], est[2], color=line.get_color(), alpha=0.2, linewidth=0)
         if not arms:
             ax.text(0.5, 0.5, "no results stored", ha="center", va="center", transform=ax.transAxes)
@@ -32,7 +32,7 @@ def curves(path, title, panels):
         ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 0))
         if arms:
             ax.legend(fontsize=7)
-    for ax in list(axes.flat)[len(panels):]:
+    for ax in list(axes.flat)[len(panels) :]:
         ax.axis("off")
     fig.suptitle(title)
     fig.tight_layout()
@@ -47,7 +47,7 @@ def variants(path, title, panels):
     for ax, (env, names, arms) in zip(axes.flat, panels):
         x = np.arange(len(names))
         for arm, est in arms.items():
-            line, = ax.plot(x, est[0], marker="o", label=arm)
+            (line,) = ax.plot(x, est[0], marker="o", label=arm)
             ax.fill_between(x, est[1], est[2], color=line.get_color(), alpha=0.2, linewidth=0)
         ax.set_xticks(x)
         ax.set_xticklabels(["orig."] + [str(i) for i in range(1, len(names))])
@@ -55,7 +55,7 @@ def variants(path, title, panels):
         ax.set_xlabel("variant (0: original)")
         ax.set_ylabel("evaluation return (mean, 95 % CI)")
         ax.legend(fontsize=7)
-    for ax in list(axes.flat)[len(panels):]:
+    for ax in list(axes.flat)[len(panels) :]:
         ax.axis("off")
     fig.suptitle(title)
     fig.tight_layout()
@@ -70,8 +70,9 @@ def toy(path, title, results):
     variances = np.array([[2.0, 2.0], [3.0, 3.0], [1.0, 1.5]])
     xs, ys = np.meshgrid(np.linspace(-20, 30, 200), np.linspace(-10, 30, 200))
     pts = np.stack([xs, ys], -1)[..., None, :]
-    dens = (weights * np.exp(-0.5 * ((pts - means) ** 2 / variances).sum(-1))
-            / (2 * np.pi * np.sqrt(variances.prod(-1)))).sum(-1)
+    dens = (weights * np.exp(-0.5 * ((pts - means) ** 2 / variances).sum(-1)) / (2 * np.pi * np.sqrt(variances.prod(-1)))).sum(
+        -1
+    )
     fig, axes = plt.subplots(1, 2, figsize=(10, 4.2))
     for ax, loss in zip(axes, ("kl", "w1")):
         ax.contourf(xs, ys, np.log(dens + 1e-12), levels=20, cmap="Blues", vmin=-20)

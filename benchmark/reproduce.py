@@ -26,10 +26,9 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from claims import BUDGETS, CLAIMS, envs_of  # noqa: E402
 import runner  # noqa: E402
+from claims import BUDGETS, CLAIMS, envs_of  # noqa: E402
 from runner import RESULTS, ROOT, load, runs_of  # noqa: E402
-
 
 MIN_SEEDS = 3  # seeds each arm needs before a comparison can hold or fail
 
@@ -77,10 +76,18 @@ def analyse(claim, budget, base, results_dir, figure_path):
     stale = not os.path.isfile(figure_path) or index.get(os.path.basename(figure_path)) != inputs
     if stale:
         index[os.path.basename(figure_path)] = inputs
-    out = dict(claim=claim, budget=budget, base=base, runs=len(runs), stored=len(have), rows=[], tests=[],
-               commits=sorted({res.get("commit") or "unknown" for _, res in have}),
-               versions=sorted({", ".join(f"{k} {v}" for k, v in res["versions"].items() if v) for _, res in have}),
-               figure=figure_path)
+    out = dict(
+        claim=claim,
+        budget=budget,
+        base=base,
+        runs=len(runs),
+        stored=len(have),
+        rows=[],
+        tests=[],
+        commits=sorted({res.get("commit") or "unknown" for _, res in have}),
+        versions=sorted({", ".join(f"{k} {v}" for k, v in res["versions"].items() if v) for _, res in have}),
+        figure=figure_path,
+    )
     by = {}
     for r, res in have:
         by.setdefault((r.env_id, r.arm), []).append(res)
@@ -94,14 +101,28 @@ def analyse(claim, budget, base, results_dir, figure_path):
             ends = {(t["loss"], t["start_name"]): tuple(t["nearest_mode"]) for t in res["toy"]}
             ok = ends[("kl", "a")] != ends[("kl", "b")] and ends[("w1", "a")] == ends[("w1", "b")] == (-10.0, 20.0)
             held += ok
-            out["rows"].append(dict(env="toy", arm=f"seed {res['spec']['seed']}", text=", ".join(
-                f"{t['loss'].upper()} from {t['start_name']} ends at ({t['end'][0]:.2f}, {t['end'][1]:.2f}), "
-                f"nearest mode ({t['nearest_mode'][0]:.0f}, {t['nearest_mode'][1]:.0f})" for t in res["toy"])))
+            out["rows"].append(
+                dict(
+                    env="toy",
+                    arm=f"seed {res['spec']['seed']}",
+                    text=", ".join(
+                        f"{t['loss'].upper()} from {t['start_name']} ends at ({t['end'][0]:.2f}, {t['end'][1]:.2f}), "
+                        f"nearest mode ({t['nearest_mode'][0]:.0f}, {t['nearest_mode'][1]:.0f})"
+                        for t in res["toy"]
+                    ),
+                )
+            )
         n = len(results)
         v = "holds" if held == n else "does not hold" if held == 0 else "inconclusive"
-        out["tests"].append(dict(says="KL ends at two modes from the two starts; W1 at the heavy (-10, 20) mode "
-                                      "from both", env="toy", text=f"holds for {held} of {n} seeds",
-                                 verdict=v, decides=True))
+        out["tests"].append(
+            dict(
+                says="KL ends at two modes from the two starts; W1 at the heavy (-10, 20) mode from both",
+                env="toy",
+                text=f"holds for {held} of {n} seeds",
+                verdict=v,
+                decides=True,
+            )
+        )
         if stale:
             plots.toy(figure_path, title, results)
             _write_json(index_path, index)
@@ -128,9 +149,17 @@ def analyse(claim, budget, base, results_dir, figure_path):
                 env_curves[arm.label] = (grid, stats.iqm_mean_over_steps(m, budget.reps, seed)["iqm"])
                 seed += 1
                 est = stats.iqm_mean(s["final"][:, None], budget.reps, seed)
-                out["rows"].append(dict(env=env, arm=arm.label, n=len(results), iqm=_fmt(est["iqm"]),
-                                        mean=_fmt(est["mean"]), std=_std(s["final"]),
-                                        auc=f"{np.mean(s['auc']):.1f}"))
+                out["rows"].append(
+                    dict(
+                        env=env,
+                        arm=arm.label,
+                        n=len(results),
+                        iqm=_fmt(est["iqm"]),
+                        mean=_fmt(est["mean"]),
+                        std=_std(s["final"]),
+                        auc=f"{np.mean(s['auc']):.1f}",
+                    )
+                )
             else:
                 evals = [res.get("eval") for res in results]
                 evals = [e for e in evals if e]
@@ -143,11 +172,19 @@ def analyse(claim, budget, base, results_dir, figure_path):
                 seed += 1
                 env_curves[arm.label] = est["mean"]
                 for j, name in enumerate(names):
-                    out["rows"].append(dict(env=env, arm=arm.label, n=len(evals), variant=name,
-                                            mean=_fmt(est["mean"][:, j]), iqm=_fmt(est["iqm"][:, j]),
-                                            std=_std(matrix[:, j])))
+                    out["rows"].append(
+                        dict(
+                            env=env,
+                            arm=arm.label,
+                            n=len(evals),
+                            variant=name,
+                            mean=_fmt(est["mean"][:, j]),
+                            iqm=_fmt(est["iqm"][:, j]),
+                            std=_std(matrix[:, j]),
+                        )
+                    )
         if claim.kind == "curves":
-            for panel in (claim.panels or [None]):
+            for panel in claim.panels or [None]:
                 arms = panel.arms if panel and panel.arms else tuple(env_curves)
                 ptitle = env if not panel or panel.title == env else f"{panel.title} ({env})"
                 panels.append((ptitle, {a: env_curves[a] for a in arms if a in env_curves}))
@@ -175,11 +212,17 @@ def analyse(claim, budget, base, results_dir, figure_path):
                 v = stats.verdict(test.kind, p[1], p[2])
                 if min(len(x), len(y)) < MIN_SEEDS:
                     v = "inconclusive"  # a bootstrap over one or two seeds decides nothing
-                out["tests"].append(dict(says=test.says, env=env if variant is None else f"{env}, {variant}",
-                                         text=f"P({test.x} > {test.y}) on {test.score if variant is None else 'eval'}"
-                                              f" = {_fmt(p, 2)} ({test.kind}); {int((x > np.mean(y)).sum())} of "
-                                              f"{len(x)} seeds of {test.x} above {test.y}'s mean",
-                                         verdict=v, decides=test.decides))
+                out["tests"].append(
+                    dict(
+                        says=test.says,
+                        env=env if variant is None else f"{env}, {variant}",
+                        text=f"P({test.x} > {test.y}) on {test.score if variant is None else 'eval'}"
+                        f" = {_fmt(p, 2)} ({test.kind}); {int((x > np.mean(y)).sum())} of "
+                        f"{len(x)} seeds of {test.x} above {test.y}'s mean",
+                        verdict=v,
+                        decides=test.decides,
+                    )
+                )
     if stale:
         (plots.curves if claim.kind == "curves" else plots.variants)(figure_path, title, panels)
         _write_json(index_path, index)
@@ -191,54 +234,87 @@ def analyse(claim, budget, base, results_dir, figure_path):
 
 
 def report(path, analyses, results_dir):
-    lines = ["# Reproduction, claim by claim", "",
-             "Generated by `benchmark/reproduce.py` from the results stored under "
-             f"`{os.path.relpath(results_dir, os.path.dirname(os.path.abspath(path)))}`; do not edit by hand. "
-             "Scores: the mean return of the last training episodes at the run's end (`final`) or averaged "
-             "over a grid of fixed steps (`auc`), and each variant's evaluation. Intervals: 95 % stratified "
-             "bootstrap across seeds (rliable); std: sample std. A comparison P(X > Y) holds when its interval "
-             "lies above 0.5, does not hold when it lies below; `similar` holds when it lies within "
-             "[0.25, 0.75]; otherwise, or with fewer than 3 seeds an arm, inconclusive at this budget. A claim holds when all its deciding "
-             "comparisons hold.", ""]
+    lines = [
+        "# Reproduction, claim by claim",
+        "",
+        "Generated by `benchmark/reproduce.py` from the results stored under "
+        f"`{os.path.relpath(results_dir, os.path.dirname(os.path.abspath(path)))}`; do not edit by hand. "
+        "Scores: the mean return of the last training episodes at the run's end (`final`) or averaged "
+        "over a grid of fixed steps (`auc`), and each variant's evaluation. Intervals: 95 % stratified "
+        "bootstrap across seeds (rliable); std: sample std. A comparison P(X > Y) holds when its interval "
+        "lies above 0.5, does not hold when it lies below; `similar` holds when it lies within "
+        "[0.25, 0.75]; otherwise, or with fewer than 3 seeds an arm, inconclusive at this budget. A claim holds when all its deciding "
+        "comparisons hold.",
+        "",
+    ]
     budgets = sorted({a["budget"].name for a in analyses})
     for b in budgets:
         lines.append(f"- Budget `{b}`: {BUDGETS[b].note}.")
-    lines += ["", "| claim | figure | budget | base | verdict | deciding comparisons | runs stored |",
-              "|---|---|---|---|---|---|---|"]
+    lines += [
+        "",
+        "| claim | figure | budget | base | verdict | deciding comparisons | runs stored |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for a in analyses:
         dec = [t["verdict"] for t in a["tests"] if t["decides"]]
-        counts = ", ".join(f"{dec.count(v)} {v}" for v in ("holds", "does not hold", "inconclusive")
-                           if dec.count(v)) or "none computed yet"
-        lines.append(f"| {a['claim'].name} | {a['claim'].figure} | {a['budget'].name} | {a['base']} | "
-                     f"**{a['verdict']}** | {counts} | {a['stored']}/{a['runs']} |")
+        counts = (
+            ", ".join(f"{dec.count(v)} {v}" for v in ("holds", "does not hold", "inconclusive") if dec.count(v))
+            or "none computed yet"
+        )
+        lines.append(
+            f"| {a['claim'].name} | {a['claim'].figure} | {a['budget'].name} | {a['base']} | "
+            f"**{a['verdict']}** | {counts} | {a['stored']}/{a['runs']} |"
+        )
     for a in analyses:
         c, b = a["claim"], a["budget"]
         base_opt = "" if a["base"] == "none" else f" --base {a['base']}"
-        lines += ["", f"## {c.name}: {c.figure}, budget `{b.name}`" + ("" if a["base"] == "none" else f", base `{a['base']}`"),
-                  "", f"> {c.statement}", "",
-                  f"Command: `python benchmark/reproduce.py {c.name} --budget {b.name}{base_opt}`"
-                  + (f" (its runs are {c.runs_from}'s)" if c.runs_from else ""), "",
-                  f"Budget `{b.name}`: seeds {', '.join(map(str, b.seeds_for(c.runs_from or c.name)))}; "
-                  + ("" if c.kind == "toy" else "steps " + ", ".join(
-                      f"{e} {b.steps_for(c.runs_from or c.name, e):,}" for e in envs_of(c, b)) + "; ")
-                  + f"{a['stored']} of {a['runs']} runs stored.", "",
-                  f"![{c.name}]({os.path.relpath(a['figure'], os.path.dirname(os.path.abspath(path)))})", "",
-                  f"**Verdict at this budget: {a['verdict']}.**", ""]
+        lines += [
+            "",
+            f"## {c.name}: {c.figure}, budget `{b.name}`" + ("" if a["base"] == "none" else f", base `{a['base']}`"),
+            "",
+            f"> {c.statement}",
+            "",
+            f"Command: `python benchmark/reproduce.py {c.name} --budget {b.name}{base_opt}`"
+            + (f" (its runs are {c.runs_from}'s)" if c.runs_from else ""),
+            "",
+            f"Budget `{b.name}`: seeds {', '.join(map(str, b.seeds_for(c.runs_from or c.name)))}; "
+            + (
+                ""
+                if c.kind == "toy"
+                else "steps " + ", ".join(f"{e} {b.steps_for(c.runs_from or c.name, e):,}" for e in envs_of(c, b)) + "; "
+            )
+            + f"{a['stored']} of {a['runs']} runs stored.",
+            "",
+            f"![{c.name}]({os.path.relpath(a['figure'], os.path.dirname(os.path.abspath(path)))})",
+            "",
+            f"**Verdict at this budget: {a['verdict']}.**",
+            "",
+        ]
         if c.kind == "toy":
             lines += [f"- {r['arm']}: {r['text']}" for r in a["rows"]]
         elif c.kind == "curves":
-            lines += ["| env | arm | seeds | final IQM [95 % CI] | final mean [95 % CI] | sample std | auc (mean) |",
-                      "|---|---|---|---|---|---|---|"]
-            lines += [f"| {r['env']} | {r['arm']} | {r['n']} | {r['iqm']} | {r['mean']} | {r['std']} | {r['auc']} |"
-                      for r in a["rows"]]
+            lines += [
+                "| env | arm | seeds | final IQM [95 % CI] | final mean [95 % CI] | sample std | auc (mean) |",
+                "|---|---|---|---|---|---|---|",
+            ]
+            lines += [
+                f"| {r['env']} | {r['arm']} | {r['n']} | {r['iqm']} | {r['mean']} | {r['std']} | {r['auc']} |"
+                for r in a["rows"]
+            ]
         else:
-            lines += ["| env | arm | variant | seeds | mean [95 % CI] | IQM [95 % CI] | sample std |",
-                      "|---|---|---|---|---|---|---|"]
-            lines += [f"| {r['env']} | {r['arm']} | {r['variant']} | {r['n']} | {r['mean']} | {r['iqm']} | {r['std']} |"
-                      for r in a["rows"]]
+            lines += [
+                "| env | arm | variant | seeds | mean [95 % CI] | IQM [95 % CI] | sample std |",
+                "|---|---|---|---|---|---|---|",
+            ]
+            lines += [
+                f"| {r['env']} | {r['arm']} | {r['variant']} | {r['n']} | {r['mean']} | {r['iqm']} | {r['std']} |"
+                for r in a["rows"]
+            ]
         lines += ["", "| the paper says | where | statistic | verdict |", "|---|---|---|---|"]
-        lines += [f"| {t['says']} | {t['env']} | {t['text']} | {t['verdict']}{'' if t['decides'] else ' (reported only)'} |"
-                  for t in a["tests"]]
+        lines += [
+            f"| {t['says']} | {t['env']} | {t['text']} | {t['verdict']}{'' if t['decides'] else ' (reported only)'} |"
+            for t in a["tests"]
+        ]
         lines += ["", f"Commits: {', '.join(a['commits'])}. Packages: {'; '.join(a['versions'])}."]
     with open(path + ".tmp", "w") as f:
         f.write("\n".join(lines) + "\n")
@@ -270,16 +346,29 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("claims", nargs="*", help="fig1 ... fig9, or all")
     parser.add_argument("--budget", choices=sorted(BUDGETS), default="local")
-    parser.add_argument("--base", choices=["paper", "cleanrl", "both"], default="paper",
-                        help="the PPO base passed to every training script (both: each run under each)")
-    parser.add_argument("--jobs", type=int, default=1,
-                        help="runs at a time on this machine (also the CPUs of a --ray local instance)")
-    parser.add_argument("--ray", metavar="ADDRESS", default=None,
-                        help="each run a Ray task of one CPU: a cluster's address, auto, or local (started here)")
-    parser.add_argument("--results-dir", default=None,
-                        help="default benchmark/results; for --budget smoke runs/reproduce_smoke/results, never committed")
-    parser.add_argument("--report", default=None,
-                        help="default REPRODUCTION.md; for --budget smoke runs/reproduce_smoke/REPRODUCTION.md")
+    parser.add_argument(
+        "--base",
+        choices=["paper", "cleanrl", "both"],
+        default="paper",
+        help="the PPO base passed to every training script (both: each run under each)",
+    )
+    parser.add_argument(
+        "--jobs", type=int, default=1, help="runs at a time on this machine (also the CPUs of a --ray local instance)"
+    )
+    parser.add_argument(
+        "--ray",
+        metavar="ADDRESS",
+        default=None,
+        help="each run a Ray task of one CPU: a cluster's address, auto, or local (started here)",
+    )
+    parser.add_argument(
+        "--results-dir",
+        default=None,
+        help="default benchmark/results; for --budget smoke runs/reproduce_smoke/results, never committed",
+    )
+    parser.add_argument(
+        "--report", default=None, help="default REPRODUCTION.md; for --budget smoke runs/reproduce_smoke/REPRODUCTION.md"
+    )
     parser.add_argument("--no-run", action="store_true", help="only the statistics, figures and report")
     parser.add_argument("--progress-every", type=float, default=30.0, help="seconds between progress lines")
     parser.add_argument("--list", action="store_true", help="the claims and budgets, then exit")
@@ -287,8 +376,10 @@ def main(argv=None):
     if opts.list:
         for c in CLAIMS.values():
             counts = ", ".join(f"{b} {len(runs_of(c, BUDGETS[b], _bases(c, ['paper'])))}" for b in BUDGETS)
-            print(f"{c.name:5} {c.figure:9} {c.kind:8} {', '.join(c.envs)}: {len(c.arms)} arms; runs per base: {counts}"
-                  + (f" ({c.runs_from}'s)" if c.runs_from else ""))
+            print(
+                f"{c.name:5} {c.figure:9} {c.kind:8} {', '.join(c.envs)}: {len(c.arms)} arms; runs per base: {counts}"
+                + (f" ({c.runs_from}'s)" if c.runs_from else "")
+            )
         for b in BUDGETS.values():
             print(f"budget {b.name}: {b.note}")
         return 0
@@ -315,8 +406,10 @@ def main(argv=None):
         for r in runs_of(CLAIMS[n], budget, _bases(CLAIMS[n], bases)):
             runs.setdefault((r.claim, r.name), r)
     todo = [r for r in runs.values() if load(r, results_dir) is None]
-    print(f"{', '.join(names)} at budget {budget.name}: {len(runs)} runs, {len(runs) - len(todo)} stored, "
-          f"{len(todo)} to run", flush=True)
+    print(
+        f"{', '.join(names)} at budget {budget.name}: {len(runs)} runs, {len(runs) - len(todo)} stored, {len(todo)} to run",
+        flush=True,
+    )
     failures = []
     if todo and not opts.no_run:
         log_dir = os.path.join(ROOT, "runs", "reproduce_logs")
@@ -339,8 +432,10 @@ def main(argv=None):
     analyses = analyse_all(results_dir, opts.report)
     for a in analyses:
         if a["claim"].name in names and a["budget"].name == budget.name:
-            print(f"{a['claim'].name} ({a['budget'].name}, base {a['base']}): {a['verdict']} "
-                  f"({a['stored']}/{a['runs']} runs); figure {os.path.relpath(a['figure'], ROOT)}")
+            print(
+                f"{a['claim'].name} ({a['budget'].name}, base {a['base']}): {a['verdict']} "
+                f"({a['stored']}/{a['runs']} runs); figure {os.path.relpath(a['figure'], ROOT)}"
+            )
     print(f"report {os.path.relpath(opts.report, ROOT)}")
     if failures:
         print("failed (no result stored, they run again next time):\n  " + "\n  ".join(failures), file=sys.stderr)

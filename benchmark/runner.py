@@ -20,7 +20,7 @@ import sys
 import tempfile
 import time
 from dataclasses import dataclass
-from typing import Callable, Dict, List, Optional, Tuple
+from typing import Callable, List, Optional, Tuple
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RESULTS = os.path.join(ROOT, "benchmark", "results")
@@ -56,8 +56,17 @@ class Run:
         return ["python", self.script, *self.args, "--exp-name", exp_name]
 
     def spec(self) -> dict:
-        return dict(claim=self.claim, budget=self.budget, base=self.base, env_id=self.env_id, arm=self.arm,
-                    seed=self.seed, script=self.script, args=list(self.args), key=self.key)
+        return dict(
+            claim=self.claim,
+            budget=self.budget,
+            base=self.base,
+            env_id=self.env_id,
+            arm=self.arm,
+            seed=self.seed,
+            script=self.script,
+            args=list(self.args),
+            key=self.key,
+        )
 
 
 def runs_of(claim, budget, bases) -> List[Run]:
@@ -76,11 +85,20 @@ def runs_of(claim, budget, bases) -> List[Run]:
                         args = ("--seed", str(seed), *budget.toy_flags)
                         run_base = "none"
                     else:
-                        args = ("--env-id", env_id, "--seed", str(seed),
-                                "--total-timesteps", str(budget.steps_for(owner.name, env_id)),
-                                *(("--base", base) if arm.base_flag else ()), *arm.flags, *owner.flags,
-                                *budget.flags, *budget.script_flags.get(script, ()),
-                                *budget.claim_flags.get(owner.name, ()))
+                        args = (
+                            "--env-id",
+                            env_id,
+                            "--seed",
+                            str(seed),
+                            "--total-timesteps",
+                            str(budget.steps_for(owner.name, env_id)),
+                            *(("--base", base) if arm.base_flag else ()),
+                            *arm.flags,
+                            *owner.flags,
+                            *budget.flags,
+                            *budget.script_flags.get(script, ()),
+                            *budget.claim_flags.get(owner.name, ()),
+                        )
                         run_base = base
                     runs.append(Run(owner.name, budget.name, run_base, env_id, arm.label, arm.slug, seed, script, args))
     unique = {}
@@ -127,10 +145,15 @@ def _versions() -> dict:
 def git_commit(code_root: str) -> Optional[str]:
     """HEAD of the code the run used, with `+dirty` when its scripts differ from HEAD."""
     try:
-        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=code_root, capture_output=True, text=True,
-                              check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", "*.py"], cwd=code_root, capture_output=True,
-                               text=True).stdout.strip()
+        head = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=code_root, capture_output=True, text=True, check=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no", "--", "*.py"],
+            cwd=code_root,
+            capture_output=True,
+            text=True,
+        ).stdout.strip()
         return head + ("+dirty" if dirty else "")
     except (OSError, subprocess.CalledProcessError):
         return os.environ.get("FWVPO_GIT_COMMIT")
@@ -146,27 +169,36 @@ def _episode_curve(run_dir: str) -> List[List[float]]:
     curve = [[int(e.step), round(float(e.value), 3)] for e in acc.Scalars("charts/episodic_return")]
     if len(curve) > MAX_CURVE:  # blocks of consecutive episodes: their last step and mean return
         k = -(-len(curve) // MAX_CURVE)
-        curve = [[curve[min(i + k, len(curve)) - 1][0], round(sum(c[1] for c in curve[i:i + k]) / len(curve[i:i + k]), 3)]
-                 for i in range(0, len(curve), k)]
+        curve = [
+            [curve[min(i + k, len(curve)) - 1][0], round(sum(c[1] for c in curve[i : i + k]) / len(curve[i : i + k]), 3)]
+            for i in range(0, len(curve), k)
+        ]
     return curve
 
 
-def execute(spec: dict, code_root: str, work_dir: str, log_path: str,
-            on_start: Optional[Callable] = None) -> dict:
+def execute(spec: dict, code_root: str, work_dir: str, log_path: str, on_start: Optional[Callable] = None) -> dict:
     """Runs one training script to its end in work_dir and returns its compact result.
 
     Raises RuntimeError (with the log's tail) when the script fails."""
     exp = f"repro_{spec['claim']}_{spec['key']}_{int(time.time() * 1000) % 10**9}"
-    run = Run(spec["claim"], spec["budget"], spec["base"], spec["env_id"], spec["arm"], "", spec["seed"],
-              spec["script"], tuple(spec["args"]))
+    run = Run(
+        spec["claim"],
+        spec["budget"],
+        spec["base"],
+        spec["env_id"],
+        spec["arm"],
+        "",
+        spec["seed"],
+        spec["script"],
+        tuple(spec["args"]),
+    )
     cmd = run.command(exp)
     argv = [sys.executable, os.path.join(code_root, cmd[1]), *cmd[2:]]
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
     begin = time.time()
     os.makedirs(os.path.dirname(log_path), exist_ok=True)
     with open(log_path, "w") as log:
-        proc = subprocess.Popen(argv, cwd=work_dir, env=env, stdout=log, stderr=subprocess.STDOUT,
-                                start_new_session=True)
+        proc = subprocess.Popen(argv, cwd=work_dir, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
         if on_start is not None:
             on_start(proc)
         try:
@@ -178,9 +210,16 @@ def execute(spec: dict, code_root: str, work_dir: str, log_path: str,
         with open(log_path, errors="replace") as f:
             tail = f.read()[-2000:]
         raise RuntimeError(f"{' '.join(cmd)} exited with {rc}:\n{tail}")
-    result = dict(spec=spec, command=" ".join(cmd), cwd_relative=True, wall_s=round(time.time() - begin, 1),
-                  finished=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), host=platform.node(),
-                  versions=_versions(), commit=git_commit(code_root))
+    result = dict(
+        spec=spec,
+        command=" ".join(cmd),
+        cwd_relative=True,
+        wall_s=round(time.time() - begin, 1),
+        finished=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        host=platform.node(),
+        versions=_versions(),
+        commit=git_commit(code_root),
+    )
     if spec["script"] == "gmm_toy.py":
         with open(os.path.join(work_dir, "runs", exp, "results.json")) as f:
             toy = json.load(f)
@@ -232,8 +271,10 @@ class Progress:
             remaining = (left + self.running * 0.5) * per / self.parallel
             eta = f"ETA {remaining / 60:.1f} min"
         failed = f", {self.failed} failed" if self.failed else ""
-        return (f"[{time.time() - self.begin:6.0f} s] runs done {self.done}/{self.total}, running {self.running}, "
-                f"left {left}{failed}, {eta}")
+        return (
+            f"[{time.time() - self.begin:6.0f} s] runs done {self.done}/{self.total}, running {self.running}, "
+            f"left {left}{failed}, {eta}"
+        )
 
     def show(self, force=False):
         if force or time.time() - self.last >= self.every:
@@ -244,7 +285,9 @@ class Progress:
 # ----------------------------------------------------------------------------- local processes
 
 
-def run_local(todo: List[Run], results_dir: str, jobs: int, log_dir: str, progress_every: float = 30.0) -> Tuple[int, List[str]]:
+def run_local(
+    todo: List[Run], results_dir: str, jobs: int, log_dir: str, progress_every: float = 30.0
+) -> Tuple[int, List[str]]:
     """Runs `jobs` processes at a time in the repository (their folders land in runs/).
     Returns (runs stored, failures)."""
     import threading
@@ -276,8 +319,10 @@ def run_local(todo: List[Run], results_dir: str, jobs: int, log_dir: str, progre
             progress.done += 1
             progress.running -= 1
             progress.walls.append(time.time() - begin)
-            print(f"stored {os.path.relpath(path, ROOT) if path.startswith(ROOT) else path} "
-                  f"({result['wall_s']:.0f} s)", flush=True)
+            print(
+                f"stored {os.path.relpath(path, ROOT) if path.startswith(ROOT) else path} ({result['wall_s']:.0f} s)",
+                flush=True,
+            )
 
     threads = []
     progress.show(force=True)
@@ -314,8 +359,9 @@ def _ray_task(spec: dict) -> dict:
         shutil.rmtree(work_dir, ignore_errors=True)
 
 
-def run_ray(todo: List[Run], results_dir: str, address: str, progress_every: float = 30.0,
-            local_cpus: int = 1) -> Tuple[int, List[str]]:
+def run_ray(
+    todo: List[Run], results_dir: str, address: str, progress_every: float = 30.0, local_cpus: int = 1
+) -> Tuple[int, List[str]]:
     """Each run a Ray task of one CPU; `address` a cluster's (or `auto`), or `local` for an instance
     started here with `local_cpus` CPUs. The code travels as the job's working_dir, so the
     workers need the same Python packages but no shared filesystem."""
@@ -324,14 +370,22 @@ def run_ray(todo: List[Run], results_dir: str, address: str, progress_every: flo
 
     # The task's code goes by value: the workers import nothing of benchmark/.
     ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
-    runtime_env = {"working_dir": ROOT,
-                   "excludes": ["runs/", ".venv/", ".git/", "benchmark/results/", "videos/", "*.model", "__pycache__/"],
-                   "env_vars": {"OMP_NUM_THREADS": "1", "FWVPO_GIT_COMMIT": git_commit(ROOT) or ""}}
+    runtime_env = {
+        "working_dir": ROOT,
+        "excludes": ["runs/", ".venv/", ".git/", "benchmark/results/", "videos/", "*.model", "__pycache__/"],
+        "env_vars": {"OMP_NUM_THREADS": "1", "FWVPO_GIT_COMMIT": git_commit(ROOT) or ""},
+    }
     if address == "local":
         # A new instance on this machine, whatever RAY_ADDRESS or a running cluster say. Ray binds
         # the node's address; run this in a network namespace with only loopback to keep it there.
-        ray.init(address="local", num_cpus=local_cpus, include_dashboard=False, runtime_env=runtime_env,
-                 log_to_driver=False, configure_logging=False)
+        ray.init(
+            address="local",
+            num_cpus=local_cpus,
+            include_dashboard=False,
+            runtime_env=runtime_env,
+            log_to_driver=False,
+            configure_logging=False,
+        )
     else:
         ray.init(address=address, runtime_env=runtime_env, log_to_driver=False)
     try:
@@ -359,8 +413,11 @@ def run_ray(todo: List[Run], results_dir: str, address: str, progress_every: flo
                         stored += 1
                         progress.done += 1
                         progress.walls.append(result["wall_s"])
-                        print(f"stored {os.path.relpath(path, ROOT) if path.startswith(ROOT) else path} "
-                              f"({result['wall_s']:.0f} s, on {result['host']})", flush=True)
+                        print(
+                            f"stored {os.path.relpath(path, ROOT) if path.startswith(ROOT) else path} "
+                            f"({result['wall_s']:.0f} s, on {result['host']})",
+                            flush=True,
+                        )
                     progress.running = min(cpus, len(pending))
                     started.pop(ref, None)
                 progress.show()

@@ -53,8 +53,7 @@ def iqm_mean(scores: np.ndarray, reps: int, seed: int = 0) -> Dict[str, Tuple[fl
     scores = np.asarray(scores, dtype=float).reshape(len(scores), -1)
     func = lambda s: np.array([metrics.aggregate_iqm(s), metrics.aggregate_mean(s)])  # noqa: E731
     point, ci = _estimates({"a": scores}, func, reps, seed)
-    return {name: (float(point["a"][i]), float(ci["a"][0, i]), float(ci["a"][1, i]))
-            for i, name in enumerate(("iqm", "mean"))}
+    return {name: (float(point["a"][i]), float(ci["a"][0, i]), float(ci["a"][1, i])) for i, name in enumerate(("iqm", "mean"))}
 
 
 def iqm_mean_over_steps(matrix: np.ndarray, reps: int, seed: int = 0) -> Dict[str, np.ndarray]:
@@ -70,8 +69,8 @@ def iqm_mean_over_steps(matrix: np.ndarray, reps: int, seed: int = 0) -> Dict[st
     func = lambda s: np.concatenate([scipy.stats.trim_mean(s, 0.25, axis=0), s.mean(axis=0)])  # noqa: E731
     point, ci = _estimates({"a": matrix[:, cols]}, func, reps, seed)
     for i, name in enumerate(("iqm", "mean")):
-        out[name][0, cols] = point["a"][i * n:(i + 1) * n]
-        out[name][1:, cols] = ci["a"][:, i * n:(i + 1) * n]
+        out[name][0, cols] = point["a"][i * n : (i + 1) * n]
+        out[name][1:, cols] = ci["a"][:, i * n : (i + 1) * n]
     return out
 
 

@@ -32,12 +32,14 @@ def test_mc_returns_match_a_hand_computed_buffer():
     term = torch.tensor([[0.0, 0.0], [1.0, 0.0], [0.0, 0.0], [0.0, 0.0]])
     trunc = torch.tensor([[0.0, 0.0], [0.0, 0.0], [0.0, 1.0], [0.0, 0.0]])
     returns = ppo.compute_mc_returns(rewards, term, trunc, torch.zeros(4, 2), g, normalise=False)
-    expected = torch.tensor([
-        [1 + g * 3, 2 + g * 4 + g**2 * 6],
-        [3.0, 4 + g * 6],
-        [5 + g * 7, 6.0],
-        [7.0, 8.0],
-    ])
+    expected = torch.tensor(
+        [
+            [1 + g * 3, 2 + g * 4 + g**2 * 6],
+            [3.0, 4 + g * 6],
+            [5 + g * 7, 6.0],
+            [7.0, 8.0],
+        ]
+    )
     torch.testing.assert_close(returns, expected)
     # a truncation bootstrapped with its final value (--bootstrap-truncation) adds gamma * V(s_final)
     final_values = torch.zeros(4, 2)
@@ -107,31 +109,100 @@ def test_paper_continuous_head_is_a_tanh_mean_with_the_fixed_std():
 # The resolved hyperparameters of every script before the bases existed: `--base cleanrl` must be them.
 CLEANRL_BEFORE = {
     "classic": dict(
-        num_steps=2000, learning_rate_critic=1e-3, anneal_lr=True, adam_eps=1e-5, advantage="gae",
-        bootstrap_truncation=True, num_minibatches=4, update_epochs=80, norm_adv=True, clip_vloss=True,
-        ent_coef=0.01, vf_coef=0.5, max_grad_norm=0.5, orthogonal_init=True, norm_obs=False, norm_reward=False,
-        total_timesteps=500_000, gae_lambda=0.95, clip_coef=0.2, gamma=0.99, learning_rate_actor=3e-4,
+        num_steps=2000,
+        learning_rate_critic=1e-3,
+        anneal_lr=True,
+        adam_eps=1e-5,
+        advantage="gae",
+        bootstrap_truncation=True,
+        num_minibatches=4,
+        update_epochs=80,
+        norm_adv=True,
+        clip_vloss=True,
+        ent_coef=0.01,
+        vf_coef=0.5,
+        max_grad_norm=0.5,
+        orthogonal_init=True,
+        norm_obs=False,
+        norm_reward=False,
+        total_timesteps=500_000,
+        gae_lambda=0.95,
+        clip_coef=0.2,
+        gamma=0.99,
+        learning_rate_actor=3e-4,
     ),
     "mujoco": dict(
-        num_steps=2048, learning_rate_critic=3e-4, anneal_lr=True, adam_eps=1e-5, advantage="gae",
-        bootstrap_truncation=True, num_minibatches=32, update_epochs=10, norm_adv=True, clip_vloss=True,
-        ent_coef=0.0, vf_coef=0.5, max_grad_norm=0.5, orthogonal_init=True, norm_obs=True, norm_reward=True,
-        clip_action=True, tanh_mean=False, fixed_action_std=False, total_timesteps=1_000_000, gae_lambda=0.95,
-        clip_coef=0.2, gamma=0.99, learning_rate_actor=3e-4,
+        num_steps=2048,
+        learning_rate_critic=3e-4,
+        anneal_lr=True,
+        adam_eps=1e-5,
+        advantage="gae",
+        bootstrap_truncation=True,
+        num_minibatches=32,
+        update_epochs=10,
+        norm_adv=True,
+        clip_vloss=True,
+        ent_coef=0.0,
+        vf_coef=0.5,
+        max_grad_norm=0.5,
+        orthogonal_init=True,
+        norm_obs=True,
+        norm_reward=True,
+        clip_action=True,
+        tanh_mean=False,
+        fixed_action_std=False,
+        total_timesteps=1_000_000,
+        gae_lambda=0.95,
+        clip_coef=0.2,
+        gamma=0.99,
+        learning_rate_actor=3e-4,
     ),
 }
 PAPER = {
     "classic": dict(
-        num_steps=2000, learning_rate_critic=1e-3, update_epochs=80, num_minibatches=1, advantage="mc",
-        norm_returns=True, bootstrap_truncation=False, norm_adv=False, clip_vloss=False, anneal_lr=False,
-        max_grad_norm=0.0, adam_eps=1e-8, orthogonal_init=False, ent_coef=0.01, vf_coef=1.0, norm_obs=False,
-        norm_reward=False, clip_coef=0.2, gamma=0.99, learning_rate_actor=3e-4,
+        num_steps=2000,
+        learning_rate_critic=1e-3,
+        update_epochs=80,
+        num_minibatches=1,
+        advantage="mc",
+        norm_returns=True,
+        bootstrap_truncation=False,
+        norm_adv=False,
+        clip_vloss=False,
+        anneal_lr=False,
+        max_grad_norm=0.0,
+        adam_eps=1e-8,
+        orthogonal_init=False,
+        ent_coef=0.01,
+        vf_coef=1.0,
+        norm_obs=False,
+        norm_reward=False,
+        clip_coef=0.2,
+        gamma=0.99,
+        learning_rate_actor=3e-4,
     ),
     "mujoco": dict(
-        num_steps=10240, learning_rate_critic=3e-4, update_epochs=10, num_minibatches=1, advantage="mc",
-        norm_returns=True, bootstrap_truncation=False, norm_adv=False, clip_vloss=False, anneal_lr=False,
-        max_grad_norm=0.0, adam_eps=1e-8, orthogonal_init=False, ent_coef=0.01, vf_coef=1.0, norm_obs=False,
-        norm_reward=False, clip_action=False, tanh_mean=True, fixed_action_std=True, learning_rate_actor=3e-4,
+        num_steps=10240,
+        learning_rate_critic=3e-4,
+        update_epochs=10,
+        num_minibatches=1,
+        advantage="mc",
+        norm_returns=True,
+        bootstrap_truncation=False,
+        norm_adv=False,
+        clip_vloss=False,
+        anneal_lr=False,
+        max_grad_norm=0.0,
+        adam_eps=1e-8,
+        orthogonal_init=False,
+        ent_coef=0.01,
+        vf_coef=1.0,
+        norm_obs=False,
+        norm_reward=False,
+        clip_action=False,
+        tanh_mean=True,
+        fixed_action_std=True,
+        learning_rate_actor=3e-4,
     ),
 }
 
@@ -153,10 +224,26 @@ def test_each_base_resolves_to_its_hyperparameters_in_every_script(base, expecte
 def test_paper_is_the_default_base_and_every_flag_overrides_it():
     args = ppo.resolve_args(ppo.Args(env_id="Hopper-v4"))
     assert args.base == "paper" and args.num_steps == 10240
-    flags = dict(num_steps=512, num_minibatches=4, advantage="gae", norm_returns=False, anneal_lr=True, adam_eps=1e-5,
-                 max_grad_norm=0.5, orthogonal_init=True, norm_obs=True, norm_reward=True, clip_action=True,
-                 tanh_mean=False, fixed_action_std=False, vf_coef=0.5, ent_coef=0.0, norm_adv=True, clip_vloss=True,
-                 bootstrap_truncation=True)
+    flags = dict(
+        num_steps=512,
+        num_minibatches=4,
+        advantage="gae",
+        norm_returns=False,
+        anneal_lr=True,
+        adam_eps=1e-5,
+        max_grad_norm=0.5,
+        orthogonal_init=True,
+        norm_obs=True,
+        norm_reward=True,
+        clip_action=True,
+        tanh_mean=False,
+        fixed_action_std=False,
+        vf_coef=0.5,
+        ent_coef=0.0,
+        norm_adv=True,
+        clip_vloss=True,
+        bootstrap_truncation=True,
+    )
     args = ppo.resolve_args(ppo.Args(env_id="Hopper-v4", **flags))
     assert {k: getattr(args, k) for k in flags} == flags
 

@@ -68,7 +68,9 @@ def test_gaussian_w2_matches_the_quantile_integral_in_one_dimension(prior_sigma)
         q = Normal(torch.tensor(mu, dtype=torch.float64), sigma).icdf(u)
         p = Normal(torch.tensor(0.0, dtype=torch.float64), prior_sigma).icdf(u)
         numeric = ((q - p) ** 2).mean()
-        closed = bnn_kl_ppo.gaussian_w2(torch.tensor(mu, dtype=torch.float64), torch.tensor(sigma, dtype=torch.float64), prior_sigma)
+        closed = bnn_kl_ppo.gaussian_w2(
+            torch.tensor(mu, dtype=torch.float64), torch.tensor(sigma, dtype=torch.float64), prior_sigma
+        )
         assert closed.item() == pytest.approx(numeric.item(), rel=2e-3)
 
 
@@ -90,8 +92,10 @@ def test_weight_divergence_is_in_elbo_units_with_a_per_layer_prior_and_zero_at_t
     agent, obs_dim, action_space = bnn_agent("CartPole-v1", bnn_layers=2, sigma_init=0.05)
     per_weight = {"kl": bnn_kl_ppo.gaussian_kl, "w2": bnn_kl_ppo.gaussian_w2}[kind]
     layers = agent.actor.layers[1:]
-    assert [l.fan_in for l in layers] == [64, 64]
-    tensors = [(l.weight_mu, l.weight_rho, l.fan_in) for l in layers] + [(l.bias_mu, l.bias_rho, l.fan_in) for l in layers]
+    assert [layer.fan_in for layer in layers] == [64, 64]
+    tensors = [(layer.weight_mu, layer.weight_rho, layer.fan_in) for layer in layers] + [
+        (layer.bias_mu, layer.bias_rho, layer.fan_in) for layer in layers
+    ]
     expected = torch.cat(
         [per_weight(mu, torch.nn.functional.softplus(rho), 0.8 / math.sqrt(n)).flatten() for mu, rho, n in tensors]
     )
@@ -103,7 +107,7 @@ def test_weight_divergence_is_in_elbo_units_with_a_per_layer_prior_and_zero_at_t
             for mu, rho in ((layer.weight_mu, layer.weight_rho), (layer.bias_mu, layer.bias_rho)):
                 mu.zero_()
                 rho.fill_(math.log(math.expm1(0.8 / math.sqrt(layer.fan_in))))
-    assert [l.fan_in for l in agent3.actor.bayesian_layers()] == [4, 64, 64]
+    assert [layer.fan_in for layer in agent3.actor.bayesian_layers()] == [4, 64, 64]
     assert abs(bnn_kl_ppo.weight_divergence(agent3.actor, kind, 0.8, 500).item()) < 1e-6
 
 
@@ -112,7 +116,7 @@ def test_weight_divergence_is_in_elbo_units_with_a_per_layer_prior_and_zero_at_t
 # ------------------------------------------------------------------------------------------------
 def test_sigma_init_is_a_fraction_of_each_layers_prior_scale_and_the_logged_sigma_scalars():
     agent, _, _ = bnn_agent("CartPole-v1", bnn_layers=3, sigma_init=0.4)
-    assert sum(isinstance(l, bnn_kl_ppo.BayesianLinear) for l in agent.actor.layers) == 3
+    assert sum(isinstance(layer, bnn_kl_ppo.BayesianLinear) for layer in agent.actor.layers) == 3
     for layer, fan_in in zip(agent.actor.bayesian_layers(), [4, 64, 64]):
         for _, sigma in layer.mu_sigma():
             torch.testing.assert_close(sigma, torch.full_like(sigma, 0.4 / math.sqrt(fan_in)))
@@ -321,7 +325,9 @@ def test_rho_gets_a_gradient_from_the_surrogate_alone(ratio):
 def test_the_paired_ratio_is_one_at_the_updates_start_and_pairs_each_draw_with_its_old_self():
     torch.manual_seed(0)
     agent, obs_dim, action_space = bnn_agent("CartPole-v1", bnn_layers=3, sigma_init=1.0)
-    args = bnn_kl_ppo.resolve_args(bnn_kl_ppo.Args(env_id="CartPole-v1", divergence="none", num_function_samples=5, base="cleanrl"))
+    args = bnn_kl_ppo.resolve_args(
+        bnn_kl_ppo.Args(env_id="CartPole-v1", divergence="none", num_function_samples=5, base="cleanrl")
+    )
     assert args.ratio == "paired"
     obs, actions, logprobs, advantages, returns, values = random_batch(obs_dim, action_space)
     _, _, stats = bnn_kl_ppo.ppo_loss(agent, obs, actions, logprobs, advantages, returns, values, args, copy.deepcopy(agent))
@@ -357,7 +363,9 @@ def sigma_optimizer(agent, args):
 
 
 def layer_log_sigmas(actor):
-    return torch.tensor([torch.cat([s.flatten() for _, s in l.mu_sigma()]).log().mean().item() for l in actor.bayesian_layers()])
+    return torch.tensor(
+        [torch.cat([s.flatten() for _, s in layer.mu_sigma()]).log().mean().item() for layer in actor.bayesian_layers()]
+    )
 
 
 @pytest.mark.parametrize("kind", ["kl", "w2"])
@@ -369,12 +377,14 @@ def test_the_divergence_alone_moves_sigma_towards_a_wider_or_a_narrower_prior(ki
     torch.manual_seed(0)
     agent, _, _ = bnn_agent("CartPole-v1", bnn_layers=3, sigma_init=0.5)
     args = bnn_kl_ppo.resolve_args(bnn_kl_ppo.Args(env_id="CartPole-v1", divergence=kind, prior_sigma=prior_sigma))
-    target = torch.tensor([math.log(prior_sigma / math.sqrt(l.fan_in)) for l in agent.actor.bayesian_layers()])
+    target = torch.tensor([math.log(prior_sigma / math.sqrt(layer.fan_in)) for layer in agent.actor.bayesian_layers()])
     gap = target - layer_log_sigmas(agent.actor)
     optimizer = sigma_optimizer(agent, args)
     for _ in range(600):
         optimizer.zero_grad()
-        (args.div_coef * bnn_kl_ppo.weight_divergence(agent.actor, kind, prior_sigma, args.num_envs * args.num_steps)).backward()
+        (
+            args.div_coef * bnn_kl_ppo.weight_divergence(agent.actor, kind, prior_sigma, args.num_envs * args.num_steps)
+        ).backward()
         optimizer.step()
     moved = layer_log_sigmas(agent.actor) - (target - gap)
     assert (moved / gap > 0.5).all(), (moved, gap)
@@ -391,8 +401,15 @@ def test_smoke_training_logs_the_bnn_scalars(env_id, divergence, tmp_path, monke
     (run_dir,) = glob.glob("runs/*")
     logged = scalar_tags(run_dir)
     assert len(logged["charts/episodic_return"]) > 0
-    tags = ("losses/policy_loss", "losses/approx_kl", "charts/mean_weight_sigma", "charts/log_sigma_std",
-            "charts/function_spread", "grad_norm/surrogate", "grad_norm_sigma/surrogate")
+    tags = (
+        "losses/policy_loss",
+        "losses/approx_kl",
+        "charts/mean_weight_sigma",
+        "charts/log_sigma_std",
+        "charts/function_spread",
+        "grad_norm/surrogate",
+        "grad_norm_sigma/surrogate",
+    )
     for tag in tags:
         assert len(logged[tag]) == 2, tag
     assert all(v > 0 for v in logged["charts/mean_weight_sigma"] + logged["charts/function_spread"])

@@ -150,7 +150,7 @@ def test_gaussian_kl_diagnostic_is_near_zero_for_draws_of_the_prior():
     torch.manual_seed(1)
     s = torch.randn(6, 2)
     chol = fbnn_kl_ppo.gp_prior_cholesky(s, 1.0, 1.0, 1e-2)
-    f = (torch.randn(3, 4000, 6, dtype=torch.float64) @ chol.T)
+    f = torch.randn(3, 4000, 6, dtype=torch.float64) @ chol.T
     for shrinkage in (0.0, 0.5):
         assert abs(fbnn_kl_ppo.gaussian_kl_diagnostic(f, chol, jitter=1e-6, shrinkage=shrinkage)) < 0.05
     shifted = fbnn_kl_ppo.gaussian_kl_diagnostic(f + 1.0, chol, jitter=1e-6)
@@ -229,8 +229,14 @@ def cartpole_agent(sigma_init=0.5):
 
 
 def random_batch(obs_dim, n=64):
-    return (torch.randn(n, obs_dim), torch.randint(0, 2, (n,)), torch.randn(n) * 0.3 - 0.7, torch.randn(n),
-            torch.randn(n), torch.randn(n))
+    return (
+        torch.randn(n, obs_dim),
+        torch.randint(0, 2, (n,)),
+        torch.randn(n) * 0.3 - 0.7,
+        torch.randn(n),
+        torch.randn(n),
+        torch.randn(n),
+    )
 
 
 def actor_grads(agent, loss):
@@ -329,8 +335,14 @@ def scalars(tmp_path):
 def test_smoke_training_logs_the_functional_kl_diagnostics(env_id, extra, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     args = fbnn_kl_ppo.Args(
-        env_id=env_id, total_timesteps=512, num_steps=256, update_epochs=2, eval_episodes=1,
-        measurement_min=8, measurement_max=32, **{"num_minibatches": 2, **extra},
+        env_id=env_id,
+        total_timesteps=512,
+        num_steps=256,
+        update_epochs=2,
+        eval_episodes=1,
+        measurement_min=8,
+        measurement_max=32,
+        **{"num_minibatches": 2, **extra},
     )
     fbnn_kl_ppo.main(args)
     logged = scalars(tmp_path)
@@ -347,8 +359,15 @@ def test_smoke_training_logs_the_functional_kl_diagnostics(env_id, extra, tmp_pa
 
 def test_a_saved_model_loads_with_its_own_architecture(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    tiny = dict(total_timesteps=200, num_steps=200, num_minibatches=2, update_epochs=1, eval_episodes=0,
-                measurement_min=8, measurement_max=32)
+    tiny = dict(
+        total_timesteps=200,
+        num_steps=200,
+        num_minibatches=2,
+        update_epochs=1,
+        eval_episodes=0,
+        measurement_min=8,
+        measurement_max=32,
+    )
     trained = fbnn_kl_ppo.main(fbnn_kl_ppo.Args(env_id="CartPole-v1", bnn_layers=1, save_model=True, **tiny))
     (path,) = glob.glob("runs/*/fbnn_kl_ppo.model")
     loaded = fbnn_kl_ppo.main(fbnn_kl_ppo.Args(env_id="CartPole-v1", load_model=path, eval_episodes=1, exp_name="load"))

@@ -76,7 +76,7 @@ def test_gp_prior_draws_have_the_kernel_covariance():
     states = torch.randn(12, OBS_DIM)
     chol = fwvpo_ppo.gp_prior_cholesky(states, 1.3, 2.0, 1e-6)
     draws = fwvpo_ppo.gp_prior_draws(chol, 40_000).double()
-    kernel = 2.0 * torch.exp(-torch.cdist(states.double(), states.double()) ** 2 / (2 * 1.3**2))
+    kernel = 2.0 * torch.exp(-(torch.cdist(states.double(), states.double()) ** 2) / (2 * 1.3**2))
     empirical = draws.T @ draws / len(draws)
     assert (empirical - kernel).abs().max() < 0.08
     # None takes the median distance between the states as the lengthscale
@@ -92,7 +92,7 @@ def test_gp_cholesky_survives_duplicate_states():
     for lengthscale in (None, 1.0):
         chol = fwvpo_ppo.gp_prior_cholesky(states, lengthscale, 1.0, 1e-6)
         assert torch.isfinite(chol).all() and torch.isfinite(fwvpo_ppo.gp_prior_draws(chol, 10)).all()
-    kernel = torch.exp(-torch.cdist(states.double(), states.double()) ** 2 / 2)
+    kernel = torch.exp(-(torch.cdist(states.double(), states.double()) ** 2) / 2)
     assert (chol @ chol.T - kernel - 1e-6 * torch.eye(len(states), dtype=torch.float64)).abs().max() < 1e-9
 
 
@@ -195,7 +195,9 @@ def test_regulariser_sends_gradient_to_every_mu_and_rho(fw, bnn_layers):
 
 def fixed_critics(fw, monkeypatch):
     """train_critics made a no-op: the critics stay as they are, so a test can redo the regulariser's draws."""
-    monkeypatch.setattr(fw, "train_critics", lambda critics, opt, x, y, steps: (torch.zeros(x.shape[0]), torch.zeros(x.shape[0])))
+    monkeypatch.setattr(
+        fw, "train_critics", lambda critics, opt, x, y, steps: (torch.zeros(x.shape[0]), torch.zeros(x.shape[0]))
+    )
 
 
 def actor_grads(agent, loss):
@@ -342,8 +344,14 @@ def scalars(run_dir):
 
 
 SMOKE = dict(
-    num_steps=128, num_minibatches=2, update_epochs=2, measurement_size=16, pool_size=200, pool_capacity=1000,
-    critic_steps=2, eval_episodes=1,
+    num_steps=128,
+    num_minibatches=2,
+    update_epochs=2,
+    measurement_size=16,
+    pool_size=200,
+    pool_capacity=1000,
+    critic_steps=2,
+    eval_episodes=1,
 )
 
 

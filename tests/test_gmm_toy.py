@@ -67,8 +67,7 @@ def test_mixture_log_prob_matches_the_gaussian_formula():
     points = [(0.0, 0.0), (20.0, 20.0), (-10.0, 20.0), (1.0, -2.0), (5.0, 10.0), (-9.0, 21.5), (30.0, -5.0)]
     for x in points:
         density = sum(
-            w * math.exp(-0.5 * sum((x[d] - m[d]) ** 2 / v[d] for d in range(2)))
-            / (2 * math.pi * math.sqrt(v[0] * v[1]))
+            w * math.exp(-0.5 * sum((x[d] - m[d]) ** 2 / v[d] for d in range(2))) / (2 * math.pi * math.sqrt(v[0] * v[1]))
             for w, m, v in zip(weights, means, variances)
         )
         computed = gmm_toy.mixture_log_prob(torch.tensor([x])).item()
@@ -126,9 +125,7 @@ def test_critic_estimates_zero_for_identical_distributions():
     assert abs(gmm_toy.w1_estimate(critic, q, p, generator)) < 0.15
 
 
-@pytest.mark.parametrize(
-    "flag, value", [("steps", 0), ("num_samples", -1), ("learning_rate", 0.0), ("critic_steps", 0)]
-)
+@pytest.mark.parametrize("flag, value", [("steps", 0), ("num_samples", -1), ("learning_rate", 0.0), ("critic_steps", 0)])
 def test_non_positive_settings_are_refused(tmp_path, flag, value):
     with pytest.raises(SystemExit, match=f"^error: --{flag.replace('_', '-')} must be positive"):
         gmm_toy.main(gmm_toy.Args(output_dir=str(tmp_path), **{flag: value}))

@@ -76,8 +76,16 @@ def test_smoke_training_logs_and_saves_a_model_that_evaluates_in_a_fresh_process
     ppo.main(ppo.Args(env_id=env_id, base=base, total_timesteps=512, save_model=True, **TINY))
     run_dir = only_run_dir()
     assert len(scalars(run_dir, "charts/episodic_return")) > 0
-    for tag in ("losses/policy_loss", "losses/value_loss", "losses/entropy", "losses/approx_kl",
-                "losses/clipfrac", "losses/explained_variance", "charts/SPS", "eval/episodic_return_mean"):
+    for tag in (
+        "losses/policy_loss",
+        "losses/value_loss",
+        "losses/entropy",
+        "losses/approx_kl",
+        "losses/clipfrac",
+        "losses/explained_variance",
+        "charts/SPS",
+        "eval/episodic_return_mean",
+    ):
         assert len(scalars(run_dir, tag)) > 0, tag
     model = os.path.join(run_dir, "ppo.model")
     ckpt = torch.load(model, weights_only=False)
@@ -89,7 +97,10 @@ def test_smoke_training_logs_and_saves_a_model_that_evaluates_in_a_fresh_process
         assert ckpt["model"]["action_std"].eq(0.6).all()
     out = subprocess.run(
         [sys.executable, os.path.join(ROOT, "ppo.py"), "--env-id", env_id, "--load-model", model, "--eval-episodes", "2"],
-        capture_output=True, text=True, cwd=tmp_path, env=dict(os.environ, OMP_NUM_THREADS="1"),
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        env=dict(os.environ, OMP_NUM_THREADS="1"),
     )
     assert out.returncode == 0, out.stderr
     assert f"eval {env_id}:" in out.stdout
@@ -98,10 +109,13 @@ def test_smoke_training_logs_and_saves_a_model_that_evaluates_in_a_fresh_process
 def test_sigterm_to_a_background_run_saves_the_model(tmp_path):
     # nohup-style: SIGINT ignored by the parent, as a shell does for `cmd &`
     proc = subprocess.Popen(
-        [sys.executable, os.path.join(ROOT, "ppo.py"), "--total-timesteps", "10000000", "--save-model",
-         "--exp-name", "bg"],
-        cwd=tmp_path, env=dict(os.environ, OMP_NUM_THREADS="1"), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-        text=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN),
+        [sys.executable, os.path.join(ROOT, "ppo.py"), "--total-timesteps", "10000000", "--save-model", "--exp-name", "bg"],
+        cwd=tmp_path,
+        env=dict(os.environ, OMP_NUM_THREADS="1"),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN),
     )
     for line in proc.stdout:
         if line.startswith("step "):  # the first progress line: training is under way
@@ -185,8 +199,14 @@ def test_gae_matches_hand_computation_with_truncation_bootstrap():
 
 def test_gae_bootstraps_the_rollout_end_with_next_value():
     adv, _ = ppo.compute_gae(
-        torch.tensor([[1.0]]), torch.tensor([[0.0]]), torch.zeros(1, 1), torch.zeros(1, 1), torch.zeros(1, 1),
-        torch.tensor([[5.0]]), 0.9, 0.95,
+        torch.tensor([[1.0]]),
+        torch.tensor([[0.0]]),
+        torch.zeros(1, 1),
+        torch.zeros(1, 1),
+        torch.zeros(1, 1),
+        torch.tensor([[5.0]]),
+        0.9,
+        0.95,
     )
     assert torch.allclose(adv, torch.tensor([[1.0 + 0.9 * 5.0]]))
 
@@ -260,9 +280,17 @@ def test_cartpole_variant_keeps_time_limit():
     [
         ("Hopper-v4", [dict(_ctrl_cost_weight=x) for x in (1e-3, 1e-2, 0.1, 0.0)]),
         ("HalfCheetah-v4", [dict(_ctrl_cost_weight=x) for x in (0.1, 0.15, 0.01, 0.2)]),
-        ("Walker2d-v4", [dict(_healthy_reward=x, _ctrl_cost_weight=y) for x, y in zip((1, 2, 3, 4), (1e-3, 1e-2, 1e-1, 0.05))]),
-        ("Humanoid-v4", [dict(_forward_reward_weight=x, _ctrl_cost_weight=y)
-                         for x, y in zip((3.25, 5.25, 7.25, 9.25), (0.01, 0.001, 0.001, 0.001))]),
+        (
+            "Walker2d-v4",
+            [dict(_healthy_reward=x, _ctrl_cost_weight=y) for x, y in zip((1, 2, 3, 4), (1e-3, 1e-2, 1e-1, 0.05))],
+        ),
+        (
+            "Humanoid-v4",
+            [
+                dict(_forward_reward_weight=x, _ctrl_cost_weight=y)
+                for x, y in zip((3.25, 5.25, 7.25, 9.25), (0.01, 0.001, 0.001, 0.001))
+            ],
+        ),
     ],
 )
 def test_mujoco_variants_set_the_documented_weights(env_id, attrs):

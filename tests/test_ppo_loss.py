@@ -35,8 +35,14 @@ def batch():
     newlogprob = (logprobs + torch.tensor(RATIO, dtype=torch.float64).log()).requires_grad_(True)
     newvalue = torch.tensor(NEW_VALUES, dtype=torch.float64, requires_grad=True)
     agent = FixedAgent(newlogprob, torch.tensor(ENTROPY, dtype=torch.float64), newvalue)
-    data = (torch.zeros(4, 1), torch.zeros(4), logprobs, torch.tensor(ADVANTAGES, dtype=torch.float64),
-            torch.tensor(RETURNS, dtype=torch.float64), torch.tensor(OLD_VALUES, dtype=torch.float64))
+    data = (
+        torch.zeros(4, 1),
+        torch.zeros(4),
+        logprobs,
+        torch.tensor(ADVANTAGES, dtype=torch.float64),
+        torch.tensor(RETURNS, dtype=torch.float64),
+        torch.tensor(OLD_VALUES, dtype=torch.float64),
+    )
     return agent, data, newlogprob, newvalue
 
 

@@ -56,8 +56,20 @@ def _check_written(results, n_runs):
 def _main(results, *extra):
     out = io.StringIO()
     with contextlib.redirect_stdout(out):
-        rc = reproduce.main([*CLAIMS, "--budget", "smoke", "--results-dir", str(results),
-                             "--report", str(results / "REPRODUCTION.md"), "--progress-every", "5", *extra])
+        rc = reproduce.main(
+            [
+                *CLAIMS,
+                "--budget",
+                "smoke",
+                "--results-dir",
+                str(results),
+                "--report",
+                str(results / "REPRODUCTION.md"),
+                "--progress-every",
+                "5",
+                *extra,
+            ]
+        )
     assert rc == 0, out.getvalue()
     return out.getvalue()
 
@@ -74,8 +86,7 @@ def local_run(tmp_path_factory):
                 res = json.load(f)
             spec = res["spec"]
             shutil.rmtree(os.path.join(ROOT, res["run_dir"]), ignore_errors=True)
-            log = os.path.join(ROOT, "runs", "reproduce_logs", spec["claim"], "smoke",
-                               os.path.basename(path)[:-5] + ".log")
+            log = os.path.join(ROOT, "runs", "reproduce_logs", spec["claim"], "smoke", os.path.basename(path)[:-5] + ".log")
             if os.path.isfile(log):
                 os.remove(log)
 
@@ -108,15 +119,33 @@ def test_smoke_ray_runs_what_is_missing(local_run, tmp_path):
     results = tmp_path / "results"
     shutil.copytree(local_run[0], results)
     # One run of each claim is missing: the Ray tasks make them and return them to the driver.
-    missing = glob.glob(str(results / "fig1" / "smoke" / "*seed1.json")) + \
-        glob.glob(str(results / "fig6" / "smoke" / "*__ppo__seed1.json"))
+    missing = glob.glob(str(results / "fig1" / "smoke" / "*seed1.json")) + glob.glob(
+        str(results / "fig6" / "smoke" / "*__ppo__seed1.json")
+    )
     assert len(missing) == 2
     for p in missing:
         os.remove(p)
-    cmd = [sys.executable, os.path.join(ROOT, "benchmark", "reproduce.py"), *CLAIMS, "--budget", "smoke",
-           "--results-dir", str(results), "--report", str(results / "REPRODUCTION.md"), "--ray", "local"]
-    proc = subprocess.run(prefix + cmd, capture_output=True, text=True, timeout=120, cwd=ROOT,
-                          env=dict(os.environ, OMP_NUM_THREADS="1", RAY_ADDRESS=""))
+    cmd = [
+        sys.executable,
+        os.path.join(ROOT, "benchmark", "reproduce.py"),
+        *CLAIMS,
+        "--budget",
+        "smoke",
+        "--results-dir",
+        str(results),
+        "--report",
+        str(results / "REPRODUCTION.md"),
+        "--ray",
+        "local",
+    ]
+    proc = subprocess.run(
+        prefix + cmd,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=ROOT,
+        env=dict(os.environ, OMP_NUM_THREADS="1", RAY_ADDRESS=""),
+    )
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "3 runs, 1 stored, 2 to run" in proc.stdout and "ran 2 runs" in proc.stdout
     stored = _check_written(results, 3)

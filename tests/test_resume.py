@@ -31,7 +31,9 @@ def logged(run_dir):
     return {t: [(e.step, e.value) for e in acc.Scalars(t)] for t in tags}
 
 
-@pytest.mark.parametrize("script, flags", CASES, ids=[f"{s.__name__}-{f['env_id']}-{f.get('base', 'paper')}" for s, f in CASES])
+@pytest.mark.parametrize(
+    "script, flags", CASES, ids=[f"{s.__name__}-{f['env_id']}-{f.get('base', 'paper')}" for s, f in CASES]
+)
 def test_a_resumed_run_is_the_run_never_stopped(script, flags, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     steps = 4 * TINY["num_steps"]
