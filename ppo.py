@@ -968,28 +968,30 @@ def evaluate_all(agent: Agent, args: Args, writer: SummaryWriter, run_dir: str, 
 # ----------------------------------------------------------------------------------------------
 # Main
 # ----------------------------------------------------------------------------------------------
+def flag_names(names) -> str:
+    return ", ".join("--" + name.replace("_", "-") for name in names)
+
+
 def main(args: Args):
+    given = {k: v for k, v in asdict(args).items() if v != getattr(Args(), k)}
     resumed = None
     if args.resume is not None:
         resumed = read_checkpoint(args.resume)
-        given = [k for k, v in asdict(args).items() if k != "resume" and v != getattr(Args(), k)]
-        if given:
-            raise SystemExit(
-                f"error: --resume goes on with the run's own flags; drop {', '.join('--' + k.replace('_', '-') for k in given)}"
-            )
+        extra = [k for k in given if k != "resume"]
+        if extra:
+            raise SystemExit(f"error: --resume goes on with the run's own flags; drop {flag_names(extra)}")
         args = Args(**dict(resumed["args"], resume=args.resume))
     if args.load_model is not None:
-        given = [k for k, v in asdict(args).items() if k not in EVALUATION_FLAGS and v != getattr(Args(), k)]
-        if given:
-            raise SystemExit(
-                f"error: --load-model evaluates the model as it was trained; drop {', '.join('--' + k.replace('_', '-') for k in given)}"
-            )
+        extra = [k for k in given if k not in EVALUATION_FLAGS]
+        if extra:
+            raise SystemExit(f"error: --load-model evaluates the model as it was trained; drop {flag_names(extra)}")
     args = resolve_args(args)
     # Argument checks on every distribution built in the hot loops cost more than the networks.
     torch.distributions.Distribution.set_default_validate_args(False)
     run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
     base_values = ", ".join(f"{k}={getattr(args, k)}" for k in BASE_DEFAULTS[args.base][args.family])
     print(f"{SCRIPT}.py on {args.env_id}, base {args.base}")
+    print("flags given: " + (", ".join(f"{flag_names([k])} {v}" for k, v in given.items()) or "none"))
     print(f"base {args.base}: {base_values}")
     newer = newer_env_version(args.env_id)
     if newer is not None:

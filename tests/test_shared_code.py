@@ -49,6 +49,7 @@ SHARED = {
             "last_good",
             "write_json",
             "newer_env_version",
+            "flag_names",
             "Stopped",
             "stop_on_signal",
             "signal_name",
