@@ -1221,8 +1221,15 @@ def save_model(path: str, agent: Agent, args: Args, global_step: int, finished: 
         global_step=global_step,
         finished=finished,
     )
-    torch.save(model, path + ".tmp")
-    os.replace(path + ".tmp", path)
+    try:
+        torch.save(model, path + ".tmp")
+        os.replace(path + ".tmp", path)
+    except OSError as e:  # a full disk: say so, leave no partial file, and let the run go on to its evaluation
+        if os.path.exists(path + ".tmp"):
+            os.remove(path + ".tmp")
+        print(f"error: the model could not be written to {path}: {e.strerror or e}")
+        return False
+    return True
 
 
 def write_json(path: str, data):
@@ -1580,16 +1587,18 @@ def main(args: Args):
         # A second signal while the files are written is ignored: they are written whole.
         signal.signal(signal.SIGINT, signal.SIG_IGN)
         signal.signal(signal.SIGTERM, signal.SIG_IGN)
-        if args.save_model:
-            save_model(model_path, agent, args, global_step, finished=False)
+        saved_model = args.save_model and save_model(model_path, agent, args, global_step, finished=False)
         writer.close()
         envs.close()
-        saved = f", the model in {model_path}" if args.save_model else " (no model: --save-model was not given)"
+        saved = f", the model in {model_path}" if saved_model else ""
+        if not args.save_model:
+            saved += " (no model: --save-model was not given)"
+        if os.path.isfile(checkpoint_path):
+            saved += f"; --resume {run_dir} goes on from its last checkpoint"
         print(f"stopped by {signal_name(stop)} at step {global_step}: the logs are in {run_dir}{saved}")
         raise
 
-    if args.save_model:
-        save_model(model_path, agent, args, global_step, finished=True)
+    if args.save_model and save_model(model_path, agent, args, global_step, finished=True):
         print(f"model saved to {model_path}")
     evaluate_all(agent, args, writer, run_dir, device, global_step)
     envs.close()

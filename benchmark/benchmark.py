@@ -14,6 +14,7 @@ import argparse
 import glob
 import importlib.util
 import os
+import shlex
 import statistics
 import subprocess
 import sys
@@ -90,7 +91,12 @@ def main():
     argv = argv[: argv.index("--")] if "--" in argv else argv
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env-id", default="Hopper-v4")
-    parser.add_argument("--scripts", nargs="+", default=["ppo.py"], help="training scripts, the first is the reference")
+    parser.add_argument(
+        "--scripts",
+        nargs="+",
+        default=["ppo.py"],
+        help="training scripts, the first is the reference; one may carry flags of its own: 'ppo.py --checkpoint-every 1'",
+    )
     parser.add_argument("--steps", type=int, default=20480, help="training steps per script")
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--repeats", type=int, default=1, help="rounds of every script in turn; medians are reported")
@@ -98,23 +104,24 @@ def main():
     if opts.steps <= 0 or opts.repeats <= 0:
         raise SystemExit("error: --steps and --repeats must be positive")
     for s in opts.scripts:
-        if not os.path.isfile(os.path.join(ROOT, s)):
+        if not os.path.isfile(os.path.join(ROOT, shlex.split(s)[0])):
             raise SystemExit(f"error: no script {s}")
 
-    rand = random_action_sps(os.path.join(ROOT, opts.scripts[0]), opts.env_id, opts.steps, opts.seed, extra)
+    rand = random_action_sps(os.path.join(ROOT, shlex.split(opts.scripts[0])[0]), opts.env_id, opts.steps, opts.seed, extra)
     print(f"{opts.env_id}, {opts.steps} steps, extra flags {extra or 'none'}, {opts.repeats} round(s)")
     print(f"random actions through the same wrappers: {rand:.0f} SPS")
     figures = {s: [] for s in opts.scripts}
     for round_ in range(opts.repeats):
         for s in opts.scripts:
-            figures[s].append(train_cost(os.path.join(ROOT, s), opts.env_id, opts.steps, opts.seed, extra))
+            script, *own = shlex.split(s)
+            figures[s].append(train_cost(os.path.join(ROOT, script), opts.env_id, opts.steps, opts.seed, [*extra, *own]))
             print(f"  round {round_ + 1}: {s} {figures[s][-1][0]:.0f} SPS", flush=True)
-    print(f"{'script':<24}{'SPS':>8}{'/ random':>10}{'/ first':>9}{'peak MiB':>10}   (medians)")
+    print(f"{'script':<40}{'SPS':>8}{'/ random':>10}{'/ first':>9}{'peak MiB':>10}   (medians)")
     first = None
     for s in opts.scripts:
         sps, mem = statistics.median(f[0] for f in figures[s]), statistics.median(f[1] for f in figures[s])
         first = first or sps
-        print(f"{s:<24}{sps:>8.0f}{sps / rand:>10.3f}{sps / first:>9.3f}{mem:>10.0f}", flush=True)
+        print(f"{s:<40}{sps:>8.0f}{sps / rand:>10.3f}{sps / first:>9.3f}{mem:>10.0f}", flush=True)
 
 
 if __name__ == "__main__":

@@ -417,3 +417,21 @@ def test_a_loaded_model_keeps_its_noise_records_its_steps_and_refuses_training_f
     assert args.obs_noise_var == (0.0,)  # unless the command says otherwise
     with pytest.raises(SystemExit, match="--load-model evaluates the model as it was trained; drop --learning-rate-actor"):
         ppo.main(ppo.Args(env_id="CartPole-v1", load_model=model, learning_rate_actor=1e-3))
+
+
+def test_a_full_disk_at_the_final_save_leaves_no_partial_model_and_the_run_evaluates(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+
+    def disk_full(obj, path):
+        with open(path, "wb") as f:
+            f.write(b"partial")
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(ppo.torch, "save", disk_full)
+    ppo.main(ppo.Args(env_id="CartPole-v1", save_model=True, checkpoint_every=0, total_timesteps=256, **TINY))
+    out = capsys.readouterr().out
+    assert "error: the model could not be written" in out and "No space left on device" in out
+    assert "eval CartPole-v1:" in out  # the evaluation still runs and is written
+    run_dir = only_run_dir()
+    assert os.listdir(run_dir) and not glob.glob(os.path.join(run_dir, "ppo.model*"))
+    assert os.path.isfile(os.path.join(run_dir, "eval.json"))
