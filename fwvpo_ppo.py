@@ -1788,6 +1788,7 @@ def main(args: Args):
         if os.path.isfile(checkpoint_path):
             saved += f"; --resume {run_dir} goes on from its last checkpoint"
         print(f"stopped by {signal_name(stop)} at step {global_step}: the logs are in {run_dir}{saved}")
+        stop.reported = True
         raise
 
     if args.save_model and save_model(model_path, agent, args, global_step, finished=True):
@@ -1819,5 +1820,7 @@ if __name__ == "__main__":
     try:
         main(tyro.cli(Args))
     except KeyboardInterrupt as stop:
+        if not getattr(stop, "reported", False):  # stopped while setting up or evaluating, not training
+            print(f"stopped by {signal_name(stop)}; what was written is in runs/")
         # 128 + the signal's number, as a shell reports a process its signal ended
         raise SystemExit(128 + (stop.args[0] if isinstance(stop, Stopped) else signal.SIGINT))
