@@ -53,6 +53,12 @@ class Args:
     """torch CPU threads; one is fastest for these small networks"""
     capture_video: bool = False
     """if toggled, record videos of the first env to `videos/<run_name>`"""
+    track: bool = False
+    """if toggled, track the run with Weights and Biases, the tensorboard scalars synced (WANDB_MODE=offline: no network)"""
+    wandb_project_name: str = "fwvpo"
+    """the Weights and Biases project"""
+    wandb_entity: Optional[str] = None
+    """the Weights and Biases entity (team)"""
     save_model: bool = False
     """if toggled, save weights, observation statistics and args to `runs/<run_name>/<script>.model`"""
     load_model: Optional[str] = None
@@ -979,6 +985,14 @@ def flag_names(names) -> str:
     return ", ".join("--" + name.replace("_", "-") for name in names)
 
 
+def close_logs(writer: SummaryWriter, args: Args):
+    writer.close()
+    if args.track:
+        import wandb
+
+        wandb.finish()
+
+
 def main(args: Args):
     given = {k: v for k, v in asdict(args).items() if v != getattr(Args(), k)}
     resumed = None
@@ -1015,6 +1029,20 @@ def main(args: Args):
     loaded = load_model(args.load_model, args, device) if args.load_model else None
     run_dir = args.resume if resumed is not None else new_run_dir(run_name)
     print(f"run folder {run_dir} (tensorboard --logdir runs)")
+    if args.track:
+        import wandb
+
+        # before the writer, so that its scalars sync; a resumed run goes on in the same wandb run
+        wandb.init(
+            project=args.wandb_project_name,
+            entity=args.wandb_entity,
+            sync_tensorboard=True,
+            config=asdict(args),
+            name=os.path.basename(run_dir),
+            id=os.path.basename(run_dir),
+            resume="allow",
+            dir=run_dir,
+        )
     # On resuming, the log goes on in the same folder; what it held past the checkpoint is dropped.
     writer = SummaryWriter(run_dir, purge_step=resumed["global_step"] + 1 if resumed is not None else None)
     if resumed is None:
@@ -1025,7 +1053,7 @@ def main(args: Args):
         )
     if loaded is not None:
         evaluate_all(loaded, args, writer, run_dir, device, 0)
-        writer.close()
+        close_logs(writer, args)
         return loaded
 
     envs = make_vec_env(args, run_name, args.seed, args.num_envs)
@@ -1205,7 +1233,7 @@ def main(args: Args):
         signal.signal(signal.SIGINT, signal.SIG_IGN)
         signal.signal(signal.SIGTERM, signal.SIG_IGN)
         saved_model = args.save_model and save_model(model_path, agent, args, global_step, finished=False)
-        writer.close()
+        close_logs(writer, args)
         envs.close()
         saved = f", the model in {model_path}" if saved_model else ""
         if not args.save_model:
@@ -1220,7 +1248,7 @@ def main(args: Args):
         print(f"model saved to {model_path}")
     evaluate_all(agent, args, writer, run_dir, device, global_step)
     envs.close()
-    writer.close()
+    close_logs(writer, args)
     return agent
 
 

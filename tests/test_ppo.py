@@ -435,3 +435,14 @@ def test_a_full_disk_at_the_final_save_leaves_no_partial_model_and_the_run_evalu
     run_dir = only_run_dir()
     assert os.listdir(run_dir) and not glob.glob(os.path.join(run_dir, "ppo.model*"))
     assert os.path.isfile(os.path.join(run_dir, "eval.json"))
+
+
+def test_track_syncs_the_run_to_weights_and_biases_offline(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("WANDB_MODE", "offline")  # nothing leaves the machine
+    monkeypatch.setenv("WANDB_SILENT", "true")
+    ppo.main(ppo.Args(env_id="CartPole-v1", track=True, total_timesteps=256, **TINY))
+    run_dir = only_run_dir()
+    (offline,) = glob.glob(os.path.join(run_dir, "wandb", "offline-run-*"))
+    assert glob.glob(os.path.join(offline, "run-*.wandb"))  # the synced log
+    assert len(scalars(run_dir, "losses/policy_loss")) == 2  # and tensorboard's, as without --track

@@ -50,6 +50,7 @@ SHARED = {
             "write_json",
             "newer_env_version",
             "flag_names",
+            "close_logs",
             "Stopped",
             "stop_on_signal",
             "signal_name",
