@@ -5,7 +5,8 @@ the seeds of a `benchmark/learning.py` result file.
     python benchmark/posterior.py benchmark/results/bnn_kl_ppo_CartPole-v1_post100k_kl.json
     python benchmark/posterior.py benchmark/results/*_post100k*.json --markdown
 
-The return is the mean of the last 20 training episodes before each of the three points.
+The return is the mean of the last 20 training episodes before each of the three points; each
+term's actor gradient norm (`grad_norm/*`) is averaged over the run's second half.
 """
 
 import argparse
@@ -34,6 +35,12 @@ def run_figures(run_dir: str, root: str) -> dict:
             figures[name] = [by_step[p] for p in points]
     figures["return"] = [float(np.mean([r for s, r in episodes if s <= p][-20:] or [np.nan])) for p in points]
     figures["max_spread"] = max(e.value for e in acc.Scalars(TAGS["spread"])) if TAGS["spread"] in tags else None
+    # each term's pull on the actor over the run's second half: whether it acts, and how hard
+    figures["grad_norms"] = {
+        t.split("/")[1]: float(np.mean([e.value for e in acc.Scalars(t)][len(acc.Scalars(t)) // 2 :]))
+        for t in tags
+        if t.startswith("grad_norm/")
+    }
     return figures
 
 
@@ -55,6 +62,7 @@ def summary(path: str, root: str) -> dict:
             out[name] = (values.mean(0).tolist(), values.std(0, ddof=1).tolist() if len(runs) > 1 else [0.0] * 3)
     if runs[0]["max_spread"] is not None:
         out["max_spread"] = float(np.mean([r["max_spread"] for r in runs]))
+    out["grad_norms"] = {k: float(np.mean([r["grad_norms"][k] for r in runs])) for k in runs[0]["grad_norms"]}
     return out
 
 
@@ -74,6 +82,7 @@ def line(s: dict, markdown: bool) -> str:
         triple("spread"),
         f"{s['max_spread']:.3g}" if "max_spread" in s else "n/a",
         triple("return"),
+        ", ".join(f"{k} {v:.2g}" for k, v in s["grad_norms"].items()) or "n/a",
     ]
     return "| " + " | ".join(cells) + " |" if markdown else "  ".join(cells)
 
@@ -87,9 +96,9 @@ def main():
     if opts.markdown:
         print(
             "| run | env | seeds | mean σ (start → middle → end) | std of log σ | function spread | largest spread "
-            "| return (last 20 episodes) |"
+            "| return (last 20 episodes) | actor gradient norm per term, second half |"
         )
-        print("|---|---|---|---|---|---|---|---|")
+        print("|---|---|---|---|---|---|---|---|---|")
     for path in opts.results:
         print(line(summary(path, opts.root), opts.markdown))
 
