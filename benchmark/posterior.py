@@ -92,6 +92,7 @@ def main():
     parser.add_argument("results", nargs="+", help="result files of benchmark/learning.py")
     parser.add_argument("--markdown", action="store_true", help="print a markdown table")
     parser.add_argument("--root", default=ROOT, help="the checkout whose runs/ the result files name")
+    parser.add_argument("--json", help="also write the figures to this file (runs/ is not committed; this is)")
     opts = parser.parse_args()
     if opts.markdown:
         print(
@@ -99,8 +100,12 @@ def main():
             "| return (last 20 episodes) | actor gradient norm per term, second half |"
         )
         print("|---|---|---|---|---|---|---|---|---|")
-    for path in opts.results:
-        print(line(summary(path, opts.root), opts.markdown))
+    summaries = [summary(path, opts.root) for path in opts.results]
+    for s in summaries:
+        print(line(s, opts.markdown))
+    if opts.json:
+        with open(opts.json, "w") as f:
+            json.dump(summaries, f, indent=2)
 
 
 if __name__ == "__main__":
