@@ -817,18 +817,12 @@ class Agent(nn.Module):
         of the mixture is not the drawn varpi's: `mixture_log_prob` estimates it."""
         return self.distribution(x).sample()[0], self.critic(x)
 
-    def draw_log_probs(self, x, action, num_draws, measurement_obs=None):
-        """log varpi(a|s; theta_i) and the entropy of varpi(.|s; theta_i), each [num_draws, B]; given
-        `measurement_obs`, also the same draws' outputs there, f_i(S) [num_draws, |S|, out] (else None):
-        one pass of the actor serves the surrogate and the functional KL."""
-        if measurement_obs is None:
-            out, f = self.actor(x, num_draws), None
-        else:
-            out, f = self.actor(torch.cat([x, measurement_obs]), num_draws).split([len(x), len(measurement_obs)], 1)
-        dist = self.varpi(out)
+    def draw_log_probs(self, x, action, num_draws):
+        """log varpi(a|s; theta_i) and the entropy of varpi(.|s; theta_i), each [num_draws, B]."""
+        dist = self.varpi(self.actor(x, num_draws))
         if self.continuous:
-            return dist.log_prob(action).sum(-1), dist.entropy().sum(-1), f
-        return dist.log_prob(action), dist.entropy(), f
+            return dist.log_prob(action).sum(-1), dist.entropy().sum(-1)
+        return dist.log_prob(action), dist.entropy()
 
 
 # ----------------------------------------------------------------------------------------------
@@ -877,7 +871,7 @@ def compute_gae(rewards, values, terminations, truncations, final_values, next_v
 
 def mixture_log_prob(agent, obs, actions, num_draws):
     """log pi(a|s) = log E_q[varpi(a|s; theta)] (paper eq. 16), a log-mean-exp over `num_draws` draws."""
-    logp, _, _ = agent.draw_log_probs(obs, actions, num_draws)
+    logp, _ = agent.draw_log_probs(obs, actions, num_draws)
     return torch.logsumexp(logp, 0) - math.log(num_draws)
 
 
@@ -992,11 +986,11 @@ def ppo_loss(agent, obs, actions, logprobs, advantages, returns, values, args, m
         # theta_i and theta_old,i from the same eps_i: each function against its own old self
         noise = agent.actor.draw_noise(args.num_function_samples, obs.device)
         with torch.no_grad(), old_agent.actor.fixed_noise(noise):
-            logprobs, _, _ = old_agent.draw_log_probs(obs, actions, args.num_function_samples)
+            logprobs, _ = old_agent.draw_log_probs(obs, actions, args.num_function_samples)
         with agent.actor.fixed_noise(noise):
-            newlogprob, entropy, _ = agent.draw_log_probs(obs, actions, args.num_function_samples)
+            newlogprob, entropy = agent.draw_log_probs(obs, actions, args.num_function_samples)
     else:
-        newlogprob, entropy, _ = agent.draw_log_probs(obs, actions, args.num_function_samples)
+        newlogprob, entropy = agent.draw_log_probs(obs, actions, args.num_function_samples)
     newvalue = agent.get_value(obs).view(-1)
     if args.advantage == "mc":  # Barhate: the return less the critic's value as it is now, at every epoch
         advantages = returns - newvalue.detach()

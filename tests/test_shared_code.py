@@ -84,7 +84,7 @@ SHARED = {
         )
     },
     "Agent": ["bnn_kl_ppo.py", "fwvpo_ppo.py", "fwvpo_continuous.py"],
-    "mixture_log_prob": ["bnn_kl_ppo.py", "fwvpo_ppo.py", "fwvpo_continuous.py"],
+    "mixture_log_prob": BNN,
 }
 
 
