@@ -5,9 +5,9 @@ A budget fixes the seeds, the steps and which envs of a claim run:
 
 - `paper`: the paper's steps (its figures run CartPole, Acrobot and MuJoCo curves to several
   million steps; Figure 9 is read "within 2e6 steps"), 10 seeds (the paper ran one, seed 12);
-- `local`: what fits a 2-core machine in a few hours per claim (classic control 150k steps,
+- `local`: what fits a 2-core machine in a few hours per claim (classic control 100k steps,
   5 seeds; Hopper only of the MuJoCo envs, 300k steps, 3 seeds; the ablation and the
-  sensitivity 3 seeds at 150k and 100k);
+  sensitivity 3 seeds);
 - `smoke`: seconds; the first env only, one seed, 512 steps of 128-step rollouts, what the tests run.
 
 A comparison is decided by the probability of improvement P(X > Y) across seeds and its 95 %
@@ -350,9 +350,9 @@ BUDGETS: Dict[str, Budget] = {
                 "fig8": (1, 2, 3),
                 "fig9": (1, 2, 3),
             },
-            {"classic": 150_000, "mujoco": 300_000, "fig9:classic": 100_000},
-            note="a few hours per claim on a 2-core machine with --jobs 2: classic control 150k steps and 5 seeds "
-            "(fig8 3 seeds, fig9 100k steps and 3 seeds), Hopper-v4 only of the MuJoCo envs at 300k steps and "
+            {"classic": 100_000, "mujoco": 300_000},
+            note="a few hours per claim on a 2-core machine with --jobs 2: classic control 100k steps and 5 seeds "
+            "(fig8 and fig9 3 seeds), Hopper-v4 only of the MuJoCo envs at 300k steps and "
             "3 seeds; gmm_toy.py at its defaults, 5 seeds",
         ),
         Budget(

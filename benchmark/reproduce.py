@@ -12,7 +12,8 @@ smoke. Results: one small JSON per run under benchmark/results/<claim>/<budget>/
 them (<base>.png); the report in REPRODUCTION.md (the smoke budget's under runs/reproduce_smoke/,
 which git ignores: they test the machinery, not the paper). `--base` is passed to every training script:
 `paper` (default), `cleanrl`, or `both` (each run made under each base, reported separately).
-A run interrupted (Ctrl-C, a lost worker) leaves no result and runs again from its start.
+A run interrupted (Ctrl-C) leaves no result; the next invocation goes on from its checkpoint
+(a Ray task lost with its worker runs again from its start).
 """
 
 import argparse
@@ -405,7 +406,8 @@ def main(argv=None):
     for n in names:
         for r in runs_of(CLAIMS[n], budget, _bases(CLAIMS[n], bases)):
             runs.setdefault((r.claim, r.name), r)
-    todo = [r for r in runs.values() if load(r, results_dir) is None]
+    # Seed by seed, so that a stopped invocation leaves every arm with the same seeds done.
+    todo = sorted((r for r in runs.values() if load(r, results_dir) is None), key=lambda r: r.seed)
     print(
         f"{', '.join(names)} at budget {budget.name}: {len(runs)} runs, {len(runs) - len(todo)} stored, {len(todo)} to run",
         flush=True,
@@ -422,7 +424,7 @@ def main(argv=None):
             else:
                 stored, failures = runner.run_local(todo, results_dir, opts.jobs, log_dir, opts.progress_every)
         except KeyboardInterrupt:
-            print("stopped: the runs that finished are stored; the others run again next time", flush=True)
+            print("stopped: the runs that finished are stored; the others go on from their checkpoints next time", flush=True)
             return 130
         finally:
             signal.signal(signal.SIGTERM, previous)

@@ -5,7 +5,9 @@ A run is the training script started as a user would start it, in a folder of it
 is read from what the script wrote (tensorboard's `charts/episodic_return`, `eval.json`, or
 gmm_toy.py's `results.json`) and kept as one small JSON file with the exact command, the base,
 the package versions and the git commit. A run whose result file exists (for the same command)
-is not run again; an interrupted run leaves no result and runs again from its start.
+is not run again. An interrupted local run leaves no result but its checkpoint: the next
+invocation goes on from it with `--resume` (a Ray task runs in a temporary folder of its worker,
+so an interrupted task runs again from its start).
 """
 
 import glob
@@ -176,11 +178,14 @@ def _episode_curve(run_dir: str) -> List[List[float]]:
     return curve
 
 
-def execute(spec: dict, code_root: str, work_dir: str, log_path: str, on_start: Optional[Callable] = None) -> dict:
-    """Runs one training script to its end in work_dir and returns its compact result.
+def execute(
+    spec: dict, code_root: str, work_dir: str, log_path: str, on_start: Optional[Callable] = None, exp: Optional[str] = None
+) -> dict:
+    """Runs one training script to its end in work_dir and returns its compact result. `exp` names
+    its run folder: a folder of that name left with a checkpoint is resumed (default: a new name).
 
     Raises RuntimeError (with the log's tail) when the script fails."""
-    exp = f"repro_{spec['claim']}_{spec['key']}_{int(time.time() * 1000) % 10**9}"
+    exp = exp or f"repro_{spec['claim']}_{spec['key']}_{int(time.time() * 1000) % 10**9}"
     run = Run(
         spec["claim"],
         spec["budget"],
@@ -194,6 +199,12 @@ def execute(spec: dict, code_root: str, work_dir: str, log_path: str, on_start: 
     )
     cmd = run.command(exp)
     argv = [sys.executable, os.path.join(code_root, cmd[1]), *cmd[2:]]
+    pattern = os.path.join(work_dir, "runs", f"{spec['env_id']}__{exp}__{spec['seed']}__*")
+    before = set(glob.glob(pattern))
+    # A run stopped part-way (the driver stopped, the machine went down) goes on from its checkpoint.
+    resumable = sorted((d for d in before if os.path.isfile(os.path.join(d, "checkpoint.pt"))), key=os.path.getmtime)
+    if spec["script"] != "gmm_toy.py" and resumable:
+        argv = [sys.executable, os.path.join(code_root, cmd[1]), "--resume", resumable[-1]]
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
     begin = time.time()
     os.makedirs(os.path.dirname(log_path), exist_ok=True)
@@ -229,7 +240,7 @@ def execute(spec: dict, code_root: str, work_dir: str, log_path: str, on_start: 
         result["toy"] = toy["runs"]
         result["run_dir"] = os.path.join("runs", exp)
         return result
-    found = glob.glob(os.path.join(work_dir, "runs", f"{spec['env_id']}__{exp}__{spec['seed']}__*"))
+    found = [argv[-1]] if "--resume" in argv else sorted(set(glob.glob(pattern)) - before)
     if len(found) != 1:
         raise RuntimeError(f"{' '.join(cmd)}: expected one run folder, found {found}")
     result["run_dir"] = os.path.relpath(found[0], work_dir)
@@ -294,6 +305,8 @@ def run_local(
 
     progress = Progress(len(todo), jobs, progress_every)
     failures, stored = [], 0
+    # The same run for the same results folder gets the same run folder, so that it can be resumed.
+    results_tag = hashlib.sha1(os.path.abspath(results_dir).encode()).hexdigest()[:6]
     lock = threading.Lock()
     procs = {}
     pending = list(todo)
@@ -303,7 +316,14 @@ def run_local(
         log_path = os.path.join(log_dir, run.claim, run.budget, run.name + ".log")
         begin = time.time()
         try:
-            result = execute(run.spec(), ROOT, ROOT, log_path, on_start=lambda p: procs.__setitem__(run.name, p))
+            result = execute(
+                run.spec(),
+                ROOT,
+                ROOT,
+                log_path,
+                on_start=lambda p: procs.__setitem__(run.name, p),
+                exp=f"repro_{run.claim}_{run.key}_{results_tag}",
+            )
             path = store(result, run, results_dir)
         except Exception as e:  # the script failed, or its logs could not be read: no result, run again next time
             with lock:
