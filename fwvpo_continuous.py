@@ -35,8 +35,6 @@ import torch.nn as nn
 import torch.nn.functional as F
 import torch.optim as optim
 import tyro
-from gymnasium.envs.classic_control.cartpole import CartPoleEnv
-from torch.distributions.categorical import Categorical
 from torch.distributions.normal import Normal
 from torch.utils.tensorboard import SummaryWriter
 
@@ -45,8 +43,8 @@ SCRIPT = "fwvpo_continuous"
 FAMILY, OTHER_SCRIPT = "mujoco", "fwvpo_ppo"
 
 
-# --help shows a flag's default as None where --base and the env's family set it: say so instead.
-FROM_BASE = tyro.conf.arg(help_behavior_hint="(default: by --base and the env's family, as above)")
+# --help shows a flag's default as None where --base sets it: say so instead.
+FROM_BASE = tyro.conf.arg(help_behavior_hint="(default: by --base, as above)")
 
 
 @dataclass
@@ -81,8 +79,8 @@ class Args:
     # Environment
     env_id: str = "Hopper-v4"
     """the id of the environment"""
-    total_timesteps: Annotated[Optional[int], FROM_BASE] = None
-    """total timesteps of training (family default: 500k classic control, 1M MuJoCo)"""
+    total_timesteps: int = 1_000_000
+    """total timesteps of training (the paper's Table 3)"""
     num_envs: int = 1
     """the number of parallel environments"""
     paper_obs_noise: bool = False
@@ -90,15 +88,15 @@ class Args:
     obs_noise_var: Optional[tuple[float, ...]] = None
     """explicit per-dimension variances of Gaussian observation noise (one value applies to all)"""
 
-    # PPO: each flag whose default is None takes its value from --base and the env's family
+    # PPO: each flag whose default is None takes its value from --base
     base: Literal["paper", "cleanrl"] = "paper"
     """the PPO base: `paper` is Barhate's PPO-PyTorch as the paper used it (appendix G.1), `cleanrl` is CleanRL's PPO"""
     num_steps: Annotated[Optional[int], FROM_BASE] = None
-    """steps per env per rollout (paper: 2000 classic control, 10240 MuJoCo; cleanrl: 2000, 2048)"""
+    """steps per env per rollout (paper: 10240, Table 3's 5 episodes of at most 2048 steps; cleanrl: 2048)"""
     learning_rate_actor: float = 3e-4
     """the actor's learning rate"""
-    learning_rate_critic: Annotated[Optional[float], FROM_BASE] = None
-    """the critic's learning rate (both bases: 1e-3 classic control, 3e-4 MuJoCo)"""
+    learning_rate_critic: float = 3e-4
+    """the critic's learning rate (the paper's Table 3)"""
     anneal_lr: Annotated[Optional[bool], FROM_BASE] = None
     """anneal both learning rates linearly to zero (paper: off; cleanrl: on)"""
     adam_eps: Annotated[Optional[float], FROM_BASE] = None
@@ -116,9 +114,9 @@ class Args:
     """bootstrap a time-limit truncation with the value of its final observation; off: it ends the episode like a
     termination (paper: off; cleanrl: on)"""
     num_minibatches: Annotated[Optional[int], FROM_BASE] = None
-    """minibatches per epoch (paper: 1, full batch; cleanrl: 4 classic control, 32 MuJoCo)"""
-    update_epochs: Annotated[Optional[int], FROM_BASE] = None
-    """epochs per update (both bases: 80 classic control, 10 MuJoCo)"""
+    """minibatches per epoch (paper: 1, full batch; cleanrl: 32)"""
+    update_epochs: int = 10
+    """epochs per update (the paper's Table 3)"""
     norm_adv: Annotated[Optional[bool], FROM_BASE] = None
     """normalise advantages per minibatch (paper: off; cleanrl: on)"""
     clip_coef: float = 0.2
@@ -126,7 +124,7 @@ class Args:
     clip_vloss: Annotated[Optional[bool], FROM_BASE] = None
     """clip the value loss as the surrogate is clipped (paper: off; cleanrl: on)"""
     ent_coef: Annotated[Optional[float], FROM_BASE] = None
-    """the entropy coefficient (paper: 0.01; cleanrl: 0.01 classic control, 0.0 MuJoCo)"""
+    """the entropy coefficient (paper: 0.01; cleanrl: 0.0)"""
     vf_coef: Annotated[Optional[float], FROM_BASE] = None
     """the coefficient of the value loss 0.5 * MSE (paper: 1.0; cleanrl: 0.5)"""
     max_grad_norm: Annotated[Optional[float], FROM_BASE] = None
@@ -136,21 +134,20 @@ class Args:
     orthogonal_init: Annotated[Optional[bool], FROM_BASE] = None
     """orthogonal layer initialisation; off: PyTorch's default (paper: off; cleanrl: on)"""
     norm_obs: Annotated[Optional[bool], FROM_BASE] = None
-    """normalise observations with running statistics (paper: off; cleanrl: off classic control, on MuJoCo)"""
+    """normalise observations with running statistics (paper: off; cleanrl: on)"""
     norm_reward: Annotated[Optional[bool], FROM_BASE] = None
-    """scale rewards by a running std of the discounted return and clip them to [-10, 10] (paper: off; cleanrl: off
-    classic control, on MuJoCo)"""
+    """scale rewards by a running std of the discounted return and clip them to [-10, 10] (paper: off; cleanrl: on)"""
     clip_action: Annotated[Optional[bool], FROM_BASE] = None
-    """continuous actions: clip actions to the action space before the env sees them (paper: off; cleanrl: on)"""
+    """clip actions to the action space before the env sees them (paper: off; cleanrl: on)"""
     tanh_mean: Annotated[Optional[bool], FROM_BASE] = None
-    """continuous actions: squash the action mean with tanh (paper: on; cleanrl: off)"""
+    """squash the action mean with tanh (paper: on; cleanrl: off)"""
     fixed_action_std: Annotated[Optional[bool], FROM_BASE] = None
-    """continuous actions: a fixed action std, 0.6 lowered by 0.05 every 250k steps to 0.1 (Barhate); off: a learned
+    """a fixed action std, 0.6 lowered by 0.05 every 250k steps to 0.1 (Barhate); off: a learned
     state-independent log-std (paper: on; cleanrl: off)"""
 
     # Bayesian actor
-    bnn_layers: Annotated[Optional[int], FROM_BASE] = None
-    """how many of the actor's last linear layers are Bayesian, 1 to 3 (family default: 3 classic control, 2 MuJoCo)"""
+    bnn_layers: int = 2
+    """how many of the actor's last linear layers are Bayesian, 1 to 3 (the paper's Table 3)"""
     num_function_samples: int = 10
     """weight draws per minibatch for the surrogate and for log pi_old"""
     sigma_init: float = 0.5
@@ -161,12 +158,12 @@ class Args:
     """the surrogate's ratio: varpi(a|s; theta_i) / pi_old(a|s) (mixture) or / varpi(a|s; theta_old,i), theta_i and theta_old,i from one eps_i (paired)"""
 
     # FWVPO, eq. (12)
-    alpha_old: Annotated[Optional[float], FROM_BASE] = None
-    """alpha1, the coefficient of W[q_old || q]^2 (0: off, with its critic; default 0.1 classic control and MuJoCo)"""
-    alpha_prior: Annotated[Optional[float], FROM_BASE] = None
-    """alpha2, the coefficient of W[q || p0]^2 (0: off, with its critic; default 0.01 classic control and MuJoCo)"""
-    alpha_marginal: Annotated[Optional[float], FROM_BASE] = None
-    """alpha3, the coefficient of W_Y, eq. (11) (0: off, with its critic; default 0.1 classic control and MuJoCo)"""
+    alpha_old: float = 0.1
+    """alpha1, the coefficient of W[q_old || q]^2 (0: off, with its critic)"""
+    alpha_prior: float = 0.01
+    """alpha2, the coefficient of W[q || p0]^2 (0: off, with its critic)"""
+    alpha_marginal: float = 0.1
+    """alpha3, the coefficient of W_Y, eq. (11) (0: off, with its critic)"""
     entropy_hinge_coef: float = 0.0
     """coefficient of a hinge proxy for the entropy condition of eq. (12) (0: off)"""
     entropy_rho: float = 1.0
@@ -195,7 +192,7 @@ class Args:
     """the most states the pool keeps; past it, a uniform sample of all states added"""
 
     family: tyro.conf.Suppress[Optional[str]] = None
-    """set from the env: `classic` (discrete actions) or `mujoco` (continuous actions)"""
+    """`mujoco` (continuous actions), as a saved model records it"""
 
     # Evaluation
     eval_episodes: int = 10
@@ -204,51 +201,11 @@ class Args:
     """if toggled, also evaluate on each of the paper's environment variants (appendix G.3)"""
 
 
-FAMILY_DEFAULTS = {
-    # The paper's Table 2 (classic control).
-    "classic": dict(
-        total_timesteps=500_000,
-        learning_rate_critic=1e-3,
-        update_epochs=80,
-        bnn_layers=3,
-        alpha_old=0.1,
-        alpha_prior=0.01,
-        alpha_marginal=0.1,
-    ),
-    # The paper's Table 3 (MuJoCo).
-    "mujoco": dict(
-        total_timesteps=1_000_000,
-        learning_rate_critic=3e-4,
-        update_epochs=10,
-        bnn_layers=2,
-        alpha_old=0.1,
-        alpha_prior=0.01,
-        alpha_marginal=0.1,
-    ),
-}
-
-# The two PPO bases, by env family: the value of every PPO flag left at `None` (a flag given wins).
+# The two PPO bases, by env family (this script's only): the value of every PPO flag left at `None` (a flag given wins).
 BASE_DEFAULTS = {
-    # Barhate's PPO-PyTorch, the paper's base (appendix G.1), with the paper's Tables 2 and 3. Table 3's
+    # Barhate's PPO-PyTorch, the paper's base (appendix G.1), with the paper's Table 3. Table 3's
     # "update every 5 episodes" of at most 2048 steps is Barhate's interval of 5 x the longest episode.
     "paper": {
-        "classic": dict(
-            num_steps=2000,
-            anneal_lr=False,
-            adam_eps=1e-8,
-            advantage="mc",
-            norm_returns=True,
-            bootstrap_truncation=False,
-            num_minibatches=1,
-            norm_adv=False,
-            clip_vloss=False,
-            ent_coef=0.01,
-            vf_coef=1.0,
-            max_grad_norm=0.0,
-            orthogonal_init=False,
-            norm_obs=False,
-            norm_reward=False,
-        ),
         "mujoco": dict(
             num_steps=10240,
             anneal_lr=False,
@@ -270,25 +227,8 @@ BASE_DEFAULTS = {
             fixed_action_std=True,
         ),
     },
-    # CleanRL's ppo.py and ppo_continuous_action.py.
+    # CleanRL's ppo_continuous_action.py.
     "cleanrl": {
-        "classic": dict(
-            num_steps=2000,
-            anneal_lr=True,
-            adam_eps=1e-5,
-            advantage="gae",
-            norm_returns=False,
-            bootstrap_truncation=True,
-            num_minibatches=4,
-            norm_adv=True,
-            clip_vloss=True,
-            ent_coef=0.01,
-            vf_coef=0.5,
-            max_grad_norm=0.5,
-            orthogonal_init=True,
-            norm_obs=False,
-            norm_reward=False,
-        ),
         "mujoco": dict(
             num_steps=2048,
             anneal_lr=True,
@@ -312,10 +252,8 @@ BASE_DEFAULTS = {
     },
 }
 
-# Diagonal noise covariances of the paper's appendix G.2, by env family.
+# Diagonal noise covariances of the paper's appendix G.2, by env.
 PAPER_OBS_NOISE = {
-    "CartPole": [1.0, 1.0, 1.0, 1.0],
-    "Acrobot": [0.5, 0.5, 0.5, 0.5, 10.0, 15.0],
     "Hopper": 0.1,
     "Walker2d": 0.1,
     "Humanoid": 0.1,
@@ -341,12 +279,6 @@ def resolve_base(args: Args, family: str):
     for name, value in BASE_DEFAULTS[args.base][family].items():
         if getattr(args, name) is None:
             setattr(args, name, value)
-    if family == "classic":
-        for name in ("clip_action", "tanh_mean", "fixed_action_std"):
-            if getattr(args, name) is not None:
-                raise SystemExit(
-                    f"error: --{name.replace('_', '-')} applies to continuous actions; {args.env_id} has discrete ones"
-                )
     if args.norm_returns and args.advantage == "gae":
         raise SystemExit("error: --norm-returns needs --advantage mc; GAE's returns are the critic's own targets")
     if args.checkpoint_every < 0:
@@ -378,7 +310,7 @@ def check_sizes_and_rates(args: Args):
 
 
 def resolve_args(args: Args) -> Args:
-    """Fill every `None` default from the env's family and check the input, before any training."""
+    """Fill every `None` default from the base and check the input, before any training."""
     if args.env_id not in gym.registry:
         raise SystemExit(f"error: unknown env id '{args.env_id}' (see gymnasium.registry for the ids)")
     try:
@@ -399,9 +331,6 @@ def resolve_args(args: Args) -> Args:
         kind = "continuous" if family == "mujoco" else "discrete"
         raise SystemExit(f"error: {args.env_id} has {kind} actions, which {SCRIPT}.py does not train; use {OTHER_SCRIPT}.py")
     resolve_base(args, family)
-    for name, value in FAMILY_DEFAULTS[family].items():
-        if getattr(args, name) is None:
-            setattr(args, name, value)
 
     for name in ("total_timesteps", "num_envs", "num_steps", "num_minibatches", "update_epochs", "num_threads"):
         if getattr(args, name) <= 0:
@@ -521,59 +450,8 @@ class FiniteObservations(gym.Wrapper):
         return self.check(obs), reward, terminated, truncated, info
 
 
-class CartPoleVariant(CartPoleEnv):
-    """CartPole whose step() uses theta_dot**4 where the original has theta_dot**2, and gravity
-    9.8 + x (paper appendix G.3). Everything else is gymnasium's CartPoleEnv.step."""
-
-    def __init__(self, gravity_offset: float, **kwargs):
-        super().__init__(**kwargs)
-        self.gravity = 9.8 + gravity_offset
-
-    def step(self, action):
-        assert self.action_space.contains(action), f"{action!r} ({type(action)}) invalid"
-        assert self.state is not None, "Call reset before using step method."
-        x, x_dot, theta, theta_dot = self.state
-        force = self.force_mag if action == 1 else -self.force_mag
-        costheta = np.cos(theta)
-        sintheta = np.sin(theta)
-        temp = (force + self.polemass_length * theta_dot**4 * sintheta) / self.total_mass
-        thetaacc = (self.gravity * sintheta - costheta * temp) / (
-            self.length * (4.0 / 3.0 - self.masspole * np.square(costheta) / self.total_mass)
-        )
-        xacc = temp - self.polemass_length * thetaacc * costheta / self.total_mass
-        if self.kinematics_integrator == "euler":
-            x = x + self.tau * x_dot
-            x_dot = x_dot + self.tau * xacc
-            theta = theta + self.tau * theta_dot
-            theta_dot = theta_dot + self.tau * thetaacc
-        else:
-            x_dot = x_dot + self.tau * xacc
-            x = x + self.tau * x_dot
-            theta_dot = theta_dot + self.tau * thetaacc
-            theta = theta + self.tau * theta_dot
-        self.state = np.array((x, x_dot, theta, theta_dot), dtype=np.float64)
-        terminated = bool(
-            x < -self.x_threshold
-            or x > self.x_threshold
-            or theta < -self.theta_threshold_radians
-            or theta > self.theta_threshold_radians
-        )
-        if not terminated:
-            reward = 1.0
-        elif self.steps_beyond_terminated is None:
-            self.steps_beyond_terminated = 0
-            reward = 1.0
-        else:
-            self.steps_beyond_terminated += 1
-            reward = 0.0
-        if self.render_mode == "human":
-            self.render()
-        return np.array(self.state, dtype=np.float32), reward, terminated, False, {}
-
-
 # The paper's environment variants (appendix G.3): a name and the env's constructor arguments.
 VARIANTS = {
-    "CartPole": [(f"theta_dot^4, gravity 9.8+{x}", dict(gravity_offset=x)) for x in (5, 10, 15, 20, 25)],
     "Hopper": [(f"ctrl_cost_weight={x}", dict(ctrl_cost_weight=x)) for x in (1e-3, 1e-2, 0.1, 0.0)],
     "Humanoid": [
         (f"forward_reward_weight={x}, ctrl_cost_weight={y}", dict(forward_reward_weight=x, ctrl_cost_weight=y))
@@ -589,10 +467,6 @@ VARIANTS = {
 
 def make_base_env(env_id: str, variant: Optional[dict] = None, render_mode: Optional[str] = None) -> gym.Env:
     """The env itself, or one of its paper variants."""
-    if variant is not None and env_family(env_id) == "CartPole":
-        spec = gym.spec(env_id)
-        env = CartPoleVariant(render_mode=render_mode, **variant)
-        return gym.wrappers.TimeLimit(env, spec.max_episode_steps)
     return gym.make(env_id, render_mode=render_mode, **(variant or {}))
 
 
@@ -797,8 +671,7 @@ class Agent(nn.Module):
         fixed_action_std: bool = False,
     ):
         super().__init__()
-        self.continuous = isinstance(action_space, gym.spaces.Box)
-        act_dim = action_space.shape[0] if self.continuous else action_space.n
+        act_dim = action_space.shape[0]
         self.obs_normalizer = ObsNormalizer(obs_dim, norm_obs)
         self.critic = nn.Sequential(
             layer_init(nn.Linear(obs_dim, 64), orthogonal=orthogonal_init),
@@ -809,10 +682,10 @@ class Agent(nn.Module):
         )
         self.actor = BNNActor(obs_dim, act_dim, bnn_layers, sigma_init, orthogonal_init)
         self.tanh_mean, self.fixed_action_std = tanh_mean, fixed_action_std
-        if self.continuous and fixed_action_std:
+        if fixed_action_std:
             # a buffer, not a parameter: the schedule sets it, and a saved model keeps it
             self.register_buffer("action_std", torch.full((1, act_dim), action_std_at(0)))
-        elif self.continuous:
+        else:
             self.actor_logstd = nn.Parameter(torch.zeros(1, act_dim))
 
     def actor_parameters(self):
@@ -828,11 +701,9 @@ class Agent(nn.Module):
     def distribution(self, x, num_draws=1):
         """varpi(a|s; theta_i) for `num_draws` weight draws theta_i ~ q, batch shape [num_draws, B]."""
         out = self.actor(x, num_draws)
-        if self.continuous:
-            mean = torch.tanh(out) if self.tanh_mean else out
-            std = self.action_std if self.fixed_action_std else self.actor_logstd.exp()
-            return Normal(mean, std.expand_as(mean))
-        return Categorical(logits=out)
+        mean = torch.tanh(out) if self.tanh_mean else out
+        std = self.action_std if self.fixed_action_std else self.actor_logstd.exp()
+        return Normal(mean, std.expand_as(mean))
 
     def get_action_and_value(self, x):
         """An action from the mixture policy, theta ~ q then a ~ varpi(.|s; theta), and V(s). One draw
@@ -843,9 +714,7 @@ class Agent(nn.Module):
     def draw_log_probs(self, x, action, num_draws):
         """log varpi(a|s; theta_i) and the entropy of varpi(.|s; theta_i), each [num_draws, B]."""
         dist = self.distribution(x, num_draws)
-        if self.continuous:
-            return dist.log_prob(action).sum(-1), dist.entropy().sum(-1)
-        return dist.log_prob(action), dist.entropy()
+        return dist.log_prob(action).sum(-1), dist.entropy().sum(-1)
 
 
 class LipschitzCritics(nn.Module):

@@ -37,7 +37,6 @@ import torch.optim as optim
 import tyro
 from gymnasium.envs.classic_control.cartpole import CartPoleEnv
 from torch.distributions.categorical import Categorical
-from torch.distributions.normal import Normal
 from torch.utils.tensorboard import SummaryWriter
 
 SCRIPT = "fwvpo_ppo"
@@ -45,8 +44,8 @@ SCRIPT = "fwvpo_ppo"
 FAMILY, OTHER_SCRIPT = "classic", "fwvpo_continuous"
 
 
-# --help shows a flag's default as None where --base and the env's family set it: say so instead.
-FROM_BASE = tyro.conf.arg(help_behavior_hint="(default: by --base and the env's family, as above)")
+# --help shows a flag's default as None where --base sets it: say so instead.
+FROM_BASE = tyro.conf.arg(help_behavior_hint="(default: by --base, as above)")
 
 
 @dataclass
@@ -81,8 +80,8 @@ class Args:
     # Environment
     env_id: str = "CartPole-v1"
     """the id of the environment"""
-    total_timesteps: Annotated[Optional[int], FROM_BASE] = None
-    """total timesteps of training (family default: 500k classic control, 1M MuJoCo)"""
+    total_timesteps: int = 500_000
+    """total timesteps of training (the paper's Table 2)"""
     num_envs: int = 1
     """the number of parallel environments"""
     paper_obs_noise: bool = False
@@ -90,15 +89,15 @@ class Args:
     obs_noise_var: Optional[tuple[float, ...]] = None
     """explicit per-dimension variances of Gaussian observation noise (one value applies to all)"""
 
-    # PPO: each flag whose default is None takes its value from --base and the env's family
+    # PPO: each flag whose default is None takes its value from --base
     base: Literal["paper", "cleanrl"] = "paper"
     """the PPO base: `paper` is Barhate's PPO-PyTorch as the paper used it (appendix G.1), `cleanrl` is CleanRL's PPO"""
     num_steps: Annotated[Optional[int], FROM_BASE] = None
-    """steps per env per rollout (paper: 2000 classic control, 10240 MuJoCo; cleanrl: 2000, 2048)"""
+    """steps per env per rollout (both bases: 2000)"""
     learning_rate_actor: float = 3e-4
     """the actor's learning rate"""
-    learning_rate_critic: Annotated[Optional[float], FROM_BASE] = None
-    """the critic's learning rate (both bases: 1e-3 classic control, 3e-4 MuJoCo)"""
+    learning_rate_critic: float = 1e-3
+    """the critic's learning rate (the paper's Table 2)"""
     anneal_lr: Annotated[Optional[bool], FROM_BASE] = None
     """anneal both learning rates linearly to zero (paper: off; cleanrl: on)"""
     adam_eps: Annotated[Optional[float], FROM_BASE] = None
@@ -116,9 +115,9 @@ class Args:
     """bootstrap a time-limit truncation with the value of its final observation; off: it ends the episode like a
     termination (paper: off; cleanrl: on)"""
     num_minibatches: Annotated[Optional[int], FROM_BASE] = None
-    """minibatches per epoch (paper: 1, full batch; cleanrl: 4 classic control, 32 MuJoCo)"""
-    update_epochs: Annotated[Optional[int], FROM_BASE] = None
-    """epochs per update (both bases: 80 classic control, 10 MuJoCo)"""
+    """minibatches per epoch (paper: 1, full batch; cleanrl: 4)"""
+    update_epochs: int = 80
+    """epochs per update (the paper's Table 2)"""
     norm_adv: Annotated[Optional[bool], FROM_BASE] = None
     """normalise advantages per minibatch (paper: off; cleanrl: on)"""
     clip_coef: float = 0.2
@@ -126,7 +125,7 @@ class Args:
     clip_vloss: Annotated[Optional[bool], FROM_BASE] = None
     """clip the value loss as the surrogate is clipped (paper: off; cleanrl: on)"""
     ent_coef: Annotated[Optional[float], FROM_BASE] = None
-    """the entropy coefficient (paper: 0.01; cleanrl: 0.01 classic control, 0.0 MuJoCo)"""
+    """the entropy coefficient (both bases: 0.01)"""
     vf_coef: Annotated[Optional[float], FROM_BASE] = None
     """the coefficient of the value loss 0.5 * MSE (paper: 1.0; cleanrl: 0.5)"""
     max_grad_norm: Annotated[Optional[float], FROM_BASE] = None
@@ -136,21 +135,13 @@ class Args:
     orthogonal_init: Annotated[Optional[bool], FROM_BASE] = None
     """orthogonal layer initialisation; off: PyTorch's default (paper: off; cleanrl: on)"""
     norm_obs: Annotated[Optional[bool], FROM_BASE] = None
-    """normalise observations with running statistics (paper: off; cleanrl: off classic control, on MuJoCo)"""
+    """normalise observations with running statistics (both bases: off)"""
     norm_reward: Annotated[Optional[bool], FROM_BASE] = None
-    """scale rewards by a running std of the discounted return and clip them to [-10, 10] (paper: off; cleanrl: off
-    classic control, on MuJoCo)"""
-    clip_action: Annotated[Optional[bool], FROM_BASE] = None
-    """continuous actions: clip actions to the action space before the env sees them (paper: off; cleanrl: on)"""
-    tanh_mean: Annotated[Optional[bool], FROM_BASE] = None
-    """continuous actions: squash the action mean with tanh (paper: on; cleanrl: off)"""
-    fixed_action_std: Annotated[Optional[bool], FROM_BASE] = None
-    """continuous actions: a fixed action std, 0.6 lowered by 0.05 every 250k steps to 0.1 (Barhate); off: a learned
-    state-independent log-std (paper: on; cleanrl: off)"""
+    """scale rewards by a running std of the discounted return and clip them to [-10, 10] (both bases: off)"""
 
     # Bayesian actor
-    bnn_layers: Annotated[Optional[int], FROM_BASE] = None
-    """how many of the actor's last linear layers are Bayesian, 1 to 3 (family default: 3 classic control, 2 MuJoCo)"""
+    bnn_layers: int = 3
+    """how many of the actor's last linear layers are Bayesian, 1 to 3 (the paper's Table 2)"""
     num_function_samples: int = 10
     """weight draws per minibatch for the surrogate and for log pi_old"""
     sigma_init: float = 0.5
@@ -161,12 +152,12 @@ class Args:
     """the surrogate's ratio: varpi(a|s; theta_i) / pi_old(a|s) (mixture) or / varpi(a|s; theta_old,i), theta_i and theta_old,i from one eps_i (paired)"""
 
     # FWVPO, eq. (12)
-    alpha_old: Annotated[Optional[float], FROM_BASE] = None
-    """alpha1, the coefficient of W[q_old || q]^2 (0: off, with its critic; default 0.1 classic control and MuJoCo)"""
-    alpha_prior: Annotated[Optional[float], FROM_BASE] = None
-    """alpha2, the coefficient of W[q || p0]^2 (0: off, with its critic; default 0.01 classic control and MuJoCo)"""
-    alpha_marginal: Annotated[Optional[float], FROM_BASE] = None
-    """alpha3, the coefficient of W_Y, eq. (11) (0: off, with its critic; default 0.1 classic control and MuJoCo)"""
+    alpha_old: float = 0.1
+    """alpha1, the coefficient of W[q_old || q]^2 (0: off, with its critic)"""
+    alpha_prior: float = 0.01
+    """alpha2, the coefficient of W[q || p0]^2 (0: off, with its critic)"""
+    alpha_marginal: float = 0.1
+    """alpha3, the coefficient of W_Y, eq. (11) (0: off, with its critic)"""
     entropy_hinge_coef: float = 0.0
     """coefficient of a hinge proxy for the entropy condition of eq. (12) (0: off)"""
     entropy_rho: float = 1.0
@@ -195,7 +186,7 @@ class Args:
     """the most states the pool keeps; past it, a uniform sample of all states added"""
 
     family: tyro.conf.Suppress[Optional[str]] = None
-    """set from the env: `classic` (discrete actions) or `mujoco` (continuous actions)"""
+    """`classic` (discrete actions), as a saved model records it"""
 
     # Evaluation
     eval_episodes: int = 10
@@ -204,33 +195,9 @@ class Args:
     """if toggled, also evaluate on each of the paper's environment variants (appendix G.3)"""
 
 
-FAMILY_DEFAULTS = {
-    # The paper's Table 2 (classic control).
-    "classic": dict(
-        total_timesteps=500_000,
-        learning_rate_critic=1e-3,
-        update_epochs=80,
-        bnn_layers=3,
-        alpha_old=0.1,
-        alpha_prior=0.01,
-        alpha_marginal=0.1,
-    ),
-    # The paper's Table 3 (MuJoCo).
-    "mujoco": dict(
-        total_timesteps=1_000_000,
-        learning_rate_critic=3e-4,
-        update_epochs=10,
-        bnn_layers=2,
-        alpha_old=0.1,
-        alpha_prior=0.01,
-        alpha_marginal=0.1,
-    ),
-}
-
-# The two PPO bases, by env family: the value of every PPO flag left at `None` (a flag given wins).
+# The two PPO bases, by env family (this script's only): the value of every PPO flag left at `None` (a flag given wins).
 BASE_DEFAULTS = {
-    # Barhate's PPO-PyTorch, the paper's base (appendix G.1), with the paper's Tables 2 and 3. Table 3's
-    # "update every 5 episodes" of at most 2048 steps is Barhate's interval of 5 x the longest episode.
+    # Barhate's PPO-PyTorch, the paper's base (appendix G.1), with the paper's Table 2.
     "paper": {
         "classic": dict(
             num_steps=2000,
@@ -249,28 +216,8 @@ BASE_DEFAULTS = {
             norm_obs=False,
             norm_reward=False,
         ),
-        "mujoco": dict(
-            num_steps=10240,
-            anneal_lr=False,
-            adam_eps=1e-8,
-            advantage="mc",
-            norm_returns=True,
-            bootstrap_truncation=False,
-            num_minibatches=1,
-            norm_adv=False,
-            clip_vloss=False,
-            ent_coef=0.01,
-            vf_coef=1.0,
-            max_grad_norm=0.0,
-            orthogonal_init=False,
-            norm_obs=False,
-            norm_reward=False,
-            clip_action=False,
-            tanh_mean=True,
-            fixed_action_std=True,
-        ),
     },
-    # CleanRL's ppo.py and ppo_continuous_action.py.
+    # CleanRL's ppo.py.
     "cleanrl": {
         "classic": dict(
             num_steps=2000,
@@ -289,37 +236,13 @@ BASE_DEFAULTS = {
             norm_obs=False,
             norm_reward=False,
         ),
-        "mujoco": dict(
-            num_steps=2048,
-            anneal_lr=True,
-            adam_eps=1e-5,
-            advantage="gae",
-            norm_returns=False,
-            bootstrap_truncation=True,
-            num_minibatches=32,
-            norm_adv=True,
-            clip_vloss=True,
-            ent_coef=0.0,
-            vf_coef=0.5,
-            max_grad_norm=0.5,
-            orthogonal_init=True,
-            norm_obs=True,
-            norm_reward=True,
-            clip_action=True,
-            tanh_mean=False,
-            fixed_action_std=False,
-        ),
     },
 }
 
-# Diagonal noise covariances of the paper's appendix G.2, by env family.
+# Diagonal noise covariances of the paper's appendix G.2, by env.
 PAPER_OBS_NOISE = {
     "CartPole": [1.0, 1.0, 1.0, 1.0],
     "Acrobot": [0.5, 0.5, 0.5, 0.5, 10.0, 15.0],
-    "Hopper": 0.1,
-    "Walker2d": 0.1,
-    "Humanoid": 0.1,
-    "HalfCheetah": 2.0,
 }
 
 
@@ -341,12 +264,6 @@ def resolve_base(args: Args, family: str):
     for name, value in BASE_DEFAULTS[args.base][family].items():
         if getattr(args, name) is None:
             setattr(args, name, value)
-    if family == "classic":
-        for name in ("clip_action", "tanh_mean", "fixed_action_std"):
-            if getattr(args, name) is not None:
-                raise SystemExit(
-                    f"error: --{name.replace('_', '-')} applies to continuous actions; {args.env_id} has discrete ones"
-                )
     if args.norm_returns and args.advantage == "gae":
         raise SystemExit("error: --norm-returns needs --advantage mc; GAE's returns are the critic's own targets")
     if args.checkpoint_every < 0:
@@ -378,7 +295,7 @@ def check_sizes_and_rates(args: Args):
 
 
 def resolve_args(args: Args) -> Args:
-    """Fill every `None` default from the env's family and check the input, before any training."""
+    """Fill every `None` default from the base and check the input, before any training."""
     if args.env_id not in gym.registry:
         raise SystemExit(f"error: unknown env id '{args.env_id}' (see gymnasium.registry for the ids)")
     try:
@@ -399,9 +316,6 @@ def resolve_args(args: Args) -> Args:
         kind = "continuous" if family == "mujoco" else "discrete"
         raise SystemExit(f"error: {args.env_id} has {kind} actions, which {SCRIPT}.py does not train; use {OTHER_SCRIPT}.py")
     resolve_base(args, family)
-    for name, value in FAMILY_DEFAULTS[family].items():
-        if getattr(args, name) is None:
-            setattr(args, name, value)
 
     for name in ("total_timesteps", "num_envs", "num_steps", "num_minibatches", "update_epochs", "num_threads"):
         if getattr(args, name) <= 0:
@@ -574,16 +488,6 @@ class CartPoleVariant(CartPoleEnv):
 # The paper's environment variants (appendix G.3): a name and the env's constructor arguments.
 VARIANTS = {
     "CartPole": [(f"theta_dot^4, gravity 9.8+{x}", dict(gravity_offset=x)) for x in (5, 10, 15, 20, 25)],
-    "Hopper": [(f"ctrl_cost_weight={x}", dict(ctrl_cost_weight=x)) for x in (1e-3, 1e-2, 0.1, 0.0)],
-    "Humanoid": [
-        (f"forward_reward_weight={x}, ctrl_cost_weight={y}", dict(forward_reward_weight=x, ctrl_cost_weight=y))
-        for x, y in zip((3.25, 5.25, 7.25, 9.25), (0.01, 0.001, 0.001, 0.001))
-    ],
-    "Walker2d": [
-        (f"healthy_reward={x}, ctrl_cost_weight={y}", dict(healthy_reward=x, ctrl_cost_weight=y))
-        for x, y in zip((1.0, 2.0, 3.0, 4.0), (1e-3, 1e-2, 1e-1, 0.05))
-    ],
-    "HalfCheetah": [(f"ctrl_cost_weight={x}", dict(ctrl_cost_weight=x)) for x in (0.1, 0.15, 0.01, 0.2)],
 }
 
 
@@ -607,7 +511,6 @@ def make_env(
     variant=None,
     train=True,
     norm_reward=False,
-    clip_action=False,
 ):
     def thunk():
         if capture_video and idx == 0:
@@ -619,8 +522,6 @@ def make_env(
         if noise_var is not None:
             env = GaussianObsNoise(env, noise_var, seed)
         env = gym.wrappers.RecordEpisodeStatistics(env)
-        if clip_action:
-            env = gym.wrappers.ClipAction(env)
         if norm_reward and train:
             env = gym.wrappers.NormalizeReward(env, gamma=gamma)
             env = gym.wrappers.TransformReward(env, lambda reward: np.clip(reward, -10, 10))
@@ -646,7 +547,6 @@ def make_vec_env(args: Args, run_name: str, seed: int, num_envs: int, variant=No
                 variant,
                 train,
                 bool(args.norm_reward),
-                bool(args.clip_action),
             )
             for i in range(num_envs)
         ],
@@ -793,12 +693,9 @@ class Agent(nn.Module):
         sigma_init: float,
         *,
         orthogonal_init: bool = True,
-        tanh_mean: bool = False,
-        fixed_action_std: bool = False,
     ):
         super().__init__()
-        self.continuous = isinstance(action_space, gym.spaces.Box)
-        act_dim = action_space.shape[0] if self.continuous else action_space.n
+        act_dim = action_space.n
         self.obs_normalizer = ObsNormalizer(obs_dim, norm_obs)
         self.critic = nn.Sequential(
             layer_init(nn.Linear(obs_dim, 64), orthogonal=orthogonal_init),
@@ -808,12 +705,6 @@ class Agent(nn.Module):
             layer_init(nn.Linear(64, 1), std=1.0, orthogonal=orthogonal_init),
         )
         self.actor = BNNActor(obs_dim, act_dim, bnn_layers, sigma_init, orthogonal_init)
-        self.tanh_mean, self.fixed_action_std = tanh_mean, fixed_action_std
-        if self.continuous and fixed_action_std:
-            # a buffer, not a parameter: the schedule sets it, and a saved model keeps it
-            self.register_buffer("action_std", torch.full((1, act_dim), action_std_at(0)))
-        elif self.continuous:
-            self.actor_logstd = nn.Parameter(torch.zeros(1, act_dim))
 
     def actor_parameters(self):
         return [p for name, p in self.named_parameters() if name.startswith("actor")]
@@ -827,12 +718,7 @@ class Agent(nn.Module):
 
     def distribution(self, x, num_draws=1):
         """varpi(a|s; theta_i) for `num_draws` weight draws theta_i ~ q, batch shape [num_draws, B]."""
-        out = self.actor(x, num_draws)
-        if self.continuous:
-            mean = torch.tanh(out) if self.tanh_mean else out
-            std = self.action_std if self.fixed_action_std else self.actor_logstd.exp()
-            return Normal(mean, std.expand_as(mean))
-        return Categorical(logits=out)
+        return Categorical(logits=self.actor(x, num_draws))
 
     def get_action_and_value(self, x):
         """An action from the mixture policy, theta ~ q then a ~ varpi(.|s; theta), and V(s). One draw
@@ -843,8 +729,6 @@ class Agent(nn.Module):
     def draw_log_probs(self, x, action, num_draws):
         """log varpi(a|s; theta_i) and the entropy of varpi(.|s; theta_i), each [num_draws, B]."""
         dist = self.distribution(x, num_draws)
-        if self.continuous:
-            return dist.log_prob(action).sum(-1), dist.entropy().sum(-1)
         return dist.log_prob(action), dist.entropy()
 
 
@@ -925,11 +809,6 @@ class LipschitzCritics(nn.Module):
 # ----------------------------------------------------------------------------------------------
 # Algorithm
 # ----------------------------------------------------------------------------------------------
-def action_std_at(global_step: int) -> float:
-    """Barhate's fixed action std at a step: 0.6, lowered by 0.05 every 250k steps, down to 0.1."""
-    return max(0.1, round(0.6 - 0.05 * (global_step // 250_000), 4))
-
-
 def compute_mc_returns(rewards, terminations, truncations, final_values, gamma, normalise):
     """Barhate's Monte-Carlo returns over a rollout of shape [T, num_envs]: the discounted sum of rewards
     to the end of each episode; an episode unfinished at the rollout's end is summed to the rollout's end
@@ -1245,11 +1124,7 @@ def actor_grad_norms(agent, parts: dict) -> dict:
 # ----------------------------------------------------------------------------------------------
 def model_head(a: dict) -> dict:
     """The Agent's base-dependent construction arguments from a model's (or this run's) args."""
-    return dict(
-        orthogonal_init=bool(a["orthogonal_init"]),
-        tanh_mean=bool(a["tanh_mean"]),
-        fixed_action_std=bool(a["fixed_action_std"]),
-    )
+    return dict(orthogonal_init=bool(a["orthogonal_init"]))
 
 
 def adopt_base(args: Args, a: dict):
@@ -1639,8 +1514,6 @@ def main(args: Args):
                 frac = 1.0 - (iteration - 1.0) / num_iterations
                 for group, lr in zip(optimizer.param_groups, base_lrs):
                     group["lr"] = frac * lr
-            if args.fixed_action_std:
-                agent.action_std.fill_(action_std_at(global_step))
 
             # Rollout
             for step in range(T):
@@ -1755,8 +1628,6 @@ def main(args: Args):
             sps = int((global_step - start_step) / (time.time() - start_time))
             writer.add_scalar("charts/learning_rate_actor", optimizer.param_groups[0]["lr"], global_step)
             writer.add_scalar("charts/learning_rate_critic", optimizer.param_groups[1]["lr"], global_step)
-            if args.fixed_action_std:
-                writer.add_scalar("charts/action_std", agent.action_std[0, 0].item(), global_step)
             for name, value in {**terms, **reg_terms}.items():
                 writer.add_scalar(f"losses/{name}", value.item(), global_step)
             writer.add_scalar("losses/old_approx_kl", stats["old_approx_kl"].item(), global_step)

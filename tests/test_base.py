@@ -261,7 +261,8 @@ def test_paper_is_the_default_base_and_every_flag_overrides_it():
     ],
 )
 def test_base_flags_that_cannot_apply_get_a_one_line_error(kwargs, message):
-    for script in scripts_for("classic"):
+    continuous_flag = {"clip_action", "tanh_mean", "fixed_action_std"} & set(kwargs)
+    for script in [s for s in scripts_for("classic") if not (continuous_flag and s is fwvpo_ppo)]:  # it has no such flag
         with pytest.raises(SystemExit, match=message.replace("(", r"\(").replace(")", r"\)")):
             script.resolve_args(script.Args(**kwargs))
 
