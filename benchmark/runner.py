@@ -296,6 +296,11 @@ class Progress:
 # ----------------------------------------------------------------------------- local processes
 
 
+def local_exp_name(run: Run, results_dir: str) -> str:
+    """The same run for the same results folder gets the same run folder, so that it can be resumed."""
+    return f"repro_{run.claim}_{run.key}_{hashlib.sha1(os.path.abspath(results_dir).encode()).hexdigest()[:6]}"
+
+
 def run_local(
     todo: List[Run], results_dir: str, jobs: int, log_dir: str, progress_every: float = 30.0
 ) -> Tuple[int, List[str]]:
@@ -305,8 +310,6 @@ def run_local(
 
     progress = Progress(len(todo), jobs, progress_every)
     failures, stored = [], 0
-    # The same run for the same results folder gets the same run folder, so that it can be resumed.
-    results_tag = hashlib.sha1(os.path.abspath(results_dir).encode()).hexdigest()[:6]
     lock = threading.Lock()
     procs = {}
     pending = list(todo)
@@ -322,7 +325,7 @@ def run_local(
                 ROOT,
                 log_path,
                 on_start=lambda p: procs.__setitem__(run.name, p),
-                exp=f"repro_{run.claim}_{run.key}_{results_tag}",
+                exp=local_exp_name(run, results_dir),
             )
             path = store(result, run, results_dir)
         except Exception as e:  # the script failed, or its logs could not be read: no result, run again next time

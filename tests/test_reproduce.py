@@ -100,6 +100,38 @@ def test_smoke_local_then_nothing_new(local_run):
     assert _stored(results) == stored  # no result rewritten
 
 
+def test_a_run_stopped_before_its_result_was_stored_goes_on_from_its_checkpoint(local_run, tmp_path):
+    import runner
+
+    results = tmp_path / "results"
+    shutil.copytree(local_run[0], results)
+    (path,) = glob.glob(str(results / "fig6" / "smoke" / "*__ppo__seed1.json"))
+    with open(path) as f:
+        spec = json.load(f)["spec"]
+    os.remove(path)
+    (run,) = [r for r in reproduce.runs_of(reproduce.CLAIMS["fig6"], reproduce.BUDGETS["smoke"], ["paper"]) if r.arm == "PPO"]
+    exp = runner.local_exp_name(run, str(results))
+    # The run itself went to its end (its last checkpoint written), but the driver stopped before storing it.
+    subprocess.run(
+        [sys.executable, spec["script"], *spec["args"], "--exp-name", exp],
+        cwd=ROOT,
+        check=True,
+        capture_output=True,
+        env=dict(os.environ, OMP_NUM_THREADS="1"),
+    )
+    (run_dir,) = glob.glob(os.path.join(ROOT, "runs", f"{spec['env_id']}__{exp}__1__*"))
+    try:
+        out = _main(results)
+        assert "3 runs, 2 stored, 1 to run" in out and "ran 1 runs" in out
+        with open(path) as f:
+            assert json.load(f)["run_dir"] == os.path.relpath(run_dir, ROOT)  # the same folder, not a new one
+        log = os.path.join(ROOT, "runs", "reproduce_logs", "fig6", "smoke", os.path.basename(path)[:-5] + ".log")
+        with open(log) as f:
+            assert "resumed at step 512" in f.read()
+    finally:
+        shutil.rmtree(run_dir, ignore_errors=True)
+
+
 def _loopback_only():
     """A prefix that runs a command in a network namespace of its own with only loopback up, so
     the Ray instance it starts can be reached from nowhere else; None where that is not allowed."""
