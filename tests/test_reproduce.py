@@ -47,6 +47,7 @@ def _check_written(results, n_runs):
     assert "budget `smoke`" in report
     assert "P(FWVPO > PPO) on final = " in report  # the probability of improvement and its interval
     assert "| CartPole-v1 | FWVPO | 1 |" in report  # its IQM row
+    assert "| algorithm | CartPole-v1 noise |" in report and "| FWVPO | " in report  # the results grid
     for line in report.splitlines():
         if line.startswith("| fig"):
             assert any(v in line for v in ("**holds**", "**does not hold**", "**inconclusive**")), line
@@ -98,6 +99,16 @@ def test_smoke_local_then_nothing_new(local_run):
     out = _main(results)
     assert "3 runs, 3 stored, 0 to run" in out and "ran 0 runs" in out
     assert _stored(results) == stored  # no result rewritten
+
+
+def test_the_results_grid_is_written_between_the_readmes_markers(local_run, tmp_path):
+    readme = tmp_path / "README.md"
+    readme.write_text(f"# title\n\n{reproduce.GRID_START}\nold numbers\n{reproduce.GRID_END}\n\n## next\n")
+    reproduce.update_readme(str(readme), reproduce.analyse_all(str(local_run[0]), str(tmp_path / "R.md")))
+    text = readme.read_text()
+    assert "old numbers" not in text and text.startswith("# title\n") and text.endswith("## next\n")
+    grid = text.split(reproduce.GRID_START)[1].split(reproduce.GRID_END)[0]
+    assert "| algorithm | CartPole-v1 noise |" in grid and "| PPO | " in grid and "base `paper`" in grid
 
 
 def test_a_run_stopped_before_its_result_was_stored_goes_on_from_its_checkpoint(local_run, tmp_path):
