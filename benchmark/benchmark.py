@@ -8,6 +8,18 @@ Each script trains in its own process (one torch thread, as the scripts default 
 other, `--repeats` rounds in turn, so that a change in the machine's load falls on every script alike;
 each figure is the median over the rounds, and later scripts are also reported as a ratio to the first.
 Extra training flags for every script go after `--`: `... --scripts ppo.py -- --num-envs 2`.
+
+`--external NAME=COMMAND` adds a program from outside the project to the rounds, e.g. CleanRL's
+file kept in a folder of its own (`{env_id}`, `{steps}` and `{seed}` are filled in; it runs in a
+scratch folder with the torch threads it chooses):
+
+    python benchmark/benchmark.py --env-id Hopper-v4 --base cleanrl --repeats 3 --scripts ppo.py \
+        --external "cleanrl=python ../cleanrl/ppo_continuous_action.py --env-id {env_id} --total-timesteps {steps} --seed {seed} --no-cuda"
+
+Every row gives the SPS over the whole process (start-up included, `wall`) and per CPU-second
+(`cpu`: user and system time of the process, so that a program using two threads is not credited
+for it), the scripts' own `charts/SPS` (start-up excluded), and the peak memory. `--phases` then
+prints where each script's time goes (benchmark/phases.py).
 """
 
 import argparse
@@ -18,6 +30,7 @@ import shlex
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -57,8 +70,29 @@ def last_scalar(run_dir, tag):
     return acc.Scalars(tag)[-1].value
 
 
+def _measure(cmd, cwd, env):
+    """Runs cmd to its end: (wall seconds, CPU seconds, peak RSS in MiB); a one-line error if it fails."""
+    begin = time.perf_counter()
+    proc = subprocess.Popen(cmd, cwd=cwd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    _, status, usage = os.wait4(proc.pid, 0)
+    wall = time.perf_counter() - begin
+    stderr = proc.stderr.read()
+    if os.waitstatus_to_exitcode(status) != 0:
+        raise SystemExit(f"error: {' '.join(cmd)} failed:\n{stderr[-2000:]}")
+    return wall, usage.ru_utime + usage.ru_stime, usage.ru_maxrss / 1024
+
+
+def external_cost(template, env_id, steps, seed):
+    """An outside program's cost over `steps` steps, run in a scratch folder."""
+    cmd = shlex.split(template.format(env_id=env_id, steps=steps, seed=seed))
+    with tempfile.TemporaryDirectory() as scratch:
+        wall, cpu, mem = _measure(cmd, scratch, dict(os.environ))
+    return dict(sps=None, wall=steps / wall, cpu=steps / cpu, mem=mem)
+
+
 def train_cost(script_path, env_id, steps, seed, extra):
-    """Training SPS (the script's own `charts/SPS`, start-up excluded) and peak RSS in MiB."""
+    """Training SPS (the script's own `charts/SPS`, start-up excluded), SPS over the process's wall and
+    CPU time, and peak RSS in MiB."""
     exp_name = f"benchmark_{os.path.basename(script_path)[:-3]}_{int(time.time() * 1000)}"
     cmd = [
         sys.executable,
@@ -75,14 +109,9 @@ def train_cost(script_path, env_id, steps, seed, extra):
         "0",
         *extra,
     ]
-    env = dict(os.environ, OMP_NUM_THREADS="1")
-    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    _, status, usage = os.wait4(proc.pid, 0)
-    stderr = proc.stderr.read()
-    if os.waitstatus_to_exitcode(status) != 0:
-        raise SystemExit(f"error: {' '.join(cmd)} failed:\n{stderr[-2000:]}")
+    wall, cpu, mem = _measure(cmd, ROOT, dict(os.environ, OMP_NUM_THREADS="1"))
     run_dir = glob.glob(os.path.join(ROOT, "runs", f"{env_id}__{exp_name}__*"))[0]
-    return last_scalar(run_dir, "charts/SPS"), usage.ru_maxrss / 1024
+    return dict(sps=last_scalar(run_dir, "charts/SPS"), wall=steps / wall, cpu=steps / cpu, mem=mem)
 
 
 def main():
@@ -100,7 +129,21 @@ def main():
     parser.add_argument("--steps", type=int, default=20480, help="training steps per script")
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--repeats", type=int, default=1, help="rounds of every script in turn; medians are reported")
+    parser.add_argument(
+        "--external",
+        action="append",
+        default=[],
+        metavar="NAME=COMMAND",
+        help="a program from outside the project, in the rounds with the scripts; {env_id}, {steps}, {seed} filled in",
+    )
+    parser.add_argument("--phases", action="store_true", help="then where each script's time goes (benchmark/phases.py)")
     opts = parser.parse_args(argv)
+    externals = {}
+    for e in opts.external:
+        name, sep, template = e.partition("=")
+        if not sep or not name or not template.strip():
+            raise SystemExit(f"error: --external takes NAME=COMMAND, got {e!r}")
+        externals[name] = template
     if opts.steps <= 0 or opts.repeats <= 0:
         raise SystemExit("error: --steps and --repeats must be positive")
     for s in opts.scripts:
@@ -110,18 +153,37 @@ def main():
     rand = random_action_sps(os.path.join(ROOT, shlex.split(opts.scripts[0])[0]), opts.env_id, opts.steps, opts.seed, extra)
     print(f"{opts.env_id}, {opts.steps} steps, extra flags {extra or 'none'}, {opts.repeats} round(s)")
     print(f"random actions through the same wrappers: {rand:.0f} SPS")
-    figures = {s: [] for s in opts.scripts}
+    figures = {s: [] for s in [*opts.scripts, *externals]}
     for round_ in range(opts.repeats):
-        for s in opts.scripts:
-            script, *own = shlex.split(s)
-            figures[s].append(train_cost(os.path.join(ROOT, script), opts.env_id, opts.steps, opts.seed, [*extra, *own]))
-            print(f"  round {round_ + 1}: {s} {figures[s][-1][0]:.0f} SPS", flush=True)
-    print(f"{'script':<40}{'SPS':>8}{'/ random':>10}{'/ first':>9}{'peak MiB':>10}   (medians)")
+        for s in figures:
+            if s in externals:
+                figures[s].append(external_cost(externals[s], opts.env_id, opts.steps, opts.seed))
+            else:
+                script, *own = shlex.split(s)
+                figures[s].append(train_cost(os.path.join(ROOT, script), opts.env_id, opts.steps, opts.seed, [*extra, *own]))
+            f = figures[s][-1]
+            own_sps = "" if f["sps"] is None else f"{f['sps']:.0f} SPS, "
+            print(f"  round {round_ + 1}: {s}: {own_sps}{f['wall']:.0f} wall, {f['cpu']:.0f} cpu", flush=True)
+    print(
+        f"{'script':<40}{'SPS':>7}{'/ random':>9}{'wall':>7}{'cpu':>7}{'wall / first':>13}{'cpu / first':>12}{'peak MiB':>9}"
+        "   (medians)"
+    )
     first = None
-    for s in opts.scripts:
-        sps, mem = statistics.median(f[0] for f in figures[s]), statistics.median(f[1] for f in figures[s])
-        first = first or sps
-        print(f"{s:<40}{sps:>8.0f}{sps / rand:>10.3f}{sps / first:>9.3f}{mem:>10.0f}", flush=True)
+    for s, rounds in figures.items():
+        med = {k: None if rounds[0][k] is None else statistics.median(r[k] for r in rounds) for k in rounds[0]}
+        first = first or med
+        own = ("–", "–") if med["sps"] is None else (f"{med['sps']:.0f}", f"{med['sps'] / rand:.3f}")
+        print(
+            f"{s:<40}{own[0]:>7}{own[1]:>9}{med['wall']:>7.0f}{med['cpu']:>7.0f}{med['wall'] / first['wall']:>13.3f}"
+            f"{med['cpu'] / first['cpu']:>12.3f}{med['mem']:>9.0f}",
+            flush=True,
+        )
+    if opts.phases:
+        for s in opts.scripts:
+            script = shlex.split(s)[0]
+            cmd = [sys.executable, os.path.join(ROOT, "benchmark", "phases.py"), "--script", script, "--env-id", opts.env_id]
+            cmd += ["--steps", str(opts.steps), "--", *extra, *shlex.split(s)[1:]]
+            subprocess.run(cmd, env=dict(os.environ, OMP_NUM_THREADS="1"), check=True)
 
 
 if __name__ == "__main__":

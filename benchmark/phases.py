@@ -4,17 +4,21 @@ script's phases and prints each one's seconds and share of the whole run (start-
     python benchmark/phases.py --script fwvpo_ppo.py --env-id CartPole-v1 --steps 4000
     python benchmark/phases.py --script fwvpo_continuous.py --env-id Hopper-v4 --steps 4096
     python benchmark/phases.py --script fbnn_kl_ppo.py --env-id CartPole-v1 --steps 4000
+    python benchmark/phases.py --script ppo.py --env-id Hopper-v4 --steps 8192 -- --base cleanrl
 
 Phases nest: an indented phase runs inside the one above it, so its share is part of that one's.
-`acting` is the policy and value pass of each rollout step; `backward` is each `.backward()` not
-made inside another timed phase (FWVPO's critic steps make theirs inside `train_critics`). The
-optimiser steps, the envs and the logging are in the remainder.
+`env` is every step of a vector env (its wrappers included); `observations` the running
+statistics' update and the normalisation; `acting` the policy and value pass of each rollout step;
+`backward` each `.backward()` and `optimizer` each Adam step not made inside another timed phase
+(FWVPO's critics make theirs inside `train_critics`). The logging, the buffers and the Python loop
+are the remainder. Training flags for the script go after `--`.
 """
 
 import argparse
 import collections
 import importlib.util
 import os
+import sys
 import tempfile
 import time
 
@@ -24,6 +28,8 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # Each script's phases in the order main() reaches them, (depth, name): a module-level function of
 # the script, or `acting` and `backward`.
 FWVPO = [
+    (0, "env"),
+    (0, "observations"),
     (0, "acting"),
     (0, "mixture_log_prob"),
     (0, "draw_measurement_set"),
@@ -32,18 +38,31 @@ FWVPO = [
     (1, "train_critics"),
     (1, "critic_samples"),
     (0, "backward"),
+    (0, "optimizer"),
 ]
 PHASES = {
-    "ppo.py": [(0, "acting"), (0, "ppo_loss"), (0, "backward")],
-    "bnn_kl_ppo.py": [(0, "acting"), (0, "mixture_log_prob"), (0, "ppo_loss"), (1, "weight_divergence"), (0, "backward")],
+    "ppo.py": [(0, "env"), (0, "observations"), (0, "acting"), (0, "ppo_loss"), (0, "backward"), (0, "optimizer")],
+    "bnn_kl_ppo.py": [
+        (0, "env"),
+        (0, "observations"),
+        (0, "acting"),
+        (0, "mixture_log_prob"),
+        (0, "ppo_loss"),
+        (1, "weight_divergence"),
+        (0, "backward"),
+        (0, "optimizer"),
+    ],
     # gp_prior_cholesky also serves the logged diagnostic, once an iteration
     "fbnn_kl_ppo.py": [
+        (0, "env"),
+        (0, "observations"),
         (0, "acting"),
         (0, "mixture_log_prob"),
         (0, "ppo_loss"),
         (1, "gp_prior_cholesky"),
         (1, "functional_kl_surrogate"),
         (0, "backward"),
+        (0, "optimizer"),
         (0, "gaussian_kl_diagnostic"),
     ],
     "fwvpo_ppo.py": FWVPO,
@@ -52,11 +71,14 @@ PHASES = {
 
 
 def main():
+    argv = sys.argv[1:]
+    extra = argv[argv.index("--") + 1 :] if "--" in argv else []
+    argv = argv[: argv.index("--")] if "--" in argv else argv
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--script", default="fwvpo_ppo.py", choices=sorted(PHASES))
     parser.add_argument("--env-id", default="CartPole-v1")
     parser.add_argument("--steps", type=int, default=4000, help="training steps (a few iterations)")
-    opts = parser.parse_args()
+    opts = parser.parse_args(argv)
     if opts.steps <= 0:
         raise SystemExit("error: --steps must be positive")
     spec = importlib.util.spec_from_file_location(opts.script[:-3], os.path.join(ROOT, opts.script))
@@ -69,7 +91,7 @@ def main():
     def timed(name, fn):
         def wrapper(*args, **kwargs):
             nonlocal running
-            if name == "backward" and running:
+            if name in ("backward", "optimizer") and running:  # inside a timed phase, already counted there
                 return fn(*args, **kwargs)
             running += 1
             t = time.perf_counter()
@@ -86,13 +108,23 @@ def main():
     for _, name in phases:
         if name == "acting":
             module.Agent.get_action_and_value = timed(name, module.Agent.get_action_and_value)
+        elif name == "env":
+            module.gym.vector.SyncVectorEnv.step = timed(name, module.gym.vector.SyncVectorEnv.step)
+        elif name == "observations":
+            module.ObsNormalizer.update = timed(name, module.ObsNormalizer.update)
+            module.ObsNormalizer.forward = timed(name, module.ObsNormalizer.forward)
+        elif name == "optimizer":
+            torch.optim.Adam.step = timed(name, torch.optim.Adam.step)
         elif name == "backward":
             torch.Tensor.backward = timed(name, torch.Tensor.backward)
         else:
             setattr(module, name, timed(name, getattr(module, name)))
     torch.set_num_threads(1)
     os.chdir(tempfile.mkdtemp())  # the run's logs go to a scratch folder
-    args = module.Args(env_id=opts.env_id, total_timesteps=opts.steps, eval_episodes=0)
+    import tyro
+
+    flags = ["--env-id", opts.env_id, "--total-timesteps", str(opts.steps), "--eval-episodes", "0", *extra]
+    args = tyro.cli(module.Args, args=flags)
     # the optimiser's first construction imports torch._dynamo, seconds of start-up that are not training
     torch.optim.Adam([torch.zeros(1, requires_grad=True)])
     start = time.perf_counter()
