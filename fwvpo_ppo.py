@@ -905,6 +905,7 @@ def random_policy_states(args: Args, num_states: int, seed: int) -> torch.Tensor
     envs.action_space.seed(seed)
     states = [obs]
     while len(states) * args.num_envs < num_states:
+        check_stop()
         obs, _, _, _, _ = envs.step(envs.action_space.sample())
         states.append(obs)
     envs.close()
@@ -1331,6 +1332,7 @@ def evaluate(agent: Agent, args: Args, episodes: int, device, variant: Optional[
     obs, _ = envs.reset(seed=seed)
     returns = []
     while len(returns) < episodes:
+        check_stop()
         with torch.no_grad():
             action, _ = agent.get_action_and_value(agent.obs_normalizer(torch.tensor(obs, device=device)))
         obs, _, _, _, infos = envs.step(action.cpu().numpy())
@@ -1517,6 +1519,7 @@ def main(args: Args):
 
             # Rollout
             for step in range(T):
+                check_stop()
                 global_step += E
                 agent.obs_normalizer.update(next_obs_raw)
                 next_obs = agent.obs_normalizer(next_obs_raw)
@@ -1584,6 +1587,7 @@ def main(args: Args):
             for epoch in range(args.update_epochs):
                 np.random.shuffle(b_inds)
                 for start in range(0, batch_size, minibatch_size):
+                    check_stop()
                     mb = b_inds[start : start + minibatch_size]
                     loss, terms, stats = ppo_loss(
                         agent,
@@ -1699,12 +1703,24 @@ def main(args: Args):
 
 
 class Stopped(KeyboardInterrupt):
-    """Ctrl-C or SIGTERM (what stops a run started in the background), raised where the run is, so that
-    the model is saved and the logs closed; it keeps the signal for the exit status."""
+    """Ctrl-C or SIGTERM (what stops a run started in the background), raised between two steps of the
+    run, so that the model is saved and the logs closed; it keeps the signal for the exit status."""
+
+
+# The signal that asked the run to stop. The handler only records it: an exception raised in the
+# handler lands wherever the run is, e.g. inside the tensorboard writer holding its lock, and the
+# run could then never close its logs. `check_stop` raises it between steps.
+STOP_SIGNAL = []
 
 
 def stop_on_signal(signum, frame):
-    raise Stopped(signum)
+    STOP_SIGNAL.append(signum)
+
+
+def check_stop():
+    """Stops the run here, between two steps, once a signal asked it to."""
+    if STOP_SIGNAL:
+        raise Stopped(STOP_SIGNAL[0])
 
 
 def signal_name(stop: KeyboardInterrupt) -> str:

@@ -32,6 +32,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import warnings
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -115,6 +116,8 @@ def train_cost(script_path, env_id, steps, seed, extra):
 
 
 def main():
+    # gymnasium warns at every make of an older env version; the scripts say it once, plainly
+    warnings.filterwarnings("ignore", message=".*is out of date.*", category=DeprecationWarning)
     argv = sys.argv[1:]
     extra = argv[argv.index("--") + 1 :] if "--" in argv else []
     argv = argv[: argv.index("--")] if "--" in argv else argv

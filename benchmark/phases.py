@@ -21,6 +21,7 @@ import os
 import sys
 import tempfile
 import time
+import warnings
 
 import torch
 
@@ -71,6 +72,8 @@ PHASES = {
 
 
 def main():
+    # gymnasium warns at every make of an older env version; the scripts say it once, plainly
+    warnings.filterwarnings("ignore", message=".*is out of date.*", category=DeprecationWarning)
     argv = sys.argv[1:]
     extra = argv[argv.index("--") + 1 :] if "--" in argv else []
     argv = argv[: argv.index("--")] if "--" in argv else argv

@@ -106,6 +106,14 @@ def test_smoke_training_logs_and_saves_a_model_that_evaluates_in_a_fresh_process
     assert f"eval {env_id}:" in out.stdout
 
 
+def test_a_signal_is_only_recorded_by_the_handler_and_raised_between_steps(monkeypatch):
+    monkeypatch.setattr(ppo, "STOP_SIGNAL", [])
+    ppo.stop_on_signal(signal.SIGTERM, None)  # raises nothing where the run is: it may hold a library's lock
+    with pytest.raises(ppo.Stopped) as stop:
+        ppo.check_stop()
+    assert stop.value.args[0] == signal.SIGTERM
+
+
 def test_sigterm_to_a_background_run_saves_the_model(tmp_path):
     # nohup-style: SIGINT ignored by the parent, as a shell does for `cmd &`
     proc = subprocess.Popen(

@@ -55,9 +55,7 @@ def summary(script: str, env_id: str, base: str) -> dict:
         weights = torch.load(model, weights_only=True)["model"]
         acc = EventAccumulator(os.path.dirname(model), size_guidance={"scalars": 0})
         acc.Reload()
-        losses = {
-            tag: [e.value for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"] if tag.startswith(LOGGED)
-        }
+        losses = {tag: [e.value for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"] if tag.startswith(LOGGED)}
     tensors = {
         name: [t.double().sum().item(), t.double().square().sum().item(), t.flatten()[:4].double().tolist()]
         for name, t in weights.items()

@@ -46,7 +46,9 @@ SHARED = {
             "flag_names",
             "close_logs",
             "Stopped",
+            "STOP_SIGNAL",
             "stop_on_signal",
+            "check_stop",
             "signal_name",
             "evaluate_all",
         )
