@@ -6,10 +6,13 @@ sum in another order still passes; a changed algorithm moves them by orders of m
 After a change that is meant to change the numbers, record them again and say so in the commit:
 
     OMP_NUM_THREADS=1 python tests/test_same_numbers.py --write
+
+And a speed-up a user with more cores reaches for, several envs (`--num-envs`), must keep working.
 """
 
 import glob
 import json
+import math
 import os
 import sys
 import tempfile
@@ -88,3 +91,34 @@ if __name__ == "__main__":
     record = {f"{s} {e} {b}": summary(s, e, b) for s, e, b in CASES}
     RECORD.write_text(json.dumps(record, indent=1) + "\n")
     print(f"wrote {RECORD} ({len(record)} runs)")
+
+
+@pytest.mark.parametrize(
+    "script, env_id",
+    [
+        ("ppo", "Hopper-v4"),
+        ("bnn_kl_ppo", "CartPole-v1"),
+        ("fbnn_kl_ppo", "CartPole-v1"),
+        ("fwvpo_ppo", "CartPole-v1"),
+        ("fwvpo_continuous", "Hopper-v4"),
+    ],
+)
+@pytest.mark.parametrize("base", ["paper", "cleanrl"])
+def test_several_envs_train_in_every_script(script, env_id, base):
+    """--num-envs > 1 (for a machine with more cores): the rollout, the returns and the update take
+    [T, num_envs] buffers; every logged loss is finite and each env's episodes are logged."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    sys.path.insert(0, str(ROOT))
+    module = __import__(script)
+    own = {"ppo": {}, "bnn_kl_ppo": BNN_TINY, "fbnn_kl_ppo": FBNN_TINY}.get(script, FWVPO_TINY)
+    flags = dict(TINY, **own, num_envs=3, num_steps=64, total_timesteps=3 * 64 * 2)
+    with tempfile.TemporaryDirectory() as tmp, chdir(tmp):
+        module.main(module.Args(env_id=env_id, base=base, exp_name="envs", **flags))
+        (run_dir,) = glob.glob("runs/*")
+        acc = EventAccumulator(run_dir, size_guidance={"scalars": 0})
+        acc.Reload()
+        tags = acc.Tags()["scalars"]
+        losses = [e.value for tag in tags if tag.startswith(LOGGED) for e in acc.Scalars(tag)]
+        assert losses and all(map(math.isfinite, losses))
+        assert len(acc.Scalars("charts/episodic_return")) >= 3
