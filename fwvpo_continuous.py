@@ -705,11 +705,17 @@ class Agent(nn.Module):
         std = self.action_std if self.fixed_action_std else self.actor_logstd.exp()
         return Normal(mean, std.expand_as(mean))
 
-    def get_action_and_value(self, x):
-        """An action from the mixture policy, theta ~ q then a ~ varpi(.|s; theta), and V(s). One draw
-        serves the batch; each row's action is still a draw from pi(.|s). The log-probability
-        of the mixture is not the drawn varpi's: `mixture_log_prob` estimates it."""
-        return self.distribution(x).sample()[0], self.critic(x)
+    @torch.no_grad()
+    def act(self, x):
+        """A rollout step's action from the mixture policy, theta ~ q then a ~ varpi(.|s; theta), and V(s). One
+        draw serves the batch; each row's action is still a draw from pi(.|s). The log-probability of the
+        mixture is not the drawn varpi's: `mixture_log_prob` estimates it. The action is the one
+        `distribution(x).sample()[0]` draws, from the same random stream, without building a distribution
+        object, which costs more than the network at every step."""
+        out = self.actor(x, 1)[0]
+        mean = torch.tanh(out) if self.tanh_mean else out
+        std = self.action_std if self.fixed_action_std else self.actor_logstd.exp()
+        return torch.normal(mean, std.expand_as(mean)), self.critic(x)
 
     def draw_log_probs(self, x, action, num_draws):
         """log varpi(a|s; theta_i) and the entropy of varpi(.|s; theta_i), each [num_draws, B]."""
@@ -1327,8 +1333,7 @@ def evaluate(agent: Agent, args: Args, episodes: int, device, variant: Optional[
     returns = []
     while len(returns) < episodes:
         check_stop()
-        with torch.no_grad():
-            action, _ = agent.get_action_and_value(agent.obs_normalizer(torch.tensor(obs, device=device)))
+        action, _ = agent.act(agent.obs_normalizer(torch.tensor(obs, device=device)))
         obs, _, _, _, infos = envs.step(action.cpu().numpy())
         if "final_info" in infos and "episode" in infos["final_info"]:
             returns += [float(r) for r in infos["final_info"]["episode"]["r"][infos["final_info"]["_episode"]]]
@@ -1521,8 +1526,7 @@ def main(args: Args):
                 next_obs = agent.obs_normalizer(next_obs_raw)
                 obs[step] = next_obs
                 raw_obs[step] = next_obs_raw
-                with torch.no_grad():
-                    action, value = agent.get_action_and_value(next_obs)
+                action, value = agent.act(next_obs)
                 values[step] = value.flatten()
                 actions[step] = action
 

@@ -651,6 +651,22 @@ class Agent(nn.Module):
             return Normal(mean, std.expand_as(mean))
         return Categorical(logits=out)
 
+    @torch.no_grad()
+    def act(self, x):
+        """A rollout step's action, its log-probability and V(s): the numbers `distribution` gives (the same
+        draw from the same random stream, torch.distributions' own formulas) without building a
+        distribution object, which costs more than the network at every step."""
+        out = self.actor(x)
+        if self.continuous:
+            mean = torch.tanh(out) if self.tanh_mean else out
+            std = (self.action_std if self.fixed_action_std else self.actor_logstd.exp()).expand_as(mean)
+            action = torch.normal(mean, std)
+            logprob = -((action - mean) ** 2) / (2 * std**2) - std.log() - math.log(math.sqrt(2 * math.pi))
+            return action, logprob.sum(-1), self.critic(x)
+        logits = out - out.logsumexp(-1, keepdim=True)
+        action = torch.multinomial(logits.softmax(-1), 1, True).view(-1)
+        return action, logits.gather(-1, action.unsqueeze(-1)).squeeze(-1), self.critic(x)
+
     def get_action_and_value(self, x, action=None):
         dist = self.distribution(x)
         if action is None:
@@ -946,8 +962,7 @@ def evaluate(agent: Agent, args: Args, episodes: int, device, variant: Optional[
     returns = []
     while len(returns) < episodes:
         check_stop()
-        with torch.no_grad():
-            action, _, _, _ = agent.get_action_and_value(agent.obs_normalizer(torch.tensor(obs, device=device)))
+        action, _, _ = agent.act(agent.obs_normalizer(torch.tensor(obs, device=device)))
         obs, _, _, _, infos = envs.step(action.cpu().numpy())
         if "final_info" in infos and "episode" in infos["final_info"]:
             returns += [float(r) for r in infos["final_info"]["episode"]["r"][infos["final_info"]["_episode"]]]
@@ -1116,8 +1131,7 @@ def main(args: Args):
                 agent.obs_normalizer.update(next_obs_raw)
                 next_obs = agent.obs_normalizer(next_obs_raw)
                 obs[step] = next_obs
-                with torch.no_grad():
-                    action, logprob, _, value = agent.get_action_and_value(next_obs)
+                action, logprob, value = agent.act(next_obs)
                 values[step] = value.flatten()
                 actions[step] = action
                 logprobs[step] = logprob

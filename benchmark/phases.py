@@ -1,5 +1,7 @@
 """Where a training run spends its time: trains for a few iterations with timers around the
-script's phases and prints each one's seconds and share of the whole run (start-up excluded).
+script's phases and prints each one's seconds and share of the whole run (start-up excluded). The
+seconds are the main thread's CPU time, so that other processes on a shared machine do not move
+them (the scripts run one torch thread; tensorboard's writer thread is left out).
 
     python benchmark/phases.py --script fwvpo_ppo.py --env-id CartPole-v1 --steps 4000
     python benchmark/phases.py --script fwvpo_continuous.py --env-id Hopper-v4 --steps 4096
@@ -97,11 +99,11 @@ def main():
             if name in ("backward", "optimizer") and running:  # inside a timed phase, already counted there
                 return fn(*args, **kwargs)
             running += 1
-            t = time.perf_counter()
+            t = time.thread_time()
             try:
                 return fn(*args, **kwargs)
             finally:
-                seconds[name] += time.perf_counter() - t
+                seconds[name] += time.thread_time() - t
                 running -= 1
 
         return wrapper
@@ -110,7 +112,8 @@ def main():
     phases = PHASES[opts.script]
     for _, name in phases:
         if name == "acting":
-            module.Agent.get_action_and_value = timed(name, module.Agent.get_action_and_value)
+            acting = "act" if hasattr(module.Agent, "act") else "get_action_and_value"
+            setattr(module.Agent, acting, timed(name, getattr(module.Agent, acting)))
         elif name == "env":
             module.gym.vector.SyncVectorEnv.step = timed(name, module.gym.vector.SyncVectorEnv.step)
         elif name == "observations":
@@ -130,9 +133,9 @@ def main():
     args = tyro.cli(module.Args, args=flags)
     # the optimiser's first construction imports torch._dynamo, seconds of start-up that are not training
     torch.optim.Adam([torch.zeros(1, requires_grad=True)])
-    start = time.perf_counter()
+    start = time.thread_time()
     module.main(args)
-    total = time.perf_counter() - start
+    total = time.thread_time() - start
     print(f"\n{opts.script} on {opts.env_id}, {opts.steps} steps: {total:.1f} s")
     for depth, name in phases:
         print(f"  {'  ' * depth}{name:26s} {seconds[name]:6.1f} s  {100 * seconds[name] / total:3.0f} %")
