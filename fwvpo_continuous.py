@@ -1468,6 +1468,7 @@ def main(args: Args):
     critics = critic_optimizer = old_actor = None
     if regularised:
         pool = StatePool(args.pool_capacity, obs_dim, device)
+        print(f"collecting the measurement pool: {args.pool_size} states of a random policy (appendix G.1)")
         pool.add(random_policy_states(args, args.pool_size, args.seed + 30_000).to(device))
     if names:
         m = args.measurement_size
