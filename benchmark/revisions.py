@@ -1,0 +1,83 @@
+"""A training script's cost before and after a change: the script of another checkout (`--before`,
+e.g. `git worktree add ../before HEAD~1`) and this one's run in turn in one process, `--rounds`
+times, and each is timed in the main thread's CPU seconds, so that other processes on a shared
+machine move neither. Prints the medians and their ratio.
+
+    git worktree add ../before HEAD~1
+    python benchmark/revisions.py --before ../before --script ppo.py --env-id Hopper-v4 --steps 10240
+    python benchmark/revisions.py --before ../before --script ppo.py --env-id Hopper-v4 --steps 8192 -- --base cleanrl
+
+A change for speed must leave the numbers as they were: tests/test_same_numbers.py checks that.
+Training flags for both go after `--`.
+"""
+
+import argparse
+import contextlib
+import importlib.util
+import io
+import os
+import statistics
+import sys
+import tempfile
+import time
+import warnings
+
+import torch
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def load(root: str, script: str, name: str):
+    spec = importlib.util.spec_from_file_location(name, os.path.join(root, script))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def main():
+    # gymnasium warns at every make of an older env version; the scripts say it once, plainly
+    warnings.filterwarnings("ignore", message=".*is out of date.*", category=DeprecationWarning)
+    argv = sys.argv[1:]
+    extra = argv[argv.index("--") + 1 :] if "--" in argv else []
+    argv = argv[: argv.index("--")] if "--" in argv else argv
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--before", required=True, help="the other checkout's folder")
+    parser.add_argument("--script", default="ppo.py")
+    parser.add_argument("--env-id", default="Hopper-v4")
+    parser.add_argument("--steps", type=int, default=10240, help="training steps per run")
+    parser.add_argument("--rounds", type=int, default=3)
+    opts = parser.parse_args(argv)
+    if opts.steps <= 0 or opts.rounds <= 0:
+        raise SystemExit("error: --steps and --rounds must be positive")
+    for root in (opts.before, ROOT):
+        if not os.path.isfile(os.path.join(root, opts.script)):
+            raise SystemExit(f"error: no {opts.script} in {root}")
+    import tyro
+
+    torch.set_num_threads(1)
+    modules = {
+        "before": load(os.path.abspath(opts.before), opts.script, "before_" + opts.script[:-3]),
+        "after": load(ROOT, opts.script, "after_" + opts.script[:-3]),
+    }
+    # the optimiser's first construction imports torch._dynamo, seconds of start-up that are not training
+    torch.optim.Adam([torch.zeros(1, requires_grad=True)])
+    os.chdir(tempfile.mkdtemp())  # the runs' logs go to a scratch folder
+    seconds = {name: [] for name in modules}
+    for _ in range(opts.rounds):
+        for name, module in modules.items():
+            flags = ["--env-id", opts.env_id, "--total-timesteps", str(opts.steps), "--eval-episodes", "0"]
+            args = tyro.cli(module.Args, args=[*flags, "--checkpoint-every", "0", "--exp-name", name, *extra])
+            start = time.thread_time()
+            with contextlib.redirect_stdout(io.StringIO()):
+                module.main(args)
+            seconds[name].append(time.thread_time() - start)
+    before, after = (statistics.median(seconds[name]) for name in modules)
+    print(
+        f"{opts.script} on {opts.env_id}, {opts.steps} steps, flags {extra or 'none'}, medians of {opts.rounds} rounds, "
+        f"main-thread CPU: before {before:.2f} s ({opts.steps / before:.0f} SPS), after {after:.2f} s "
+        f"({opts.steps / after:.0f} SPS); after / before {after / before:.3f}"
+    )
+
+
+if __name__ == "__main__":
+    main()
