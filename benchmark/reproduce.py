@@ -86,6 +86,7 @@ def analyse(claim, budget, base, results_dir, figure_path):
         rows=[],
         tests=[],
         cells={},  # (env, arm) -> one score per seed, for the results grid
+        shared=sorted({f"{r.arm}'s from {res['shared_from']}" for r, res in have if res.get("shared_from")}),
         commits=sorted({res.get("commit") or "unknown" for _, res in have}),
         versions=sorted({", ".join(f"{k} {v}" for k, v in res["versions"].items() if v) for _, res in have}),
         figure=figure_path,
@@ -358,7 +359,9 @@ def report(path, analyses, results_dir):
                 if c.kind == "toy"
                 else "steps " + ", ".join(f"{e} {b.steps_for(c.runs_from or c.name, e):,}" for e in envs_of(c, b)) + "; "
             )
-            + f"{a['stored']} of {a['runs']} runs stored.",
+            + f"{a['stored']} of {a['runs']} runs stored"
+            + (f" ({'; '.join(a['shared'])}: the same training, not run twice)" if a["shared"] else "")
+            + ".",
             "",
             f"![{c.name}]({os.path.relpath(a['figure'], os.path.dirname(os.path.abspath(path)))})",
             "",
@@ -482,8 +485,15 @@ def main(argv=None):
     for n in names:
         for r in runs_of(CLAIMS[n], budget, _bases(CLAIMS[n], bases)):
             runs.setdefault((r.claim, r.name), r)
+    reused = 0
+    for r in runs.values():
+        if load(r, results_dir) is None and (result := runner.shared(r, results_dir)) is not None:
+            runner.store(result, r, results_dir)
+            reused += 1
     # Seed by seed, so that a stopped invocation leaves every arm with the same seeds done.
     todo = sorted((r for r in runs.values() if load(r, results_dir) is None), key=lambda r: r.seed)
+    if reused:
+        print(f"{reused} runs are the same training as another claim's stored runs: their results are copied", flush=True)
     print(
         f"{', '.join(names)} at budget {budget.name}: {len(runs)} runs, {len(runs) - len(todo)} stored, {len(todo)} to run",
         flush=True,

@@ -5,7 +5,7 @@ A run is the training script started as a user would start it, in a folder of it
 is read from what the script wrote (tensorboard's `charts/episodic_return`, `eval.json`, or
 gmm_toy.py's `results.json`) and kept as one small JSON file with the exact command, the base,
 the package versions and the git commit. A run whose result file exists (for the same command)
-is not run again. An interrupted local run leaves no result but its checkpoint: the next
+is not run again, nor one that is another claim's stored training (`shared`). An interrupted local run leaves no result but its checkpoint: the next
 invocation goes on from it with `--resume` (a Ray task runs in a temporary folder of its worker,
 so an interrupted task runs again from its start).
 """
@@ -117,6 +117,35 @@ def load(run: Run, results_dir: str) -> Optional[dict]:
     with open(path) as f:
         result = json.load(f)
     return result if result.get("spec", {}).get("key") == run.key else None
+
+
+# Flags that only add outputs after the training (a saved model, the variants' evaluation) and change
+# nothing the training computes: a run with them has the learning curve of the same run without them.
+OUTPUT_ONLY_FLAGS = ("--save-model", "--eval-variants")
+
+
+def _training_args(args) -> List[str]:
+    return [a for a in args if a not in OUTPUT_ONLY_FLAGS]
+
+
+def shared(run: Run, results_dir: str) -> Optional[dict]:
+    """Another claim's stored result of the same training at the same budget (fig8's FWVPO arm is
+    fig5's FWVPO), as this run's result: its spec is this run's, with `shared_from` naming the
+    other claim. Only a stored run with every output-only flag this run asks for can stand in."""
+    wanted = set(run.args) & set(OUTPUT_ONLY_FLAGS)
+    for path in sorted(glob.glob(os.path.join(results_dir, "*", run.budget, run.name + ".json"))):
+        if path == run.path(results_dir):
+            continue
+        with open(path) as f:
+            other = json.load(f)
+        spec = other.get("spec", {})
+        if (
+            spec.get("script") == run.script
+            and _training_args(spec.get("args", [])) == _training_args(run.args)
+            and wanted <= set(spec.get("args", []))
+        ):
+            return dict(other, spec=run.spec(), shared_from=spec["claim"])
+    return None
 
 
 def store(result: dict, run: Run, results_dir: str) -> str:

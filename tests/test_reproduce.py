@@ -232,3 +232,25 @@ def test_verdicts_and_scores():
     curve = [[10, 1.0], [20, 3.0], [30, 5.0], [40, 7.0]]
     assert np.isnan(stats.score_at(curve, 5, 2))
     assert stats.score_at(curve, 35, 2) == pytest.approx(4.0)  # the last two episodes by step 35
+
+
+def test_a_claims_run_that_is_another_claims_training_is_copied_not_run_again(tmp_path):
+    import runner
+
+    smoke = reproduce.BUDGETS["smoke"]
+    fig5 = {r.arm: r for r in reproduce.runs_of(reproduce.CLAIMS["fig5"], smoke, ["paper"])}
+    fig8 = {r.arm: r for r in reproduce.runs_of(reproduce.CLAIMS["fig8"], smoke, ["paper"])}
+    source = fig5["FWVPO"]  # the same training, with a saved model and the variants' evaluation after it
+    assert "--eval-variants" in source.args and "--eval-variants" not in fig8["FWVPO"].args
+    result = dict(spec=source.spec(), command="python fwvpo_ppo.py ...", curve=[[128, 9.0], [512, 20.0]], eval={})
+    runner.store(result, source, str(tmp_path))
+    copy = runner.shared(fig8["FWVPO"], str(tmp_path))
+    assert copy["curve"] == result["curve"] and copy["shared_from"] == "fig5"
+    assert copy["spec"] == fig8["FWVPO"].spec()  # loads as fig8's own run once stored
+    runner.store(copy, fig8["FWVPO"], str(tmp_path))
+    assert runner.load(fig8["FWVPO"], str(tmp_path))["curve"] == result["curve"]
+    # Another training (an ablated term) is not the same run; nor can a run without the variants'
+    # evaluation stand in for one that needs it.
+    assert runner.shared(fig8["no prior (alpha-prior 0)"], str(tmp_path)) is None
+    os.remove(source.path(str(tmp_path)))
+    assert runner.shared(source, str(tmp_path)) is None
