@@ -8,6 +8,11 @@ Seeds run as separate processes, `--jobs` at a time. Flags after `--` go to the 
 Each run keeps its tensorboard folder under runs/; the summary is printed and written as JSON to
 benchmark/results/<script>_<env>_<tag>.json, with each run's learning curve (the step and return of every
 training episode) and its evaluation (eval.json) where it has one.
+
+A tag names one experiment, and a stopped one goes on: the summary is written after every seed
+(`..._incomplete.json` until all are in), the same command again skips the seeds it holds and resumes
+the others from their checkpoints (runs/<env>__learn_<script>_<tag>__<seed>__*). A new experiment
+needs a new tag.
 """
 
 import argparse
@@ -53,12 +58,15 @@ def main():
     if len(set(opts.seeds)) != len(opts.seeds):
         raise SystemExit(f"error: --seeds has a seed twice: {opts.seeds}")
 
-    stamp = int(time.time())
-    exp = f"learn_{opts.script[:-3]}_{opts.tag}_{stamp}"
+    exp = f"learn_{opts.script[:-3]}_{opts.tag}"
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    pending, running, runs = list(opts.seeds), [], {}
     logs = os.path.join(ROOT, "benchmark", "results")
     os.makedirs(logs, exist_ok=True)
+    path = os.path.join(logs, f"{opts.script[:-3]}_{opts.env_id}_{opts.tag}")
+    runs = stored_seeds(path, opts.total_timesteps, extra)
+    pending, running = [s for s in opts.seeds if s not in runs], []
+    if runs:
+        print(f"seeds {sorted(runs)} are stored in {os.path.relpath(path, ROOT)}*.json: not run again", flush=True)
     # A SIGTERM ends this driver as Ctrl-C does: its runs are stopped, and what finished is written.
     signal.signal(signal.SIGTERM, signal.default_int_handler)
     failure, last_report = None, time.time()
@@ -79,8 +87,11 @@ def main():
                     exp,
                     *extra,
                 ]
+                stopped = resumable(opts.env_id, exp, seed)
+                if stopped is not None:  # its own flags are in its checkpoint
+                    cmd = [sys.executable, opts.script, "--resume", os.path.relpath(stopped, ROOT)]
                 log_path = os.path.join(logs, f"{exp}_seed{seed}.log")
-                with open(log_path, "w") as log:
+                with open(log_path, "a") as log:
                     proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
                 running.append((seed, proc, log_path))
                 print(f"started seed {seed} (log {os.path.relpath(log_path, ROOT)}):", " ".join(cmd), flush=True)
@@ -97,7 +108,7 @@ def main():
                 if proc.returncode != 0:
                     failure = f"seed {seed} failed (exit {proc.returncode}); see {os.path.relpath(log_path, ROOT)}"
                     break
-                run_dir = glob.glob(os.path.join(ROOT, "runs", f"{opts.env_id}__{exp}__{seed}__*"))[0]
+                run_dir = run_dirs(opts.env_id, exp, seed)[-1]
                 curve = episode_returns(run_dir)
                 r = curve[:, 1]
                 runs[seed] = dict(
@@ -111,6 +122,7 @@ def main():
                     with open(eval_path) as f:
                         runs[seed]["eval"] = json.load(f)
                 print(f"seed {seed}: mean return of the last {opts.last} episodes {runs[seed]['last']:.1f}", flush=True)
+                write_summary(path, opts, extra, runs, complete=not pending and not running)
     except KeyboardInterrupt:
         failure = "stopped"
     finally:
@@ -119,32 +131,69 @@ def main():
         for seed, proc, _ in running:
             proc.wait()
 
+    written, summary = write_summary(path, opts, extra, runs, complete=failure is None)
     finished = [s for s in opts.seeds if s in runs]
     lasts = np.array([runs[s]["last"] for s in finished])
-    summary = dict(
-        script=opts.script,
-        env_id=opts.env_id,
-        total_timesteps=opts.total_timesteps,
-        extra=extra,
-        seeds=runs,
-        complete=failure is None,
-        mean=float(lasts.mean()) if len(lasts) else None,
-        std=float(lasts.std(ddof=1)) if len(lasts) > 1 else None,
-    )
-    suffix = "" if failure is None else "_incomplete"
-    path = os.path.join(logs, f"{opts.script[:-3]}_{opts.env_id}_{opts.tag}{suffix}.json")
-    with open(path + ".tmp", "w") as f:
-        json.dump(summary, f, indent=2)
-    os.replace(path + ".tmp", path)
     if len(lasts):
         spread = f" ± {summary['std']:.1f} (sample std)" if len(lasts) > 1 else ""
         print(
             f"{opts.script} {opts.env_id} {opts.total_timesteps} steps {' '.join(extra)}: "
             f"{lasts.mean():.1f}{spread} over seeds {finished} ({', '.join(f'{x:.1f}' for x in lasts)})"
         )
-    print(f"written to {os.path.relpath(path, ROOT)}")
+    print(f"written to {os.path.relpath(written, ROOT)}")
     if failure is not None:
-        raise SystemExit(f"error: {failure}; the seeds that finished are in {os.path.relpath(path, ROOT)}")
+        raise SystemExit(
+            f"error: {failure}; the seeds that finished are in {os.path.relpath(written, ROOT)}, "
+            "and the same command goes on with the others"
+        )
+
+
+def run_dirs(env_id, exp, seed):
+    """The run folders of one seed of an experiment, oldest first."""
+    return sorted(glob.glob(os.path.join(ROOT, "runs", f"{env_id}__{exp}__{seed}__*")), key=os.path.getmtime)
+
+
+def resumable(env_id, exp, seed):
+    """The newest run folder of this seed that a checkpoint lets go on, or None."""
+    dirs = [d for d in run_dirs(env_id, exp, seed) if os.path.isfile(os.path.join(d, "checkpoint.pt"))]
+    return dirs[-1] if dirs else None
+
+
+def stored_seeds(path, total_timesteps, extra):
+    """The seeds an earlier invocation of this experiment finished (path without `.json`)."""
+    for name in (path + ".json", path + "_incomplete.json"):
+        if os.path.isfile(name):
+            with open(name) as f:
+                summary = json.load(f)
+            if summary["total_timesteps"] != total_timesteps or summary["extra"] != extra:
+                raise SystemExit(
+                    f"error: {os.path.relpath(name, ROOT)} holds this tag's runs with --total-timesteps "
+                    f"{summary['total_timesteps']} and flags {summary['extra']}; give another --tag"
+                )
+            return {int(seed): run for seed, run in summary["seeds"].items()}
+    return {}
+
+
+def write_summary(path, opts, extra, runs, complete):
+    """The summary, whole or not at all, as <path>.json once every seed is in, else <path>_incomplete.json."""
+    lasts = np.array([runs[s]["last"] for s in sorted(runs)])
+    summary = dict(
+        script=opts.script,
+        env_id=opts.env_id,
+        total_timesteps=opts.total_timesteps,
+        extra=extra,
+        seeds={str(s): runs[s] for s in sorted(runs)},
+        complete=complete,
+        mean=float(lasts.mean()) if len(lasts) else None,
+        std=float(lasts.std(ddof=1)) if len(lasts) > 1 else None,
+    )
+    name = path + (".json" if complete else "_incomplete.json")
+    with open(name + ".tmp", "w") as f:
+        json.dump(summary, f, indent=2)
+    os.replace(name + ".tmp", name)
+    if complete and os.path.isfile(path + "_incomplete.json"):
+        os.remove(path + "_incomplete.json")
+    return name, summary
 
 
 def last_progress_line(log_path):
