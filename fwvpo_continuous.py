@@ -1468,8 +1468,9 @@ def main(args: Args):
     critics = critic_optimizer = old_actor = None
     if regularised:
         pool = StatePool(args.pool_capacity, obs_dim, device)
-        print(f"collecting the measurement pool: {args.pool_size} states of a random policy (appendix G.1)")
-        pool.add(random_policy_states(args, args.pool_size, args.seed + 30_000).to(device))
+        if resumed is None:  # a resumed run's pool is in its checkpoint
+            print(f"collecting the measurement pool: {args.pool_size} states of a random policy (appendix G.1)")
+            pool.add(random_policy_states(args, args.pool_size, args.seed + 30_000).to(device))
     if names:
         m = args.measurement_size
         critics, critic_optimizer = make_critics(names, [m if name == "marginal" else 2 * m for name in names], args, device)
