@@ -1,0 +1,154 @@
+"""A script's update against the arithmetic it has to do: trains a few iterations, times the update
+(every pass over the batch: the loss, its backward, the optimiser's step, and the per-update
+log-probabilities of q_old), and compares it with the time its matrix products alone take at this
+machine's measured speed. The products and their shapes are those the update ran (torch's
+profiler, one iteration); each is then replayed alone on fresh tensors of its shapes, so the
+figure is what this CPU needs for the update's floating-point work, with nothing around it.
+
+    python benchmark/arithmetic.py --script bnn_kl_ppo.py --env-id CartPole-v1
+    python benchmark/arithmetic.py --script ppo.py --env-id Hopper-v4 -- --base cleanrl
+
+Times are the main thread's CPU seconds at one torch thread, as the scripts run. Training flags for
+the script go after `--`.
+"""
+
+import argparse
+import collections
+import importlib.util
+import os
+import sys
+import tempfile
+import time
+import warnings
+
+import torch
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+MATMULS = ("aten::mm", "aten::bmm", "aten::addmm", "aten::baddbmm")
+# The update's phases, module-level functions of the scripts (those a script has), and torch's own.
+UPDATE = ("mixture_log_prob", "ppo_loss", "functional_regulariser")
+
+
+def flops(name, shapes):
+    """Floating-point operations of one product: 2 m k n per matrix (a multiply and an add)."""
+    a, b = (shapes[0], shapes[1]) if name in ("aten::mm", "aten::bmm") else (shapes[1], shapes[2])
+    batch = a[0] if len(a) == 3 else 1
+    return 2 * batch * a[-2] * a[-1] * b[-1]
+
+
+def replay_seconds(name, shapes, repeats):
+    """CPU seconds of one call of the product alone, on fresh tensors of its shapes."""
+    args = [torch.randn(s) if len(s) else 1.0 for s in shapes]
+    op = getattr(torch, name.split("::")[1])
+    tensors = [a for a in args if isinstance(a, torch.Tensor)]
+    for _ in range(3):
+        op(*tensors)
+    t = time.thread_time()
+    for _ in range(repeats):
+        op(*tensors)
+    return (time.thread_time() - t) / repeats
+
+
+def load(script):
+    spec = importlib.util.spec_from_file_location(script[:-3], os.path.join(ROOT, script))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def main():
+    # gymnasium warns at every make of an older env version; the scripts say it once, plainly
+    warnings.filterwarnings("ignore", message=".*is out of date.*", category=DeprecationWarning)
+    argv = sys.argv[1:]
+    extra = argv[argv.index("--") + 1 :] if "--" in argv else []
+    argv = argv[: argv.index("--")] if "--" in argv else argv
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--script", default="bnn_kl_ppo.py")
+    parser.add_argument("--env-id", default="CartPole-v1")
+    parser.add_argument("--iterations", type=int, default=3, help="iterations timed (one more is profiled)")
+    opts = parser.parse_args(argv)
+    if opts.iterations <= 0:
+        raise SystemExit("error: --iterations must be positive")
+    if not os.path.isfile(os.path.join(ROOT, opts.script)):
+        raise SystemExit(f"error: no script {opts.script}")
+    torch.set_num_threads(1)
+    os.chdir(tempfile.mkdtemp())  # the runs' logs go to a scratch folder
+    import tyro
+
+    module = load(opts.script)
+    flags = ["--env-id", opts.env_id, "--eval-episodes", "0", "--checkpoint-every", "0", *extra]
+    args = module.resolve_args(tyro.cli(module.Args, args=flags))
+    batch = args.num_steps * args.num_envs
+
+    # 1. The update's time: its phases timed as benchmark/phases.py times them.
+    seconds = collections.defaultdict(float)
+    running = 0
+
+    def timed(name, fn):
+        def wrapper(*a, **k):
+            nonlocal running
+            if running:
+                return fn(*a, **k)
+            running += 1
+            t = time.thread_time()
+            try:
+                return fn(*a, **k)
+            finally:
+                seconds[name] += time.thread_time() - t
+                running -= 1
+
+        return wrapper
+
+    for name in UPDATE:
+        if hasattr(module, name):
+            setattr(module, name, timed(name, getattr(module, name)))
+    backward, step = torch.Tensor.backward, torch.optim.Adam.step
+    torch.Tensor.backward = timed("backward", backward)
+    torch.optim.Adam.step = timed("optimizer", step)
+    torch.optim.Adam([torch.zeros(1, requires_grad=True)])  # torch._dynamo's import, start-up
+    module.main(tyro.cli(module.Args, args=[*flags, "--total-timesteps", str(opts.iterations * batch)]))
+    torch.Tensor.backward, torch.optim.Adam.step = backward, step
+    update = sum(seconds.values()) / opts.iterations
+
+    # 2. The products one update runs: those on the batch's rows (acting runs one row at a time).
+    module = load(opts.script)
+    with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU], record_shapes=True) as prof:
+        module.main(tyro.cli(module.Args, args=[*flags, "--total-timesteps", str(batch)]))
+    calls, others = collections.Counter(), collections.Counter()
+    for event in prof.events():
+        shapes = [tuple(s) for s in event.input_shapes]
+        if any(batch in s for s in shapes):
+            if event.name in MATMULS:
+                calls[(event.name, tuple(shapes))] += 1
+            else:  # self time under the profiler, which adds its own cost to every call: a ranking
+                others[event.name] += event.self_cpu_time_total / 1e6
+
+    # 3. Those products alone, at this machine's speed.
+    matmul_s = total_flops = 0.0
+    rows = []
+    for (name, shapes), n in calls.most_common():
+        s = replay_seconds(name, shapes, repeats=20)
+        f = flops(name, [x for x in shapes if x])
+        matmul_s += n * s
+        total_flops += n * f
+        rows.append((n * s, name, shapes, n, f / s / 1e9))
+    print(
+        f"\n{opts.script} on {opts.env_id}: an update of {batch} rows, {args.update_epochs} epochs of {args.num_minibatches} minibatches"
+    )
+    print(
+        f"  the update                 {update:7.3f} s  ({', '.join(f'{k} {v / opts.iterations:.3f}' for k, v in seconds.items())})"
+    )
+    print(
+        f"  its matrix products alone  {matmul_s:7.3f} s  ({sum(calls.values())} products, {total_flops / 1e9:.1f} GFLOP, {total_flops / matmul_s / 1e9:.1f} GFLOP/s)"
+    )
+    print(f"  update / products          {update / matmul_s:7.2f}")
+    print("  the costliest products (seconds an update, op, shapes, calls, GFLOP/s):")
+    for secs, name, shapes, n, rate in sorted(rows, reverse=True)[:6]:
+        print(f"    {secs:6.3f} s  {name:13s} {shapes}  x{n}  {rate:.1f}")
+    print("  the costliest other operations on the batch's rows (self seconds under the profiler):")
+    for name, secs in others.most_common(8):
+        print(f"    {secs:6.3f} s  {name}")
+
+
+if __name__ == "__main__":
+    main()
