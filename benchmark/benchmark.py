@@ -13,8 +13,11 @@ Extra training flags for every script go after `--`: `... --scripts ppo.py -- --
 file kept in a folder of its own (`{env_id}`, `{steps}` and `{seed}` are filled in; it runs in a
 scratch folder with the torch threads it chooses):
 
-    python benchmark/benchmark.py --env-id Hopper-v4 --base cleanrl --repeats 3 --scripts ppo.py \
-        --external "cleanrl=python ../cleanrl/ppo_continuous_action.py --env-id {env_id} --total-timesteps {steps} --seed {seed} --no-cuda"
+    python benchmark/benchmark.py --env-id Hopper-v4 --repeats 3 --scripts ppo.py \
+        --external "cleanrl=python ../cleanrl/ppo_continuous_action.py --env-id {env_id} --total-timesteps {steps} --seed {seed} --no-cuda" \
+        -- --base cleanrl
+
+A script may carry flags of its own, e.g. the speed-up of several envs: `--scripts ppo.py "ppo.py --num-envs 4"`.
 
 Every row gives the SPS over the whole process (start-up included, `wall`) and per CPU-second
 (`cpu`: user and system time of the process, so that a program using two threads is not credited
