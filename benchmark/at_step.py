@@ -1,5 +1,5 @@
 """Mean return of the last 20 training episodes up to a given step, for each run matching a pattern,
-and mean ± std over the runs: compares runs at equal steps, including runs stopped early.
+and mean ± sample std over the runs: compares runs at equal steps, including runs stopped early.
 
     python benchmark/at_step.py --step 100000 'runs/CartPole-v1__learn_ppo_noise_*' 'runs/CartPole-v1__learn_fwvpo_ppo_noise_*'
 """
@@ -34,7 +34,8 @@ def main():
                 raise SystemExit(f"error: {run} ends at step {reached}, before {opts.step}")
             lasts.append(np.mean(returns))
             print(f"{run}: {lasts[-1]:.1f}")
-        print(f"{pattern} at step {opts.step}: {np.mean(lasts):.1f} ± {np.std(lasts):.1f} over {len(lasts)} runs\n")
+        spread = f" ± {np.std(lasts, ddof=1):.1f} (sample std)" if len(lasts) > 1 else ""
+        print(f"{pattern} at step {opts.step}: {np.mean(lasts):.1f}{spread} over {len(lasts)} runs\n")
 
 
 if __name__ == "__main__":
