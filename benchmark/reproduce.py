@@ -340,6 +340,17 @@ def report(path, analyses, results_dir):
             f"| {a['claim'].name} | {a['claim'].figure} | {a['budget'].name} | {a['base']} | "
             f"**{a['verdict']}** | {counts} | {a['stored']}/{a['runs']} |"
         )
+    for b in budgets:
+        done = {(a["claim"].name, a["base"]) for a in analyses if a["budget"].name == b}
+        missing = [
+            f"{c.name}{'' if base == 'none' else f' under base {base}'} ({len(runs_of(c, BUDGETS[b], [base]))} runs: "
+            f"`python benchmark/reproduce.py {c.name} --budget {b}{'' if base in ('none', 'paper') else f' --base {base}'}`)"
+            for c in CLAIMS.values()
+            for base in _bases(c, ["paper", "cleanrl"] if c.compares_ppo else ["paper"])
+            if (c.name, base) not in done
+        ]
+        if missing:
+            lines += ["", f"Not run at budget `{b}`: " + "; ".join(missing) + "."]
     lines += ["", "## The results grid", "", *grids(analyses)]
     for a in analyses:
         c, b = a["claim"], a["budget"]

@@ -45,6 +45,9 @@ def _check_written(results, n_runs):
     for claim in CLAIMS:
         assert f"## {claim}:" in report
     assert "budget `smoke`" in report
+    # what was not run is named, with its command: fig5 under both bases, fig6 under the other
+    assert "Not run at budget `smoke`: fig5 under base paper (" in report
+    assert "fig6 under base cleanrl (2 runs: `python benchmark/reproduce.py fig6 --budget smoke --base cleanrl`)" in report
     assert "P(FWVPO > PPO) on final = " in report  # the probability of improvement and its interval
     assert "| CartPole-v1 | FWVPO | 1 |" in report  # its IQM row
     assert "| algorithm | CartPole-v1 noise |" in report and "| FWVPO | " in report  # the results grid
