@@ -132,7 +132,7 @@ def main():
             proc.wait()
 
     written, summary = write_summary(path, opts, extra, runs, complete=failure is None)
-    finished = [s for s in opts.seeds if s in runs]
+    finished = sorted(runs)  # the summary's seeds, stored ones included
     lasts = np.array([runs[s]["last"] for s in finished])
     if len(lasts):
         spread = f" ± {summary['std']:.1f} (sample std)" if len(lasts) > 1 else ""
@@ -161,7 +161,8 @@ def resumable(env_id, exp, seed):
 
 def stored_seeds(path, total_timesteps, extra):
     """The seeds an earlier invocation of this experiment finished (path without `.json`)."""
-    for name in (path + ".json", path + "_incomplete.json"):
+    # an incomplete summary is the newer one: a finished experiment given more seeds writes it beside the old
+    for name in (path + "_incomplete.json", path + ".json"):
         if os.path.isfile(name):
             with open(name) as f:
                 summary = json.load(f)

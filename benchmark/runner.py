@@ -5,9 +5,10 @@ A run is the training script started as a user would start it, in a folder of it
 is read from what the script wrote (tensorboard's `charts/episodic_return`, `eval.json`, or
 gmm_toy.py's `results.json`) and kept as one small JSON file with the exact command, the base,
 the package versions and the git commit. A run whose result file exists (for the same command)
-is not run again, nor one that is another claim's stored training (`shared`). An interrupted local run leaves no result but its checkpoint: the next
-invocation goes on from it with `--resume` (a Ray task runs in a temporary folder of its worker,
-so an interrupted task runs again from its start).
+is not run again, nor one that is another claim's stored training (`shared`). An interrupted
+local run leaves no result but its checkpoint: the next invocation goes on from it with
+`--resume` (a Ray task runs in a temporary folder of its worker, so an interrupted task runs again
+from its start).
 """
 
 import glob
