@@ -757,6 +757,16 @@ class BNNActor(nn.Module):
                 layer.noise = None
 
 
+def mlp_forward(net: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
+    """`net(x)` for a Linear-Tanh-Linear-Tanh-Linear Sequential, its layers called as functions: the same
+    numbers without nn.Module's per-call dispatch, which on one observation costs as much as the
+    arithmetic."""
+    first, _, second, _, last = net
+    x = torch.tanh(F.linear(x, first.weight, first.bias))
+    x = torch.tanh(F.linear(x, second.weight, second.bias))
+    return F.linear(x, last.weight, last.bias)
+
+
 class Agent(nn.Module):
     def __init__(
         self,
@@ -822,9 +832,9 @@ class Agent(nn.Module):
         if self.continuous:
             mean = torch.tanh(out) if self.tanh_mean else out
             std = self.action_std if self.fixed_action_std else self.actor_logstd.exp()
-            return torch.normal(mean, std.expand_as(mean)), self.critic(x)
+            return torch.normal(mean, std.expand_as(mean)), mlp_forward(self.critic, x)
         probs = (out - out.logsumexp(-1, keepdim=True)).softmax(-1)
-        return torch.multinomial(probs, 1, True).view(-1), self.critic(x)
+        return torch.multinomial(probs, 1, True).view(-1), mlp_forward(self.critic, x)
 
     def draw_log_probs(self, x, action, num_draws):
         """log varpi(a|s; theta_i) and the entropy of varpi(.|s; theta_i), each [num_draws, B]."""
@@ -1458,6 +1468,7 @@ def main(args: Args):
                 agent.action_std.fill_(action_std_at(global_step))
 
             # Rollout
+            final_values.zero_()  # only a truncated step sets its own below
             for step in range(T):
                 check_stop()
                 global_step += E
@@ -1470,7 +1481,6 @@ def main(args: Args):
 
                 next_obs_np, reward, terminated, truncated, infos = envs.step(action.cpu().numpy())
                 rewards[step], terminations[step], truncations[step] = reward, terminated, truncated
-                final_values[step] = 0.0
                 if "final_obs" in infos:
                     ended = truncated & ~terminated
                     if args.bootstrap_truncation and ended.any():
@@ -1487,7 +1497,7 @@ def main(args: Args):
                             writer.add_scalar("charts/episodic_return", r, global_step)
                             writer.add_scalar("charts/episodic_length", length, global_step)
                             recent_returns = (recent_returns + [float(r)])[-20:]
-                next_obs_raw = torch.tensor(next_obs_np, device=device, dtype=torch.float32)
+                next_obs_raw = torch.from_numpy(next_obs_np.astype(np.float32)).to(device)
 
             with torch.no_grad():
                 r, term, trunc = (torch.tensor(x, device=device) for x in (rewards, terminations, truncations))

@@ -25,6 +25,7 @@ import mujoco
 import numpy as np
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 import torch.optim as optim
 import tyro
 from gymnasium.envs.classic_control.cartpole import CartPoleEnv
@@ -597,6 +598,16 @@ class ObsNormalizer(nn.Module):
         return torch.clamp(x, -self.clip, self.clip).to(torch.float32)
 
 
+def mlp_forward(net: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
+    """`net(x)` for a Linear-Tanh-Linear-Tanh-Linear Sequential, its layers called as functions: the same
+    numbers without nn.Module's per-call dispatch, which on one observation costs as much as the
+    arithmetic."""
+    first, _, second, _, last = net
+    x = torch.tanh(F.linear(x, first.weight, first.bias))
+    x = torch.tanh(F.linear(x, second.weight, second.bias))
+    return F.linear(x, last.weight, last.bias)
+
+
 class Agent(nn.Module):
     def __init__(
         self,
@@ -656,16 +667,16 @@ class Agent(nn.Module):
         """A rollout step's action, its log-probability and V(s): the numbers `distribution` gives (the same
         draw from the same random stream, torch.distributions' own formulas) without building a
         distribution object, which costs more than the network at every step."""
-        out = self.actor(x)
+        out = mlp_forward(self.actor, x)
         if self.continuous:
             mean = torch.tanh(out) if self.tanh_mean else out
             std = (self.action_std if self.fixed_action_std else self.actor_logstd.exp()).expand_as(mean)
             action = torch.normal(mean, std)
             logprob = -((action - mean) ** 2) / (2 * std**2) - std.log() - math.log(math.sqrt(2 * math.pi))
-            return action, logprob.sum(-1), self.critic(x)
+            return action, logprob.sum(-1), mlp_forward(self.critic, x)
         logits = out - out.logsumexp(-1, keepdim=True)
         action = torch.multinomial(logits.softmax(-1), 1, True).view(-1)
-        return action, logits.gather(-1, action.unsqueeze(-1)).squeeze(-1), self.critic(x)
+        return action, logits.gather(-1, action.unsqueeze(-1)).squeeze(-1), mlp_forward(self.critic, x)
 
     def get_action_and_value(self, x, action=None):
         dist = self.distribution(x)
@@ -1125,6 +1136,7 @@ def main(args: Args):
                 agent.action_std.fill_(action_std_at(global_step))
 
             # Rollout
+            final_values.zero_()  # only a truncated step sets its own below
             for step in range(T):
                 check_stop()
                 global_step += E
@@ -1138,7 +1150,6 @@ def main(args: Args):
 
                 next_obs_np, reward, terminated, truncated, infos = envs.step(action.cpu().numpy())
                 rewards[step], terminations[step], truncations[step] = reward, terminated, truncated
-                final_values[step] = 0.0
                 if "final_obs" in infos:
                     ended = truncated & ~terminated
                     if args.bootstrap_truncation and ended.any():
@@ -1155,7 +1166,7 @@ def main(args: Args):
                             writer.add_scalar("charts/episodic_return", r, global_step)
                             writer.add_scalar("charts/episodic_length", length, global_step)
                             recent_returns = (recent_returns + [float(r)])[-20:]
-                next_obs_raw = torch.tensor(next_obs_np, device=device, dtype=torch.float32)
+                next_obs_raw = torch.from_numpy(next_obs_np.astype(np.float32)).to(device)
 
             with torch.no_grad():
                 r, term, trunc = (torch.tensor(x, device=device) for x in (rewards, terminations, truncations))

@@ -30,6 +30,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 def load(root: str, script: str, name: str):
     spec = importlib.util.spec_from_file_location(name, os.path.join(root, script))
     module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module  # tyro reads Args' docstrings through it
     spec.loader.exec_module(module)
     return module
 

@@ -25,6 +25,7 @@ SHARED = {
             "GaussianObsNoise",
             "FiniteObservations",
             "layer_init",
+            "mlp_forward",
             "ObsNormalizer",
             "compute_gae",
             "compute_mc_returns",
