@@ -599,9 +599,10 @@ class BayesianLinear(nn.Module):
             torch.randn((num_draws, 1) + self.bias_mu.shape, device=device),
         )
 
-    def forward(self, x: torch.Tensor, num_draws: int) -> torch.Tensor:
-        """x: [B, in] (shared by all draws) or [N, B, in]; returns [N, B, out]."""
-        (weight_mu, weight_sigma), (bias_mu, bias_sigma) = self.mu_sigma()
+    def forward(self, x: torch.Tensor, num_draws: int, mu_sigma=None) -> torch.Tensor:
+        """x: [B, in] (shared by all draws) or [N, B, in]; returns [N, B, out]. `mu_sigma`: `mu_sigma()`
+        computed beforehand (see BNNActor.posterior)."""
+        (weight_mu, weight_sigma), (bias_mu, bias_sigma) = self.mu_sigma() if mu_sigma is None else mu_sigma
         weight_eps, bias_eps = self.draw_noise(num_draws, x.device) if self.noise is None else self.noise
         weight = torch.addcmul(weight_mu, weight_sigma, weight_eps)
         bias = torch.addcmul(bias_mu, bias_sigma, bias_eps)
@@ -624,16 +625,24 @@ class BNNActor(nn.Module):
             for k, (i, o, std) in enumerate(shapes)
         )
 
-    def forward(self, x: torch.Tensor, num_draws: int) -> torch.Tensor:
-        """f(x) for `num_draws` functions f ~ q(f): [num_draws, B, out]."""
+    def forward(self, x: torch.Tensor, num_draws: int, posterior=None) -> torch.Tensor:
+        """f(x) for `num_draws` functions f ~ q(f): [num_draws, B, out]. `posterior`: `posterior()` computed
+        beforehand, for passes that take no gradient while the weights stay as they are."""
+        mu_sigmas = iter(posterior or [])
         for k, layer in enumerate(self.layers):
-            x = layer(x, num_draws) if isinstance(layer, BayesianLinear) else layer(x)
+            x = layer(x, num_draws, next(mu_sigmas, None)) if isinstance(layer, BayesianLinear) else layer(x)
             if k < len(self.layers) - 1:
                 x = torch.tanh(x)
         return x
 
     def bayesian_layers(self):
         return [layer for layer in self.layers if isinstance(layer, BayesianLinear)]
+
+    @torch.no_grad()
+    def posterior(self):
+        """Each Bayesian layer's `mu_sigma()`. sigma = softplus(rho) changes only at an update, so a rollout
+        computes it once instead of at every step, for the same numbers."""
+        return [layer.mu_sigma() for layer in self.bayesian_layers()]
 
     def sigma_parameters(self):
         """Every rho (sigma = softplus(rho)): the optimiser gives them their own group."""
@@ -716,13 +725,13 @@ class Agent(nn.Module):
         return Normal(mean, std.expand_as(mean))
 
     @torch.no_grad()
-    def act(self, x):
+    def act(self, x, posterior=None):
         """A rollout step's action from the mixture policy, theta ~ q then a ~ varpi(.|s; theta), and V(s). One
         draw serves the batch; each row's action is still a draw from pi(.|s). The log-probability of the
         mixture is not the drawn varpi's: `mixture_log_prob` estimates it. The action is the one
         `distribution(x).sample()[0]` draws, from the same random stream, without building a distribution
-        object, which costs more than the network at every step."""
-        out = self.actor(x, 1)[0]
+        object, which costs more than the network at every step. `posterior`: the actor's `posterior()`."""
+        out = self.actor(x, 1, posterior)[0]
         mean = torch.tanh(out) if self.tanh_mean else out
         std = self.action_std if self.fixed_action_std else self.actor_logstd.exp()
         return torch.normal(mean, std.expand_as(mean)), mlp_forward(self.critic, x)
@@ -1341,9 +1350,10 @@ def evaluate(agent: Agent, args: Args, episodes: int, device, variant: Optional[
     envs = make_vec_env(args, "eval", seed, 1, variant, train=False)
     obs, _ = envs.reset(seed=seed)
     returns = []
+    posterior = agent.actor.posterior()
     while len(returns) < episodes:
         check_stop()
-        action, _ = agent.act(agent.obs_normalizer(torch.tensor(obs, device=device)))
+        action, _ = agent.act(agent.obs_normalizer(torch.tensor(obs, device=device)), posterior)
         obs, _, _, _, infos = envs.step(action.cpu().numpy())
         if "final_info" in infos and "episode" in infos["final_info"]:
             returns += [float(r) for r in infos["final_info"]["episode"]["r"][infos["final_info"]["_episode"]]]
@@ -1532,6 +1542,7 @@ def main(args: Args):
 
             # Rollout
             final_values.zero_()  # only a truncated step sets its own below
+            posterior = agent.actor.posterior()  # the actor's weights stay as they are until the update
             for step in range(T):
                 check_stop()
                 global_step += E
@@ -1539,7 +1550,7 @@ def main(args: Args):
                 next_obs = agent.obs_normalizer(next_obs_raw)
                 obs[step] = next_obs
                 raw_obs[step] = next_obs_raw
-                action, value = agent.act(next_obs)
+                action, value = agent.act(next_obs, posterior)
                 values[step] = value.flatten()
                 actions[step] = action
 
