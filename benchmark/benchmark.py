@@ -7,6 +7,8 @@ of random-action stepping through the same env wrappers, measured in the same ru
 Each script trains in its own process (one torch thread, as the scripts default to), one after the
 other, `--repeats` rounds in turn, so that a change in the machine's load falls on every script alike;
 each figure is the median over the rounds, and later scripts are also reported as a ratio to the first.
+Random stepping is measured at the start of every round, and `/ random` is the median of each round's
+script SPS over that round's random stepping.
 Extra training flags for every script go after `--`: `... --scripts ppo.py -- --num-envs 2`.
 
 `--external NAME=COMMAND` adds a program from outside the project to the rounds, e.g. CleanRL's
@@ -156,11 +158,13 @@ def main():
         if not os.path.isfile(os.path.join(ROOT, shlex.split(s)[0])):
             raise SystemExit(f"error: no script {s}")
 
-    rand = random_action_sps(os.path.join(ROOT, shlex.split(opts.scripts[0])[0]), opts.env_id, opts.steps, opts.seed, extra)
     print(f"{opts.env_id}, {opts.steps} steps, extra flags {extra or 'none'}, {opts.repeats} round(s)")
-    print(f"random actions through the same wrappers: {rand:.0f} SPS")
+    first_script = os.path.join(ROOT, shlex.split(opts.scripts[0])[0])
     figures = {s: [] for s in [*opts.scripts, *externals]}
+    rand = []  # random stepping in every round, so that a script is compared with the env at the same moment
     for round_ in range(opts.repeats):
+        rand.append(random_action_sps(first_script, opts.env_id, opts.steps, opts.seed, extra))
+        print(f"  round {round_ + 1}: random actions through the same wrappers: {rand[-1]:.0f} SPS", flush=True)
         for s in figures:
             if s in externals:
                 figures[s].append(external_cost(externals[s], opts.env_id, opts.steps, opts.seed))
@@ -170,6 +174,7 @@ def main():
             f = figures[s][-1]
             own_sps = "" if f["sps"] is None else f"{f['sps']:.0f} SPS, "
             print(f"  round {round_ + 1}: {s}: {own_sps}{f['wall']:.0f} wall, {f['cpu']:.0f} cpu", flush=True)
+    print(f"random actions through the same wrappers: {statistics.median(rand):.0f} SPS (median)")
     print(
         f"{'script':<40}{'SPS':>7}{'/ random':>9}{'wall':>7}{'cpu':>7}{'wall / first':>13}{'cpu / first':>12}{'peak MiB':>9}"
         "   (medians)"
@@ -178,7 +183,8 @@ def main():
     for s, rounds in figures.items():
         med = {k: None if rounds[0][k] is None else statistics.median(r[k] for r in rounds) for k in rounds[0]}
         first = first or med
-        own = ("–", "–") if med["sps"] is None else (f"{med['sps']:.0f}", f"{med['sps'] / rand:.3f}")
+        to_random = None if med["sps"] is None else statistics.median(r["sps"] / x for r, x in zip(rounds, rand))
+        own = ("–", "–") if med["sps"] is None else (f"{med['sps']:.0f}", f"{to_random:.3f}")
         print(
             f"{s:<40}{own[0]:>7}{own[1]:>9}{med['wall']:>7.0f}{med['cpu']:>7.0f}{med['wall'] / first['wall']:>13.3f}"
             f"{med['cpu'] / first['cpu']:>12.3f}{med['mem']:>9.0f}",
