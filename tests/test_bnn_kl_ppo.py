@@ -197,6 +197,25 @@ def test_acting_draws_fresh_weights_every_call():
     assert bnn_kl_ppo.function_spread(agent, obs, 10) > 0.1
 
 
+def test_a_rollouts_posterior_computed_once_gives_the_functions_a_fresh_one_gives():
+    torch.manual_seed(0)
+    agent, obs_dim, _ = bnn_agent("Hopper-v4", bnn_layers=2, sigma_init=0.5)
+    with torch.no_grad():
+        for layer in agent.actor.bayesian_layers():  # sigma differing by weight, as after training
+            layer.weight_rho.add_(torch.randn_like(layer.weight_rho))
+    obs = torch.randn(4, obs_dim)
+    posterior = agent.actor.posterior()
+    torch.manual_seed(1)
+    fresh = agent.act(obs)[0]
+    torch.manual_seed(1)
+    assert torch.equal(agent.act(obs, posterior)[0], fresh)
+    # it holds sigma = softplus(rho) with no graph behind it, so the rollout keeps none alive
+    sigmas = [sigma for layer in posterior for _, sigma in layer]
+    assert len(sigmas) == 4 and not any(sigma.requires_grad for sigma in sigmas)
+    first = agent.actor.bayesian_layers()[0]
+    assert torch.equal(sigmas[0], torch.nn.functional.softplus(first.weight_rho))
+
+
 # ------------------------------------------------------------------------------------------------
 # Reduction to PPO: every sigma at zero, the divergence off
 # ------------------------------------------------------------------------------------------------
