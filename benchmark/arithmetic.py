@@ -7,6 +7,11 @@ figure is what this CPU needs for the update's floating-point work, with nothing
 
     python benchmark/arithmetic.py --script bnn_kl_ppo.py --env-id CartPole-v1
     python benchmark/arithmetic.py --script ppo.py --env-id Hopper-v4 -- --base cleanrl
+    python benchmark/arithmetic.py --script bnn_kl_ppo.py --env-id CartPole-v1 --compile
+
+`--compile` runs the script's loss (`ppo_loss`) under `torch.compile`, from a cold compile cache, and
+reports the wall time its first call and first backward pass take over the others' median (the
+compile, whose C++ builds run in worker processes) apart from the update's.
 
 Times are the main thread's CPU seconds at one torch thread, as the scripts run. Training flags for
 the script go after `--`.
@@ -66,6 +71,7 @@ def main():
     parser.add_argument("--script", default="bnn_kl_ppo.py")
     parser.add_argument("--env-id", default="CartPole-v1")
     parser.add_argument("--iterations", type=int, default=3, help="iterations timed (one more is profiled)")
+    parser.add_argument("--compile", action="store_true", help="the loss under torch.compile, its compile time apart")
     opts = parser.parse_args(argv)
     if opts.iterations <= 0:
         raise SystemExit("error: --iterations must be positive")
@@ -82,6 +88,7 @@ def main():
 
     # 1. The update's time: its phases timed as benchmark/phases.py times them.
     seconds = collections.defaultdict(float)
+    durations, walls = collections.defaultdict(list), collections.defaultdict(list)
     running = 0
 
     def timed(name, fn):
@@ -90,15 +97,25 @@ def main():
             if running:
                 return fn(*a, **k)
             running += 1
-            t = time.thread_time()
+            t, wall = time.thread_time(), time.perf_counter()
             try:
                 return fn(*a, **k)
             finally:
-                seconds[name] += time.thread_time() - t
+                durations[name].append(time.thread_time() - t)
+                walls[name].append(time.perf_counter() - wall)
+                seconds[name] += durations[name][-1]
                 running -= 1
 
         return wrapper
 
+    if opts.compile:
+        from torch._functorch import config as functorch_config
+        from torch._inductor import config as inductor_config
+
+        inductor_config.fallback_random = True  # the weight draws from torch's own generator, as in eager
+        functorch_config.donated_buffer = False  # the gradient norms' logging differentiates the loss twice
+        os.environ["TORCHINDUCTOR_CACHE_DIR"] = tempfile.mkdtemp()  # a cold compile, as a first run has it
+        module.ppo_loss = torch.compile(module.ppo_loss)
     for name in UPDATE:
         if hasattr(module, name):
             setattr(module, name, timed(name, getattr(module, name)))
@@ -108,6 +125,11 @@ def main():
     torch.optim.Adam([torch.zeros(1, requires_grad=True)])  # torch._dynamo's import, start-up
     module.main(tyro.cli(module.Args, args=[*flags, "--total-timesteps", str(opts.iterations * batch)]))
     torch.Tensor.backward, torch.optim.Adam.step = backward, step
+    compile_s = 0.0
+    if opts.compile:  # the first call of each compiles: its time over the others' median is the compile
+        for name in ("ppo_loss", "backward"):
+            seconds[name] -= durations[name][0] - sorted(durations[name])[len(durations[name]) // 2]
+            compile_s += walls[name][0] - sorted(walls[name])[len(walls[name]) // 2]  # its workers' time too
     update = sum(seconds.values()) / opts.iterations
 
     # 2. The products one update runs: those on the batch's rows (acting runs one row at a time).
@@ -138,6 +160,10 @@ def main():
     print(
         f"  the update                 {update:7.3f} s  ({', '.join(f'{k} {v / opts.iterations:.3f}' for k, v in seconds.items())})"
     )
+    if opts.compile:
+        print(
+            f"  compiling the loss         {compile_s:7.3f} s  wall (its first call and backward over their median; not in the update's time)"
+        )
     print(
         f"  its matrix products alone  {matmul_s:7.3f} s  ({sum(calls.values())} products, {total_flops / 1e9:.1f} GFLOP, {total_flops / matmul_s / 1e9:.1f} GFLOP/s)"
     )
