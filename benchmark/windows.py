@@ -5,6 +5,8 @@ which shows a dip that a window's mean smooths over.
 
     python benchmark/windows.py benchmark/results/ppo_CartPole-v1_paper1m.json \\
         benchmark/results/fwvpo_ppo_CartPole-v1_paper1m.json
+
+`--plot PATH` also draws every seed's running mean of `--episodes` episodes, a colour per summary.
 """
 
 import argparse
@@ -32,17 +34,43 @@ def lowest_run(curve, episodes: int, after: int):
     return float(late.min()) if len(late) else None
 
 
+def plot(summaries, episodes: int, path: str):
+    """Every seed's running mean of `episodes` episodes against the step its last one ended at, one
+    colour per summary, into a PNG at `path`."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 4))
+    for k, (name, summary) in enumerate(summaries):
+        for i, run in enumerate(summary["seeds"].values()):
+            steps, returns = np.asarray(run["curve"], dtype=float).T
+            means = np.convolve(returns, np.ones(episodes) / episodes, mode="valid")
+            ax.plot(steps[episodes - 1 :], means, color=f"C{k}", linewidth=0.7, label=name if i == 0 else None)
+    ax.set_xlabel("time steps")
+    ax.set_ylabel(f"mean return of {episodes} episodes")
+    ax.set_title(f"{summaries[0][1]['env_id']}, every seed")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    print(f"wrote {path}")
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("summaries", nargs="+", help="learning.py's JSON summaries")
     parser.add_argument("--window", type=int, default=100_000, help="steps per window")
     parser.add_argument("--episodes", type=int, default=20, help="episodes in the running mean")
     parser.add_argument("--after", type=int, default=500_000, help="the step after which the lowest running mean is sought")
+    parser.add_argument("--plot", metavar="PATH", help="also draw every seed's running mean into this PNG")
     opts = parser.parse_args()
     if opts.window <= 0 or opts.episodes <= 0 or opts.after < 0:
         raise SystemExit("error: --window and --episodes must be positive, --after >= 0")
+    summaries = []
     for path in opts.summaries:
         summary = json.load(open(path))
+        summaries.append((summary["script"], summary))
         print(f"{path}: {summary['script']} {summary['env_id']}, {summary['total_timesteps']} steps")
         for seed, run in sorted(summary["seeds"].items(), key=lambda item: int(item[0])):
             means = windows(run["curve"], opts.window, summary["total_timesteps"])
@@ -52,6 +80,8 @@ def main():
                 f"  seed {seed}: windows of {opts.window} from {opts.window}: {shown}; lowest mean of {opts.episodes} "
                 f"episodes after {opts.after}: {'-' if low is None else f'{low:.0f}'}"
             )
+    if opts.plot:
+        plot(summaries, opts.episodes, opts.plot)
 
 
 if __name__ == "__main__":
