@@ -87,7 +87,6 @@ def main():
     batch = args.num_steps * args.num_envs
 
     # 1. The update's time: its phases timed as benchmark/phases.py times them.
-    seconds = collections.defaultdict(float)
     durations, walls = collections.defaultdict(list), collections.defaultdict(list)
     running = 0
 
@@ -103,7 +102,6 @@ def main():
             finally:
                 durations[name].append(time.thread_time() - t)
                 walls[name].append(time.perf_counter() - wall)
-                seconds[name] += durations[name][-1]
                 running -= 1
 
         return wrapper
@@ -125,6 +123,7 @@ def main():
     torch.optim.Adam([torch.zeros(1, requires_grad=True)])  # torch._dynamo's import, start-up
     module.main(tyro.cli(module.Args, args=[*flags, "--total-timesteps", str(opts.iterations * batch)]))
     torch.Tensor.backward, torch.optim.Adam.step = backward, step
+    seconds = {name: sum(d) for name, d in durations.items()}
     compile_s = 0.0
     if opts.compile:  # the first call of each compiles: its time over the others' median is the compile
         for name in ("ppo_loss", "backward"):

@@ -43,14 +43,14 @@ def plot(summaries, episodes: int, path: str):
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(8, 4))
-    for k, (name, summary) in enumerate(summaries):
+    for k, summary in enumerate(summaries):
         for i, run in enumerate(summary["seeds"].values()):
             steps, returns = np.asarray(run["curve"], dtype=float).T
             means = np.convolve(returns, np.ones(episodes) / episodes, mode="valid")
-            ax.plot(steps[episodes - 1 :], means, color=f"C{k}", linewidth=0.7, label=name if i == 0 else None)
+            ax.plot(steps[episodes - 1 :], means, color=f"C{k}", linewidth=0.7, label=summary["script"] if i == 0 else None)
     ax.set_xlabel("time steps")
     ax.set_ylabel(f"mean return of {episodes} episodes")
-    ax.set_title(f"{summaries[0][1]['env_id']}, every seed")
+    ax.set_title(f"{summaries[0]['env_id']}, every seed")
     ax.legend()
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -70,7 +70,7 @@ def main():
     summaries = []
     for path in opts.summaries:
         summary = json.load(open(path))
-        summaries.append((summary["script"], summary))
+        summaries.append(summary)
         print(f"{path}: {summary['script']} {summary['env_id']}, {summary['total_timesteps']} steps")
         for seed, run in sorted(summary["seeds"].items(), key=lambda item: int(item[0])):
             means = windows(run["curve"], opts.window, summary["total_timesteps"])
