@@ -730,7 +730,9 @@ class BNNActor(nn.Module):
         beforehand, for passes that take no gradient while the weights stay as they are."""
         mu_sigmas = iter(posterior or [])
         for k, layer in enumerate(self.layers):
-            x = layer(x, num_draws, next(mu_sigmas, None)) if isinstance(layer, BayesianLinear) else layer(x)
+            # `.forward`, not the call: no hooks are set, and nn.Module's per-call dispatch costs a
+            # rollout step, on one observation, as much as the arithmetic
+            x = layer.forward(x, num_draws, next(mu_sigmas, None)) if isinstance(layer, BayesianLinear) else layer.forward(x)
             if k < len(self.layers) - 1:
                 x = torch.tanh(x)
         return x
@@ -766,14 +768,29 @@ class BNNActor(nn.Module):
                 layer.noise = None
 
 
-def mlp_forward(net: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
-    """`net(x)` for a Linear-Tanh-Linear-Tanh-Linear Sequential, its layers called as functions: the same
-    numbers without nn.Module's per-call dispatch, which on one observation costs as much as the
+@torch.no_grad()
+def linear_layers(net: nn.Sequential) -> list:
+    """The (bias, transposed weight) of each Linear of a Linear-Tanh-Linear-Tanh-Linear Sequential, for
+    `mlp_forward`. A rollout takes them once, as the weights change only at an update: a parameter's
+    transpose taken at every step costs more than the product on one observation."""
+    return [(layer.bias, layer.weight.t()) for layer in net[::2]]
+
+
+def mlp_forward(layers: list, x: torch.Tensor) -> torch.Tensor:
+    """`net(x)` from `linear_layers(net)`, by the products F.linear makes (addmm with the transposed weight):
+    the same numbers without nn.Module's per-call dispatch, which on one observation costs as much as the
     arithmetic."""
-    first, _, second, _, last = net
-    x = torch.tanh(F.linear(x, first.weight, first.bias))
-    x = torch.tanh(F.linear(x, second.weight, second.bias))
-    return F.linear(x, last.weight, last.bias)
+    (bias1, weight1), (bias2, weight2), (bias3, weight3) = layers
+    x = torch.tanh(torch.addmm(bias1, x, weight1))
+    x = torch.tanh(torch.addmm(bias2, x, weight2))
+    return torch.addmm(bias3, x, weight3)
+
+
+def draw_normal(mean: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
+    """`torch.normal(mean, std)`: the same draw from the same random stream (standard normals, scaled, then
+    shifted, as torch computes it), without its check that std >= 0, which costs a rollout step as much as
+    the draw."""
+    return torch.randn_like(mean).mul_(std).add_(mean)
 
 
 class Agent(nn.Module):
@@ -831,19 +848,25 @@ class Agent(nn.Module):
         return Categorical(logits=out)
 
     @torch.no_grad()
-    def act(self, x, posterior=None):
+    def acting_weights(self):
+        """What `act` reads, taken once a rollout: the actor's `posterior()` and the critic's `linear_layers`."""
+        return self.actor.posterior(), linear_layers(self.critic)
+
+    @torch.no_grad()
+    def act(self, x, weights):
         """A rollout step's action from the mixture policy, theta ~ q then a ~ varpi(.|s; theta), and V(s). One
         draw serves the batch; each row's action is still a draw from pi(.|s). The log-probability of the
         mixture is not the drawn varpi's: `mixture_log_prob` estimates it. The action is the one
         `distribution(x).sample()[0]` draws, from the same random stream, without building a distribution
-        object, which costs more than the network at every step. `posterior`: the actor's `posterior()`."""
-        out = self.actor(x, 1, posterior)[0]
+        object, which costs more than the network at every step. `weights`: `acting_weights()`."""
+        posterior, critic = weights
+        out = self.actor.forward(x, 1, posterior)[0]  # `.forward`: see BNNActor.forward
         if self.continuous:
             mean = torch.tanh(out) if self.tanh_mean else out
             std = self.action_std if self.fixed_action_std else self.actor_logstd.exp()
-            return torch.normal(mean, std.expand_as(mean)), mlp_forward(self.critic, x)
+            return draw_normal(mean, std.expand_as(mean)), mlp_forward(critic, x)
         probs = (out - out.logsumexp(-1, keepdim=True)).softmax(-1)
-        return torch.multinomial(probs, 1, True).view(-1), mlp_forward(self.critic, x)
+        return torch.multinomial(probs, 1, True).view(-1), mlp_forward(critic, x)
 
     def draw_log_probs(self, x, action, num_draws):
         """log varpi(a|s; theta_i) and the entropy of varpi(.|s; theta_i), each [num_draws, B]."""
@@ -1308,10 +1331,10 @@ def evaluate(agent: Agent, args: Args, episodes: int, device, variant: Optional[
     envs = make_vec_env(args, "eval", seed, 1, variant, train=False)
     obs, _ = envs.reset(seed=seed)
     returns = []
-    posterior = agent.actor.posterior()
+    acting = agent.acting_weights()
     while len(returns) < episodes:
         check_stop()
-        action, _ = agent.act(agent.obs_normalizer(torch.tensor(obs, device=device)), posterior)
+        action, _ = agent.act(agent.obs_normalizer(torch.tensor(obs, device=device)), acting)
         obs, _, _, _, infos = envs.step(action.cpu().numpy())
         if "final_info" in infos and "episode" in infos["final_info"]:
             returns += [float(r) for r in infos["final_info"]["episode"]["r"][infos["final_info"]["_episode"]]]
@@ -1479,14 +1502,14 @@ def main(args: Args):
 
             # Rollout
             final_values.zero_()  # only a truncated step sets its own below
-            posterior = agent.actor.posterior()  # the actor's weights stay as they are until the update
+            acting = agent.acting_weights()  # the weights stay as they are until the update
             for step in range(T):
                 check_stop()
                 global_step += E
                 agent.obs_normalizer.update(next_obs_raw)
                 next_obs = agent.obs_normalizer(next_obs_raw)
                 obs[step] = next_obs
-                action, value = agent.act(next_obs, posterior)
+                action, value = agent.act(next_obs, acting)
                 values[step] = value.flatten()
                 actions[step] = action
 

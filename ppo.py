@@ -25,7 +25,6 @@ import mujoco
 import numpy as np
 import torch
 import torch.nn as nn
-import torch.nn.functional as F
 import torch.optim as optim
 import tyro
 from gymnasium.envs.classic_control.cartpole import CartPoleEnv
@@ -598,14 +597,29 @@ class ObsNormalizer(nn.Module):
         return torch.clamp(x, -self.clip, self.clip).to(torch.float32)
 
 
-def mlp_forward(net: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
-    """`net(x)` for a Linear-Tanh-Linear-Tanh-Linear Sequential, its layers called as functions: the same
-    numbers without nn.Module's per-call dispatch, which on one observation costs as much as the
+@torch.no_grad()
+def linear_layers(net: nn.Sequential) -> list:
+    """The (bias, transposed weight) of each Linear of a Linear-Tanh-Linear-Tanh-Linear Sequential, for
+    `mlp_forward`. A rollout takes them once, as the weights change only at an update: a parameter's
+    transpose taken at every step costs more than the product on one observation."""
+    return [(layer.bias, layer.weight.t()) for layer in net[::2]]
+
+
+def mlp_forward(layers: list, x: torch.Tensor) -> torch.Tensor:
+    """`net(x)` from `linear_layers(net)`, by the products F.linear makes (addmm with the transposed weight):
+    the same numbers without nn.Module's per-call dispatch, which on one observation costs as much as the
     arithmetic."""
-    first, _, second, _, last = net
-    x = torch.tanh(F.linear(x, first.weight, first.bias))
-    x = torch.tanh(F.linear(x, second.weight, second.bias))
-    return F.linear(x, last.weight, last.bias)
+    (bias1, weight1), (bias2, weight2), (bias3, weight3) = layers
+    x = torch.tanh(torch.addmm(bias1, x, weight1))
+    x = torch.tanh(torch.addmm(bias2, x, weight2))
+    return torch.addmm(bias3, x, weight3)
+
+
+def draw_normal(mean: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
+    """`torch.normal(mean, std)`: the same draw from the same random stream (standard normals, scaled, then
+    shifted, as torch computes it), without its check that std >= 0, which costs a rollout step as much as
+    the draw."""
+    return torch.randn_like(mean).mul_(std).add_(mean)
 
 
 class Agent(nn.Module):
@@ -663,20 +677,26 @@ class Agent(nn.Module):
         return Categorical(logits=out)
 
     @torch.no_grad()
-    def act(self, x):
+    def acting_weights(self):
+        """What `act` reads, taken once a rollout: the actor's and the critic's `linear_layers`."""
+        return linear_layers(self.actor), linear_layers(self.critic)
+
+    @torch.no_grad()
+    def act(self, x, weights):
         """A rollout step's action, its log-probability and V(s): the numbers `distribution` gives (the same
         draw from the same random stream, torch.distributions' own formulas) without building a
-        distribution object, which costs more than the network at every step."""
-        out = mlp_forward(self.actor, x)
+        distribution object, which costs more than the network at every step. `weights`: `acting_weights()`."""
+        actor, critic = weights
+        out = mlp_forward(actor, x)
         if self.continuous:
             mean = torch.tanh(out) if self.tanh_mean else out
             std = (self.action_std if self.fixed_action_std else self.actor_logstd.exp()).expand_as(mean)
-            action = torch.normal(mean, std)
+            action = draw_normal(mean, std)
             logprob = -((action - mean) ** 2) / (2 * std**2) - std.log() - math.log(math.sqrt(2 * math.pi))
-            return action, logprob.sum(-1), mlp_forward(self.critic, x)
+            return action, logprob.sum(-1), mlp_forward(critic, x)
         logits = out - out.logsumexp(-1, keepdim=True)
         action = torch.multinomial(logits.softmax(-1), 1, True).view(-1)
-        return action, logits.gather(-1, action.unsqueeze(-1)).squeeze(-1), mlp_forward(self.critic, x)
+        return action, logits.gather(-1, action.unsqueeze(-1)).squeeze(-1), mlp_forward(critic, x)
 
     def get_action_and_value(self, x, action=None):
         dist = self.distribution(x)
@@ -971,9 +991,10 @@ def evaluate(agent: Agent, args: Args, episodes: int, device, variant: Optional[
     envs = make_vec_env(args, "eval", seed, 1, variant, train=False)
     obs, _ = envs.reset(seed=seed)
     returns = []
+    acting = agent.acting_weights()
     while len(returns) < episodes:
         check_stop()
-        action, _, _ = agent.act(agent.obs_normalizer(torch.tensor(obs, device=device)))
+        action, _, _ = agent.act(agent.obs_normalizer(torch.tensor(obs, device=device)), acting)
         obs, _, _, _, infos = envs.step(action.cpu().numpy())
         if "final_info" in infos and "episode" in infos["final_info"]:
             returns += [float(r) for r in infos["final_info"]["episode"]["r"][infos["final_info"]["_episode"]]]
@@ -1137,13 +1158,14 @@ def main(args: Args):
 
             # Rollout
             final_values.zero_()  # only a truncated step sets its own below
+            acting = agent.acting_weights()  # the weights stay as they are until the update
             for step in range(T):
                 check_stop()
                 global_step += E
                 agent.obs_normalizer.update(next_obs_raw)
                 next_obs = agent.obs_normalizer(next_obs_raw)
                 obs[step] = next_obs
-                action, logprob, value = agent.act(next_obs)
+                action, logprob, value = agent.act(next_obs, acting)
                 values[step] = value.flatten()
                 actions[step] = action
                 logprobs[step] = logprob

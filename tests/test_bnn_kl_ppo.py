@@ -197,21 +197,31 @@ def test_acting_draws_fresh_weights_every_call():
     assert bnn_kl_ppo.function_spread(agent, obs, 10) > 0.1
 
 
-def test_a_rollouts_posterior_computed_once_gives_the_functions_a_fresh_one_gives():
+@pytest.mark.parametrize("env_id, bnn_layers", [("CartPole-v1", 3), ("Hopper-v4", 2)])
+def test_acting_weights_taken_once_give_the_action_a_fresh_draw_and_the_critic_give(env_id, bnn_layers):
     torch.manual_seed(0)
-    agent, obs_dim, _ = bnn_agent("Hopper-v4", bnn_layers=2, sigma_init=0.5)
+    agent, obs_dim, _ = bnn_agent(env_id, bnn_layers=bnn_layers, sigma_init=0.5)
     with torch.no_grad():
         for layer in agent.actor.bayesian_layers():  # sigma differing by weight, as after training
             layer.weight_rho.add_(torch.randn_like(layer.weight_rho))
-    obs = torch.randn(4, obs_dim)
-    posterior = agent.actor.posterior()
+        if agent.continuous:  # a std away from 1, so that a std mixed up with its log shows
+            agent.actor_logstd.fill_(-0.7)
+    obs = torch.randn(5, obs_dim)
+    acting = agent.acting_weights()
     torch.manual_seed(1)
-    fresh = agent.act(obs)[0]
+    function = agent.actor.forward(obs, 1, acting[0])  # what act draws its action from, before the sampling
     torch.manual_seed(1)
-    assert torch.equal(agent.act(obs, posterior)[0], fresh)
+    assert torch.equal(function, agent.actor(obs, 1))
+    torch.manual_seed(1)
+    action, value = agent.act(obs, acting)
+    torch.manual_seed(1)
+    with torch.no_grad():
+        assert torch.equal(action, agent.distribution(obs, 1).sample()[0])
+        assert torch.equal(value, agent.critic(obs))
     # it holds sigma = softplus(rho) with no graph behind it, so the rollout keeps none alive
+    posterior, _ = acting
     sigmas = [sigma for layer in posterior for _, sigma in layer]
-    assert len(sigmas) == 4 and not any(sigma.requires_grad for sigma in sigmas)
+    assert len(sigmas) == 2 * bnn_layers and not any(sigma.requires_grad for sigma in sigmas)
     first = agent.actor.bayesian_layers()[0]
     assert torch.equal(sigmas[0], torch.nn.functional.softplus(first.weight_rho))
 

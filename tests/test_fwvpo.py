@@ -254,7 +254,7 @@ def test_rho_gets_a_gradient_from_the_surrogate_alone(fw, ratio):
     n = 64
     obs = torch.randn(n, OBS_DIM)
     with torch.no_grad():
-        actions = agent.act(obs)[0]
+        actions = agent.act(obs, agent.acting_weights())[0]
         logprobs = fw.mixture_log_prob(agent, obs, actions, 10) - 0.1 * torch.rand(n)
     _, terms, _ = fw.ppo_loss(agent, obs, actions, logprobs, torch.randn(n), torch.randn(n), torch.randn(n), args, old)
     for g in torch.autograd.grad(terms["policy_loss"], agent.actor.sigma_parameters()):

@@ -182,6 +182,40 @@ def test_env_without_paper_variants_says_so(tmp_path, monkeypatch, capsys):
 
 
 # ------------------------------------------------------------------------------------------------
+# Acting
+# ------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "env_id, head",
+    [("CartPole-v1", {}), ("Hopper-v4", {}), ("Hopper-v4", dict(tanh_mean=True, fixed_action_std=True))],
+)
+def test_act_gives_the_action_log_probability_and_value_the_distribution_and_critic_give(env_id, head):
+    env = gym.make(env_id)
+    torch.manual_seed(0)
+    agent = ppo.Agent(env.observation_space.shape[0], env.action_space, False, **head)
+    with torch.no_grad():  # a std away from 1, so that a std mixed up with its log shows
+        if hasattr(agent, "actor_logstd"):
+            agent.actor_logstd.fill_(-0.7)
+    obs = torch.randn(5, env.observation_space.shape[0])
+    torch.manual_seed(1)
+    action, logprob, value = agent.act(obs, agent.acting_weights())
+    torch.manual_seed(1)
+    with torch.no_grad():
+        expected_action, expected_logprob, _, expected_value = agent.get_action_and_value(obs)
+    assert torch.equal(action, expected_action)
+    assert torch.equal(logprob, expected_logprob)
+    assert torch.equal(value, expected_value)
+
+
+@pytest.mark.parametrize("shape", [(1, 3), (4, 17)])
+def test_draw_normal_is_torch_normal_from_the_same_random_stream(shape):
+    mean, std = torch.randn(shape), torch.rand(shape[-1]).expand(shape)
+    torch.manual_seed(2)
+    expected = torch.normal(mean, std)
+    torch.manual_seed(2)
+    assert torch.equal(ppo.draw_normal(mean, std), expected)
+
+
+# ------------------------------------------------------------------------------------------------
 # GAE
 # ------------------------------------------------------------------------------------------------
 def test_gae_matches_hand_computation_with_truncation_bootstrap():

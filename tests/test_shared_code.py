@@ -25,6 +25,7 @@ SHARED = {
             "GaussianObsNoise",
             "FiniteObservations",
             "layer_init",
+            "linear_layers",
             "mlp_forward",
             "ObsNormalizer",
             "compute_gae",
@@ -98,6 +99,7 @@ SHARED = {
     **{name: [*BOTH, DISCRETE] for name in ("CartPoleVariant", "make_base_env")},
     **{name: [*BOTH, CONTINUOUS] for name in ("action_std_at", "make_env", "make_vec_env", "model_head")},
     "mixture_log_prob": BNN,
+    "draw_normal": [*BOTH, CONTINUOUS],
 }
 
 
