@@ -624,9 +624,13 @@ class ObsNormalizer(nn.Module):
         x = x.to(torch.float64)
         count, n = self.count.item(), x.shape[0]
         total = count + n
-        delta = x.mean(0) - self.mean
+        # One env's batch is one row: its mean is the row and its variance exactly 0, so the two reductions
+        # are skipped for the same numbers
+        delta = (x[0] if n == 1 else x.mean(0)) - self.mean
         self.mean.add_(delta, alpha=n / total)
-        self.var.mul_(count / total).add_(x.var(0, unbiased=False), alpha=n / total)
+        self.var.mul_(count / total)
+        if n > 1:
+            self.var.add_(x.var(0, unbiased=False), alpha=n / total)
         self.var.add_(delta.square(), alpha=count * n / total**2)
         self.count.fill_(total)
 
