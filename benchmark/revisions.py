@@ -1,7 +1,7 @@
 """A training script's cost before and after a change: the script of another checkout (`--before`,
 e.g. `git worktree add ../before HEAD~1`) and this one's run in turn in one process, `--rounds`
-times, and each is timed in the main thread's CPU seconds, so that other processes on a shared
-machine move neither. Prints the medians and their ratio.
+times in alternating order, and each is timed in the main thread's CPU seconds, so that other
+processes on a shared machine move neither. Prints the medians, their ratio and each round's ratio.
 
     git worktree add ../before HEAD~1
     python benchmark/revisions.py --before ../before --script ppo.py --env-id Hopper-v4 --steps 10240
@@ -64,8 +64,10 @@ def main():
     torch.optim.Adam([torch.zeros(1, requires_grad=True)])
     os.chdir(tempfile.mkdtemp())  # the runs' logs go to a scratch folder
     seconds = {name: [] for name in modules}
-    for _ in range(opts.rounds):
-        for name, module in modules.items():
+    for round_ in range(opts.rounds):
+        # the order alternates, so that a drift of the machine's speed within a round favours neither
+        for name in ("before", "after") if round_ % 2 == 0 else ("after", "before"):
+            module = modules[name]
             flags = ["--env-id", opts.env_id, "--total-timesteps", str(opts.steps), "--eval-episodes", "0"]
             args = tyro.cli(module.Args, args=[*flags, "--checkpoint-every", "0", "--exp-name", name, *extra])
             start = time.thread_time()
@@ -73,10 +75,12 @@ def main():
                 module.main(args)
             seconds[name].append(time.thread_time() - start)
     before, after = (statistics.median(seconds[name]) for name in modules)
+    ratios = [a / b for a, b in zip(seconds["after"], seconds["before"])]
     print(
         f"{opts.script} on {opts.env_id}, {opts.steps} steps, flags {extra or 'none'}, medians of {opts.rounds} rounds, "
         f"main-thread CPU: before {before:.2f} s ({opts.steps / before:.0f} SPS), after {after:.2f} s "
-        f"({opts.steps / after:.0f} SPS); after / before {after / before:.3f}"
+        f"({opts.steps / after:.0f} SPS); after / before {after / before:.3f}; each round's after / before "
+        f"{', '.join(f'{r:.3f}' for r in ratios)} (median {statistics.median(ratios):.3f})"
     )
 
 
