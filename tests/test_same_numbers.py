@@ -1,11 +1,24 @@
 """A change made for speed must not change a number the algorithm computes: each script trains a
 few tiny iterations under each base, and its final weights and logged losses must equal those
-recorded in tests/same_numbers.json (to float32 rounding noise, so that a machine whose kernels
-sum in another order still passes; a changed algorithm moves them by orders of magnitude more).
+recorded in tests/same_numbers.json, to a tolerance that holds on any x86-64 CPU.
+
+Another CPU rounds in another order (ATen's vector kernels by ATEN_CPU_CAPABILITY, MKL's by the
+CPU and MKL_ENABLE_INSTRUCTIONS, a reduction split over OMP threads), so the same seed is not the
+same run bit for bit there. The tolerances below are about ten times the largest difference
+measured between every pair of ATEN_CPU_CAPABILITY=default/avx2, MKL_ENABLE_INSTRUCTIONS=SSE4_2
+or not, OMP_NUM_THREADS=1/2 (`python tests/test_same_numbers.py --spread A.pt B.pt ...` prints it
+from files `--dump` wrote), and far below what a dropped term or a flipped sign moves. Each is
+relative to its quantity's own scale: a weight's to its tensor's root mean square, a loss's to the
+largest magnitude of its series, since diagnostics such as approx_kl are differences of nearly
+equal numbers. Under `--base cleanrl` the tiny runs take 4 minibatches: Hopper's 32 minibatches of
+4 samples, each with FWVPO's critic steps, turn a rounding difference into another run.
 
 After a change that is meant to change the numbers, record them again and say so in the commit:
 
     OMP_NUM_THREADS=1 python tests/test_same_numbers.py --write
+
+A refactor must leave the numbers identical, bit for bit, on the machine it runs on: there compare
+the checkouts themselves, `python benchmark/same_numbers.py --before ../before`.
 
 And a speed-up a user with more cores reaches for, several envs (`--num-envs`), must keep working.
 """
@@ -28,6 +41,10 @@ TINY = dict(total_timesteps=256, num_steps=128, update_epochs=2, eval_episodes=0
 BNN_TINY = dict(num_function_samples=3)
 FBNN_TINY = dict(num_function_samples=3, measurement_max=64)
 FWVPO_TINY = dict(num_function_samples=3, measurement_size=8, pool_size=64, critic_steps=2)
+CLEANRL_TINY = dict(num_minibatches=4)
+# Measured spread (the --spread of the configurations in the docstring) and the tolerances taken.
+WEIGHT_TOL = 1e-4
+LOSS_TOL = 1e-2
 CASES = [
     (script, env_id, base)
     for script, envs in (
@@ -45,13 +62,13 @@ LOGGED = ("losses/",)
 
 
 def summary(script: str, env_id: str, base: str) -> dict:
-    """Each final weight tensor as (sum, sum of squares, first values) and each logged loss series."""
+    """Each final weight tensor as (sum, sum of squares, first values, size) and each logged loss series."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     sys.path.insert(0, str(ROOT))
     module = __import__(script)
     own = {"ppo": {}, "bnn_kl_ppo": BNN_TINY, "fbnn_kl_ppo": FBNN_TINY}.get(script, FWVPO_TINY)
-    flags = dict(TINY, **own)
+    flags = dict(TINY, **own, **(CLEANRL_TINY if base == "cleanrl" else {}))
     with tempfile.TemporaryDirectory() as tmp, chdir(tmp):
         module.main(module.Args(env_id=env_id, base=base, exp_name="same", **flags))
         (model,) = glob.glob(f"runs/*/{script}.model")
@@ -60,37 +77,64 @@ def summary(script: str, env_id: str, base: str) -> dict:
         acc.Reload()
         losses = {tag: [e.value for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"] if tag.startswith(LOGGED)}
     tensors = {
-        name: [t.double().sum().item(), t.double().square().sum().item(), t.flatten()[:4].double().tolist()]
+        name: [t.double().sum().item(), t.double().square().sum().item(), t.flatten()[:4].double().tolist(), t.numel()]
         for name, t in weights.items()
         if t.is_floating_point()
     }
     return dict(weights=tensors, losses=losses)
 
 
-def _close(a, b):
-    return abs(a - b) <= 1e-6 + 1e-5 * abs(b)
+def differences(now: dict, recorded: dict) -> dict:
+    """Each compared quantity's difference from the recorded one, in units of its own scale."""
+    assert now["weights"].keys() == recorded["weights"].keys()
+    assert now["losses"].keys() == recorded["losses"].keys()
+    out = {}
+    for name, (s, sq, first, numel) in recorded["weights"].items():
+        ns, nsq, nfirst, _ = now["weights"][name]
+        norm = max(math.sqrt(sq), 1e-12)
+        out[f"{name} sum"] = abs(ns - s) / norm
+        out[f"{name} sum of squares"] = abs(nsq - sq) / norm**2
+        out[f"{name} first values"] = max((abs(a - b) for a, b in zip(nfirst, first)), default=0.0) / (norm / math.sqrt(numel))
+    for tag, values in recorded["losses"].items():
+        assert len(now["losses"][tag]) == len(values), tag
+        scale = max(max(map(abs, values)), 1e-12)
+        out[tag] = max(abs(a - b) for a, b in zip(now["losses"][tag], values)) / scale
+    return out
 
 
 @pytest.mark.parametrize("script, env_id, base", CASES)
 def test_weights_and_losses_are_the_recorded_ones(script, env_id, base):
     recorded = json.loads(RECORD.read_text())[f"{script} {env_id} {base}"]
-    now = summary(script, env_id, base)
-    assert now["weights"].keys() == recorded["weights"].keys()
-    for name, (s, sq, first) in recorded["weights"].items():
-        ns, nsq, nfirst = now["weights"][name]
-        assert _close(ns, s) and _close(nsq, sq) and all(map(_close, nfirst, first)), name
-    assert now["losses"].keys() == recorded["losses"].keys()
-    for tag, values in recorded["losses"].items():
-        assert len(now["losses"][tag]) == len(values) and all(map(_close, now["losses"][tag], values)), tag
+    diff = differences(summary(script, env_id, base), recorded)
+    off = {k: f"{v:.1e}" for k, v in diff.items() if v > (LOSS_TOL if k.startswith(LOGGED) else WEIGHT_TOL)}
+    assert not off, f"differ from tests/same_numbers.json beyond the cross-CPU tolerance: {off}"
 
 
 if __name__ == "__main__":
-    if sys.argv[1:] != ["--write"]:
+    if sys.argv[1:2] == ["--write"] and len(sys.argv) == 2:
+        torch.set_num_threads(1)
+        record = {f"{s} {e} {b}": summary(s, e, b) for s, e, b in CASES}
+        RECORD.write_text(json.dumps(record, indent=1) + "\n")
+        print(f"wrote {RECORD} ({len(record)} runs)")
+    elif sys.argv[1:2] == ["--dump"] and len(sys.argv) == 3:
+        record = {f"{s} {e} {b}": summary(s, e, b) for s, e, b in CASES}
+        Path(sys.argv[2]).write_text(json.dumps(record) + "\n")
+    elif sys.argv[1:2] == ["--spread"] and len(sys.argv) >= 4:
+        dumps = [json.loads(Path(f).read_text()) for f in sys.argv[2:]]
+        for case in dumps[0]:
+            worst_w = worst_l = 0.0
+            for i, a in enumerate(dumps):
+                for b in dumps[i + 1 :]:
+                    for k, v in differences(a[case], b[case]).items():
+                        if k.startswith(LOGGED):
+                            worst_l = max(worst_l, v)
+                        else:
+                            worst_w = max(worst_w, v)
+            print(
+                f"{case:40s} weights {worst_w:.1e} (tolerance {WEIGHT_TOL:.0e})  losses {worst_l:.1e} (tolerance {LOSS_TOL:.0e})"
+            )
+    else:
         raise SystemExit(__doc__)
-    torch.set_num_threads(1)
-    record = {f"{s} {e} {b}": summary(s, e, b) for s, e, b in CASES}
-    RECORD.write_text(json.dumps(record, indent=1) + "\n")
-    print(f"wrote {RECORD} ({len(record)} runs)")
 
 
 @pytest.mark.parametrize(

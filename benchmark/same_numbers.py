@@ -1,0 +1,98 @@
+"""Bit for bit: does this checkout compute exactly what another checkout computes, on this machine?
+
+    python benchmark/same_numbers.py --before ../before            # every script x env x base of the test
+    python benchmark/same_numbers.py --before ../before --cases ppo fwvpo_ppo
+
+Each case of tests/test_same_numbers.py (a few tiny iterations of one script on one env under one base,
+with the flags that test gives) is trained once with each checkout's scripts, in a process of its own,
+and every final weight tensor, every logged scalar series (SPS and the wall-clock-dependent ones left
+out) and the files each run writes are compared exactly. A refactor must leave all of them identical.
+tests/test_same_numbers.py compares against recorded values to a tolerance, since another CPU rounds
+in another order; here both sides run on one machine, so nothing short of equality passes.
+"""
+
+import argparse
+import glob
+import hashlib
+import io
+import json
+import os
+import subprocess
+import sys
+import tempfile
+from contextlib import chdir, redirect_stdout
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+# Scalars that measure the machine, not the algorithm.
+CLOCK_TAGS = ("charts/SPS",)
+
+
+def fingerprint(root: str, case: str) -> dict:
+    """Hashes of one case's final weights and logged scalars, trained with the scripts of `root`."""
+    sys.path.insert(0, os.path.join(ROOT, "tests"))
+    import test_same_numbers as t  # the flags of this checkout's test, the same for both sides
+    import torch
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    sys.path.insert(0, root)
+    script, env_id, base = case.split()
+    module = __import__(script)
+    own = {"ppo": {}, "bnn_kl_ppo": t.BNN_TINY, "fbnn_kl_ppo": t.FBNN_TINY}.get(script, t.FWVPO_TINY)
+    flags = dict(t.TINY, **own, **(t.CLEANRL_TINY if base == "cleanrl" else {}))
+    with tempfile.TemporaryDirectory() as tmp, chdir(tmp), redirect_stdout(io.StringIO()):
+        module.main(module.Args(env_id=env_id, base=base, exp_name="same", **flags))
+        (model,) = glob.glob(f"runs/*/{script}.model")
+        run_dir = os.path.dirname(model)
+        weights = torch.load(model, weights_only=True)["model"]
+        acc = EventAccumulator(run_dir, size_guidance={"scalars": 0})
+        acc.Reload()
+        scalars = {
+            tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"] if tag not in CLOCK_TAGS
+        }
+        files = sorted(os.path.relpath(p, run_dir) for p in glob.glob(os.path.join(run_dir, "**"), recursive=True))
+    files = [f for f in files if not f.startswith("events.out")]
+    digest = {name: hashlib.sha256(w.cpu().contiguous().numpy().tobytes()).hexdigest() for name, w in weights.items()}
+    return dict(weights=digest, scalars=scalars, files=files)
+
+
+def run_case(root: str, case: str) -> dict:
+    out = subprocess.run(
+        [sys.executable, __file__, "--fingerprint", root, case],
+        capture_output=True,
+        text=True,
+        env=dict(os.environ, OMP_NUM_THREADS=os.environ.get("OMP_NUM_THREADS", "1")),
+    )
+    if out.returncode != 0:
+        raise SystemExit(f"error: {case} failed in {root}:\n{out.stderr[-2000:]}")
+    return json.loads(out.stdout.splitlines()[-1])
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--before", help="the other checkout's root")
+    parser.add_argument("--cases", nargs="+", default=None, help="only these scripts (by name without .py)")
+    parser.add_argument("--fingerprint", nargs=2, metavar=("ROOT", "CASE"), help=argparse.SUPPRESS)
+    opts = parser.parse_args()
+    if opts.fingerprint:
+        print(json.dumps(fingerprint(*opts.fingerprint)))
+        return
+    if opts.before is None or not os.path.isdir(opts.before):
+        raise SystemExit("error: give --before DIR, a checkout of the code to compare with")
+    sys.path.insert(0, os.path.join(ROOT, "tests"))
+    import test_same_numbers as t
+
+    cases = [f"{s} {e} {b}" for s, e, b in t.CASES if opts.cases is None or s in opts.cases]
+    differing = []
+    for case in cases:
+        before, after = run_case(os.path.abspath(opts.before), case), run_case(ROOT, case)
+        what = [k for k in ("weights", "scalars", "files") if before[k] != after[k]]
+        print(f"{case:40s} {'identical' if not what else 'DIFFERENT: ' + ', '.join(what)}", flush=True)
+        if what:
+            differing.append(case)
+    print(f"{len(cases) - len(differing)} of {len(cases)} cases identical bit for bit")
+    if differing:
+        raise SystemExit(1)
+
+
+if __name__ == "__main__":
+    main()
