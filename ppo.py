@@ -8,29 +8,25 @@ script's algorithm and nothing else.
     python ppo.py --env-id Hopper-v4 --load-model runs/<run>/ppo.model --eval-variants
 """
 
-import copy
-import itertools
-import json
 import math
-import os
-import random
-import signal
 import time
-import warnings
 from dataclasses import asdict, dataclass
 from typing import Annotated, Literal, Optional
 
 import gymnasium as gym
-import mujoco
 import numpy as np
 import torch
 import torch.nn as nn
 import torch.optim as optim
 import tyro
-from gymnasium.envs.classic_control.cartpole import CartPoleEnv
 from torch.distributions.categorical import Categorical
 from torch.distributions.normal import Normal
-from torch.utils.tensorboard import SummaryWriter
+
+from fwvpo_utils import flags
+from fwvpo_utils.checkpoints import env_state, restore_env_state, restore_rng_state, rng_state, save_checkpoint
+from fwvpo_utils.envs import FiniteObservations, GaussianObsNoise, make_base_env
+from fwvpo_utils.flags import obs_noise_variances
+from fwvpo_utils.runs import check_stop, cli, evaluate_all, start_run
 
 SCRIPT = "ppo"
 
@@ -148,353 +144,16 @@ class Args:
     """if toggled, also evaluate on each of the paper's environment variants (appendix G.3)"""
 
 
-FAMILY_DEFAULTS = {
-    # The paper's Table 2 (classic control).
-    "classic": dict(
-        total_timesteps=500_000,
-        learning_rate_critic=1e-3,
-        update_epochs=80,
-        norm_obs=False,
-    ),
-    # The paper's Table 3 (MuJoCo).
-    "mujoco": dict(
-        total_timesteps=1_000_000,
-        learning_rate_critic=3e-4,
-        update_epochs=10,
-        norm_obs=True,
-    ),
-}
-
-# The two PPO bases, by env family: the value of every PPO flag left at `None` (a flag given wins).
-BASE_DEFAULTS = {
-    # Barhate's PPO-PyTorch, the paper's base (appendix G.1), with the paper's Tables 2 and 3. Table 3's
-    # "update every 5 episodes" of at most 2048 steps is Barhate's interval of 5 x the longest episode.
-    "paper": {
-        "classic": dict(
-            num_steps=2000,
-            anneal_lr=False,
-            adam_eps=1e-8,
-            advantage="mc",
-            norm_returns=True,
-            bootstrap_truncation=False,
-            num_minibatches=1,
-            norm_adv=False,
-            clip_vloss=False,
-            ent_coef=0.01,
-            vf_coef=1.0,
-            max_grad_norm=0.0,
-            orthogonal_init=False,
-            norm_obs=False,
-            norm_reward=False,
-        ),
-        "mujoco": dict(
-            num_steps=10240,
-            anneal_lr=False,
-            adam_eps=1e-8,
-            advantage="mc",
-            norm_returns=True,
-            bootstrap_truncation=False,
-            num_minibatches=1,
-            norm_adv=False,
-            clip_vloss=False,
-            ent_coef=0.01,
-            vf_coef=1.0,
-            max_grad_norm=0.0,
-            orthogonal_init=False,
-            norm_obs=False,
-            norm_reward=False,
-            clip_action=False,
-            tanh_mean=True,
-            fixed_action_std=True,
-        ),
-    },
-    # CleanRL's ppo.py and ppo_continuous_action.py.
-    "cleanrl": {
-        "classic": dict(
-            num_steps=2000,
-            anneal_lr=True,
-            adam_eps=1e-5,
-            advantage="gae",
-            norm_returns=False,
-            bootstrap_truncation=True,
-            num_minibatches=4,
-            norm_adv=True,
-            clip_vloss=True,
-            ent_coef=0.01,
-            vf_coef=0.5,
-            max_grad_norm=0.5,
-            orthogonal_init=True,
-            norm_obs=False,
-            norm_reward=False,
-        ),
-        "mujoco": dict(
-            num_steps=2048,
-            anneal_lr=True,
-            adam_eps=1e-5,
-            advantage="gae",
-            norm_returns=False,
-            bootstrap_truncation=True,
-            num_minibatches=32,
-            norm_adv=True,
-            clip_vloss=True,
-            ent_coef=0.0,
-            vf_coef=0.5,
-            max_grad_norm=0.5,
-            orthogonal_init=True,
-            norm_obs=True,
-            norm_reward=True,
-            clip_action=True,
-            tanh_mean=False,
-            fixed_action_std=False,
-        ),
-    },
-}
-
-# Diagonal noise covariances of the paper's appendix G.2, by env family.
-PAPER_OBS_NOISE = {
-    "CartPole": [1.0, 1.0, 1.0, 1.0],
-    "Acrobot": [0.5, 0.5, 0.5, 0.5, 10.0, 15.0],
-    "Hopper": 0.1,
-    "Walker2d": 0.1,
-    "Humanoid": 0.1,
-    "HalfCheetah": 2.0,
-}
-
-
-def env_family(env_id: str) -> str:
-    return env_id.split("/")[-1].split("-")[0]
-
-
-def newer_env_version(env_id: str) -> Optional[str]:
-    """The id of the newest registered version of this env, if it is newer than env_id."""
-    spec = gym.spec(env_id)
-    versions = [s for s in gym.registry.values() if (s.namespace, s.name) == (spec.namespace, spec.name) and s.version]
-    newest = max(versions, key=lambda s: s.version, default=spec)
-    return newest.id if spec.version is not None and newest.version > spec.version else None
-
-
-def resolve_base(args: Args, family: str):
-    """Fill every `None` PPO flag from the base for this env's family and check the PPO flags."""
-    args.family = family
-    for name, value in BASE_DEFAULTS[args.base][family].items():
-        if getattr(args, name) is None:
-            setattr(args, name, value)
-    if family == "classic":
-        for name in ("clip_action", "tanh_mean", "fixed_action_std"):
-            if getattr(args, name) is not None:
-                raise SystemExit(
-                    f"error: --{name.replace('_', '-')} applies to continuous actions; {args.env_id} has discrete ones"
-                )
-    if args.norm_returns and args.advantage == "gae":
-        raise SystemExit("error: --norm-returns needs --advantage mc; GAE's returns are the critic's own targets")
-    if args.checkpoint_every < 0:
-        raise SystemExit(f"error: --checkpoint-every must be >= 0, got {args.checkpoint_every}")
-    if not 0 < args.adam_eps < 1:
-        raise SystemExit(f"error: --adam-eps must be in (0, 1), got {args.adam_eps}")
-    for name in ("ent_coef", "vf_coef", "max_grad_norm"):
-        if not 0 <= getattr(args, name) < math.inf:
-            raise SystemExit(f"error: --{name.replace('_', '-')} must be >= 0 and finite, got {getattr(args, name)}")
-
-
-def check_sizes_and_rates(args: Args):
-    """Bounds past which a flag is a typo, not an experiment: each gets a one-line error, not a crash,
-    an allocation failure or a run that silently diverges."""
-    if not 0 <= args.seed < 2**32:  # numpy's and the envs' seeds
-        raise SystemExit(f"error: --seed must be in [0, 2^32), got {args.seed}")
-    if args.num_threads > (os.cpu_count() or 1):
-        raise SystemExit(f"error: --num-threads {args.num_threads} is more than this machine's {os.cpu_count()} cores")
-    for name, most in (("total_timesteps", 10**10), ("num_envs", 1024), ("num_steps", 10**6), ("eval_episodes", 10**5)):
-        if getattr(args, name) > most:
-            raise SystemExit(f"error: --{name.replace('_', '-')} {getattr(args, name)} is past any sensible size ({most})")
-    for name in ("learning_rate_actor", "learning_rate_critic"):
-        if not 0 < getattr(args, name) <= 1:
-            raise SystemExit(f"error: --{name.replace('_', '-')} must be in (0, 1], got {getattr(args, name)}")
-    if not 0 < args.clip_coef <= 1:
-        raise SystemExit(f"error: --clip-coef must be in (0, 1], got {args.clip_coef}")
-    if args.target_kl is not None and not 0 < args.target_kl < math.inf:
-        raise SystemExit(f"error: --target-kl must be positive and finite, got {args.target_kl}")
-
-
 def resolve_args(args: Args) -> Args:
-    """Fill every `None` default from the env's family and check the input, before any training."""
-    if args.env_id not in gym.registry:
-        raise SystemExit(f"error: unknown env id '{args.env_id}' (see gymnasium.registry for the ids)")
-    try:
-        probe = gym.make(args.env_id)
-    except (ImportError, gym.error.Error) as e:  # registered, but its extra or its package is missing
-        raise SystemExit(f"error: {args.env_id} cannot be made here: {str(e).splitlines()[0]}")
-    obs_space, act_space = probe.observation_space, probe.action_space
-    probe.close()
-    if not (isinstance(obs_space, gym.spaces.Box) and len(obs_space.shape) == 1):
-        raise SystemExit(f"error: {args.env_id} has observation space {obs_space}; only a flat Box is supported")
-    if isinstance(act_space, gym.spaces.Box) and len(act_space.shape) == 1:
-        family = "mujoco"
-    elif isinstance(act_space, gym.spaces.Discrete):
-        family = "classic"
-    else:
-        raise SystemExit(f"error: {args.env_id} has action space {act_space}; only Discrete or a flat Box is supported")
-    resolve_base(args, family)
-    for name, value in FAMILY_DEFAULTS[family].items():
-        if getattr(args, name) is None:
-            setattr(args, name, value)
-
-    for name in ("total_timesteps", "num_envs", "num_steps", "num_minibatches", "update_epochs", "num_threads"):
-        if getattr(args, name) <= 0:
-            raise SystemExit(f"error: --{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
-    for name in ("learning_rate_actor", "learning_rate_critic", "clip_coef"):
-        if not getattr(args, name) > 0:
-            raise SystemExit(f"error: --{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
-    if not (0 < args.gamma <= 1 and 0 <= args.gae_lambda <= 1):
-        raise SystemExit(f"error: need 0 < gamma <= 1 and 0 <= gae-lambda <= 1, got {args.gamma}, {args.gae_lambda}")
-    if args.eval_episodes < 0:
-        raise SystemExit(f"error: --eval-episodes must be >= 0, got {args.eval_episodes}")
-    check_sizes_and_rates(args)
-    batch_size = args.num_envs * args.num_steps
-    if batch_size % args.num_minibatches != 0:
-        raise SystemExit(
-            f"error: a batch of {batch_size} steps (num-envs x num-steps) does not split into "
-            f"{args.num_minibatches} minibatches"
-        )
-    if args.cuda and not torch.cuda.is_available():
-        raise SystemExit("error: --cuda was given but no CUDA device is available")
-    obs_noise_variances(args, obs_space.shape[0])  # fails early on bad noise flags
+    """Every `None` default filled from the base and the env's family and every shared flag checked
+    (fwvpo_utils.flags), then this script's own flags."""
+    args = flags.resolve_args(args, SCRIPT)
     return args
-
-
-def obs_noise_variances(args: Args, obs_dim: int) -> Optional[np.ndarray]:
-    """The per-dimension variances of the observation noise the flags ask for, or None."""
-    if args.paper_obs_noise and args.obs_noise_var is not None:
-        raise SystemExit("error: give either --paper-obs-noise or --obs-noise-var, not both")
-    if args.paper_obs_noise:
-        family = env_family(args.env_id)
-        if family not in PAPER_OBS_NOISE:
-            raise SystemExit(f"error: the paper gives no observation noise for {args.env_id}; use --obs-noise-var")
-        var = PAPER_OBS_NOISE[family]
-    elif args.obs_noise_var is not None:
-        var = list(args.obs_noise_var)
-    else:
-        return None
-    var = np.broadcast_to(np.asarray(var, dtype=np.float64), (obs_dim,)) if np.size(var) == 1 else np.asarray(var)
-    if var.shape != (obs_dim,):
-        raise SystemExit(f"error: {len(var)} noise variances given for a {obs_dim}-dimensional observation")
-    if np.any(var < 0) or not np.all(np.isfinite(var)):
-        raise SystemExit(f"error: noise variances must be finite and >= 0, got {var.tolist()}")
-    return var.copy()
 
 
 # ----------------------------------------------------------------------------------------------
 # Environments: observation noise (Section 5.3) and the paper's variants (Section 5.4)
 # ----------------------------------------------------------------------------------------------
-class GaussianObsNoise(gym.ObservationWrapper):
-    """Adds N(0, diag(var)) to every observation the agent sees (paper appendix G.2)."""
-
-    def __init__(self, env: gym.Env, var: np.ndarray, seed: int):
-        super().__init__(env)
-        self.std = np.sqrt(var).astype(np.float32)
-        self.rng = np.random.default_rng(seed)
-
-    def observation(self, obs):
-        return (obs + self.std * self.rng.standard_normal(obs.shape)).astype(np.float32)
-
-
-class FiniteObservations(gym.Wrapper):
-    """Refuses a NaN or infinite observation where the env makes it, with a one-line error naming the env
-    and the step: past this point it would poison the observation statistics and the networks."""
-
-    def __init__(self, env: gym.Env):
-        super().__init__(env)
-        self.steps = 0
-
-    def check(self, obs):
-        if not np.all(np.isfinite(obs)):
-            raise SystemExit(
-                f"error: {self.env.spec.id if self.env.spec else self.env} returned a non-finite observation at its step {self.steps}: {obs}"
-            )
-        return obs
-
-    def reset(self, **kwargs):
-        obs, info = self.env.reset(**kwargs)
-        return self.check(obs), info
-
-    def step(self, action):
-        self.steps += 1
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        return self.check(obs), reward, terminated, truncated, info
-
-
-class CartPoleVariant(CartPoleEnv):
-    """CartPole whose step() uses theta_dot**4 where the original has theta_dot**2, and gravity
-    9.8 + x (paper appendix G.3). Everything else is gymnasium's CartPoleEnv.step."""
-
-    def __init__(self, gravity_offset: float, **kwargs):
-        super().__init__(**kwargs)
-        self.gravity = 9.8 + gravity_offset
-
-    def step(self, action):
-        assert self.action_space.contains(action), f"{action!r} ({type(action)}) invalid"
-        assert self.state is not None, "Call reset before using step method."
-        x, x_dot, theta, theta_dot = self.state
-        force = self.force_mag if action == 1 else -self.force_mag
-        costheta = np.cos(theta)
-        sintheta = np.sin(theta)
-        temp = (force + self.polemass_length * theta_dot**4 * sintheta) / self.total_mass
-        thetaacc = (self.gravity * sintheta - costheta * temp) / (
-            self.length * (4.0 / 3.0 - self.masspole * np.square(costheta) / self.total_mass)
-        )
-        xacc = temp - self.polemass_length * thetaacc * costheta / self.total_mass
-        if self.kinematics_integrator == "euler":
-            x = x + self.tau * x_dot
-            x_dot = x_dot + self.tau * xacc
-            theta = theta + self.tau * theta_dot
-            theta_dot = theta_dot + self.tau * thetaacc
-        else:
-            x_dot = x_dot + self.tau * xacc
-            x = x + self.tau * x_dot
-            theta_dot = theta_dot + self.tau * thetaacc
-            theta = theta + self.tau * theta_dot
-        self.state = np.array((x, x_dot, theta, theta_dot), dtype=np.float64)
-        terminated = bool(
-            x < -self.x_threshold
-            or x > self.x_threshold
-            or theta < -self.theta_threshold_radians
-            or theta > self.theta_threshold_radians
-        )
-        if not terminated:
-            reward = 1.0
-        elif self.steps_beyond_terminated is None:
-            self.steps_beyond_terminated = 0
-            reward = 1.0
-        else:
-            self.steps_beyond_terminated += 1
-            reward = 0.0
-        if self.render_mode == "human":
-            self.render()
-        return np.array(self.state, dtype=np.float32), reward, terminated, False, {}
-
-
-# The paper's environment variants (appendix G.3): a name and the env's constructor arguments.
-VARIANTS = {
-    "CartPole": [(f"theta_dot^4, gravity 9.8+{x}", dict(gravity_offset=x)) for x in (5, 10, 15, 20, 25)],
-    "Hopper": [(f"ctrl_cost_weight={x}", dict(ctrl_cost_weight=x)) for x in (1e-3, 1e-2, 0.1, 0.0)],
-    "Humanoid": [
-        (f"forward_reward_weight={x}, ctrl_cost_weight={y}", dict(forward_reward_weight=x, ctrl_cost_weight=y))
-        for x, y in zip((3.25, 5.25, 7.25, 9.25), (0.01, 0.001, 0.001, 0.001))
-    ],
-    "Walker2d": [
-        (f"healthy_reward={x}, ctrl_cost_weight={y}", dict(healthy_reward=x, ctrl_cost_weight=y))
-        for x, y in zip((1.0, 2.0, 3.0, 4.0), (1e-3, 1e-2, 1e-1, 0.05))
-    ],
-    "HalfCheetah": [(f"ctrl_cost_weight={x}", dict(ctrl_cost_weight=x)) for x in (0.1, 0.15, 0.01, 0.2)],
-}
-
-
-def make_base_env(env_id: str, variant: Optional[dict] = None, render_mode: Optional[str] = None) -> gym.Env:
-    """The env itself, or one of its paper variants."""
-    if variant is not None and env_family(env_id) == "CartPole":
-        spec = gym.spec(env_id)
-        env = CartPoleVariant(render_mode=render_mode, **variant)
-        return gym.wrappers.TimeLimit(env, spec.max_episode_steps)
-    return gym.make(env_id, render_mode=render_mode, **(variant or {}))
 
 
 def make_env(
@@ -794,200 +453,9 @@ def model_head(a: dict) -> dict:
     )
 
 
-def adopt_base(args: Args, a: dict):
-    """Evaluate a loaded model as it was trained: its base and every value that base set replace this
-    run's, and so does its observation noise unless this command gives one."""
-    for name in ["base", "family", *BASE_DEFAULTS[a["base"]][a["family"]]]:
-        setattr(args, name, a[name])
-    if not args.paper_obs_noise and args.obs_noise_var is None:
-        args.paper_obs_noise, args.obs_noise_var = a["paper_obs_noise"], a["obs_noise_var"]
-
-
-# The flags that apply to evaluating a loaded model; any other is the model's own.
-EVALUATION_FLAGS = {
-    "exp_name",
-    "seed",
-    "torch_deterministic",
-    "cuda",
-    "num_threads",
-    "capture_video",
-    "load_model",
-    "env_id",
-    "paper_obs_noise",
-    "obs_noise_var",
-    "eval_episodes",
-    "eval_variants",
-    "family",
-}
-
-
-def new_run_dir(run_name: str) -> str:
-    """A folder of the run's own under runs/: a run never writes into another's, not even into that of
-    a run started in the same second (it takes the next free suffix)."""
-    for k in itertools.count():
-        run_dir = os.path.join("runs", run_name if k == 0 else f"{run_name}_{k}")
-        try:
-            os.makedirs(run_dir)
-            return run_dir
-        except FileExistsError:
-            continue
-
-
-# Attributes of an env or wrapper that are its make-up, not its state: a checkpoint leaves them out.
-NOT_ENV_STATE = {
-    "env",
-    "_saved_kwargs",
-    "_action_space",
-    "_observation_space",
-    "action_space",
-    "observation_space",
-    "_metadata",
-    "metadata",
-    "_cached_spec",
-    "spec",
-    "render_mode",
-    "model",
-    "data",
-    "mujoco_renderer",
-    "func",
-    "_update_running_mean",
-}
-
-
-def env_state(envs) -> list:
-    """What each env needs to go on exactly where it is: the attributes of every wrapper and of the env
-    itself (step counters, running statistics, random generators, CartPole's state), MuJoCo's whole
-    integration state, and the action space's generator."""
-    states = []
-    for env in envs.envs:
-        layers, layer = [], env
-        while layer is not None:
-            layers.append({k: copy.deepcopy(v) for k, v in vars(layer).items() if k not in NOT_ENV_STATE and not callable(v)})
-            layer = getattr(layer, "env", None)
-        base, physics = env.unwrapped, None
-        if hasattr(base, "model") and hasattr(base, "data"):
-            physics = np.empty(mujoco.mj_stateSize(base.model, mujoco.mjtState.mjSTATE_INTEGRATION))
-            mujoco.mj_getState(base.model, base.data, physics, mujoco.mjtState.mjSTATE_INTEGRATION)
-        states.append(dict(layers=layers, physics=physics, action_rng=copy.deepcopy(env.action_space.np_random)))
-    return states
-
-
-def restore_env_state(envs, states: list):
-    """Puts back what env_state took, into envs made and reset as the run first made them."""
-    for env, state in zip(envs.envs, states):
-        layer = env
-        for saved in state["layers"]:
-            for k, v in saved.items():
-                setattr(layer, k, copy.deepcopy(v))
-            layer = getattr(layer, "env", None)
-        if state["physics"] is not None:
-            base = env.unwrapped
-            mujoco.mj_setState(base.model, base.data, state["physics"], mujoco.mjtState.mjSTATE_INTEGRATION)
-        env.action_space._np_random = copy.deepcopy(state["action_rng"])
-
-
-def rng_state() -> dict:
-    return dict(python=random.getstate(), numpy=np.random.get_state(), torch=torch.get_rng_state())
-
-
-def restore_rng_state(state: dict):
-    random.setstate(state["python"])
-    np.random.set_state(state["numpy"])
-    torch.set_rng_state(state["torch"])
-
-
-def save_checkpoint(path: str, state: dict):
-    """The whole training state, written to a temporary file and renamed, and only while every parameter
-    is finite: the checkpoint on disk is always one a run can go on from."""
-    bad = next((name for name, p in state["agent"].items() if p.is_floating_point() and not torch.isfinite(p).all()), None)
-    if bad is not None:
-        raise SystemExit(f"error: non-finite {bad} at step {state['global_step']}; {last_good(path)}")
-    torch.save(state, path + ".tmp")
-    os.replace(path + ".tmp", path)
-
-
-def read_checkpoint(run_dir: str) -> dict:
-    """A run folder's checkpoint. It is pickled Python (it holds the envs' state): resume only your own runs."""
-    path = os.path.join(run_dir, "checkpoint.pt")
-    if not os.path.isfile(path):
-        raise SystemExit(f"error: no checkpoint in {run_dir} (it is written every --checkpoint-every iterations)")
-    try:
-        ckpt = torch.load(path, weights_only=False)
-    except Exception as e:  # a file torch cannot read is a user error, not a crash
-        raise SystemExit(f"error: {path} is not a checkpoint ({type(e).__name__})")
-    if not isinstance(ckpt, dict) or ckpt.get("script") != SCRIPT:
-        raise SystemExit(f"error: {path} was not written by {SCRIPT}.py")
-    return ckpt
-
-
-def last_good(checkpoint_path: str) -> str:
-    """Where a stopped run can go on from, for its last line."""
-    if not os.path.isfile(checkpoint_path):
-        return "no checkpoint was written yet"
-    step = torch.load(checkpoint_path, weights_only=False)["global_step"]
-    return f"the last good checkpoint (step {step}) goes on with --resume {os.path.dirname(checkpoint_path)}"
-
-
-def save_model(path: str, agent: Agent, args: Args, global_step: int, finished: bool):
-    """Written to a temporary file in the same folder, then renamed: a model file is whole or absent."""
-    model = dict(
-        script=SCRIPT,
-        env_id=args.env_id,
-        args=asdict(args),
-        model=agent.state_dict(),
-        global_step=global_step,
-        finished=finished,
-    )
-    try:
-        torch.save(model, path + ".tmp")
-        os.replace(path + ".tmp", path)
-    except OSError as e:  # a full disk: say so, leave no partial file, and let the run go on to its evaluation
-        if os.path.exists(path + ".tmp"):
-            os.remove(path + ".tmp")
-        print(f"error: the model could not be written to {path}: {e.strerror or e}")
-        return False
-    return True
-
-
-def write_json(path: str, data):
-    """JSON written whole or not at all, as save_model writes a model."""
-    with open(path + ".tmp", "w") as f:
-        json.dump(data, f, indent=2)
-    os.replace(path + ".tmp", path)
-
-
-def load_model(path: str, args: Args, device) -> Agent:
-    """An agent from a model file written by this script for this env; a one-line error otherwise."""
-    if not os.path.isfile(path):
-        raise SystemExit(f"error: no model file at {path}")
-    try:
-        ckpt = torch.load(path, map_location=device, weights_only=True)
-    except Exception as e:  # a file torch cannot read is a user error, not a crash
-        raise SystemExit(f"error: {path} is not a model file ({type(e).__name__})")
-    if not isinstance(ckpt, dict) or ckpt.get("script") != SCRIPT:
-        raise SystemExit(
-            f"error: {path} was written by {ckpt.get('script') if isinstance(ckpt, dict) else 'something else'}.py, not {SCRIPT}.py"
-        )
-    missing = {"env_id", "args", "model", "global_step", "finished"} - ckpt.keys()
-    if missing:
-        raise SystemExit(f"error: {path} lacks {', '.join(sorted(missing))}; it was written by an older {SCRIPT}.py")
-    if ckpt["env_id"] != args.env_id:
-        raise SystemExit(f"error: {path} was trained on {ckpt['env_id']}, not {args.env_id}")
-    probe = gym.make(args.env_id)
-    obs_dim, action_space = probe.observation_space.shape[0], probe.action_space
-    probe.close()
-    a = ckpt["args"]
-    if "base" not in a:
-        raise SystemExit(f"error: {path} predates --base; retrain it")
-    agent = Agent(obs_dim, action_space, a["norm_obs"], **model_head(a)).to(device)
-    adopt_base(args, a)
-    try:
-        agent.load_state_dict(ckpt["model"])
-    except RuntimeError as e:
-        raise SystemExit(f"error: {path}'s weights do not fit its own flags: {str(e).splitlines()[0]}")
-    state = "finished" if ckpt["finished"] else "stopped before the end"
-    print(f"loaded {path}: trained {ckpt['global_step']} steps ({state}), base {a['base']}")
-    return agent
+def make_agent(obs_dim: int, action_space, a: dict) -> Agent:
+    """The agent a run's (or a model file's) flags make."""
+    return Agent(obs_dim, action_space, a["norm_obs"], **model_head(a))
 
 
 def evaluate(agent: Agent, args: Args, episodes: int, device, variant: Optional[dict] = None, seed: int = 0):
@@ -1006,111 +474,22 @@ def evaluate(agent: Agent, args: Args, episodes: int, device, variant: Optional[
     return np.array(returns[:episodes])
 
 
-def evaluate_all(agent: Agent, args: Args, writer: SummaryWriter, run_dir: str, device, global_step: int):
-    """Evaluation on the env, then on each paper variant if asked; to tensorboard and eval.json."""
-    results = {}
-    if args.eval_episodes > 0:
-        r = evaluate(agent, args, args.eval_episodes, device, seed=args.seed + 10_000)
-        results["original"] = dict(mean=float(r.mean()), std=float(r.std()), returns=r.tolist())
-        writer.add_scalar("eval/episodic_return_mean", r.mean(), global_step)
-        writer.add_scalar("eval/episodic_return_std", r.std(), global_step)
-        print(f"eval {args.env_id}: {r.mean():.1f} ± {r.std():.1f} over {len(r)} episodes")
-        write_json(os.path.join(run_dir, "eval.json"), results)
-    if args.eval_variants:
-        family = env_family(args.env_id)
-        if family not in VARIANTS:
-            print(f"{args.env_id} has no variants in the paper; none evaluated")
-        for i, (name, variant) in enumerate(VARIANTS.get(family, [])):
-            r = evaluate(agent, args, max(args.eval_episodes, 1), device, variant, seed=args.seed + 20_000 + i)
-            results[name] = dict(variant=variant, mean=float(r.mean()), std=float(r.std()), returns=r.tolist())
-            writer.add_scalar("eval_variants/episodic_return_mean", r.mean(), i + 1)
-            writer.add_scalar("eval_variants/episodic_return_std", r.std(), i + 1)
-            print(f"eval variant {i + 1} ({name}): {r.mean():.1f} ± {r.std():.1f}")
-            write_json(os.path.join(run_dir, "eval.json"), results)
-    return results
-
-
 # ----------------------------------------------------------------------------------------------
 # Main
 # ----------------------------------------------------------------------------------------------
-def flag_names(names) -> str:
-    return ", ".join("--" + name.replace("_", "-") for name in names)
-
-
-def close_logs(writer: SummaryWriter, args: Args):
-    writer.close()
-    if args.track:
-        import wandb
-
-        wandb.finish()
 
 
 def main(args: Args):
-    given = {k: v for k, v in asdict(args).items() if v != getattr(Args(), k)}
-    resumed = None
-    if args.resume is not None:
-        resumed = read_checkpoint(args.resume)
-        extra = [k for k in given if k != "resume"]
-        if extra:
-            raise SystemExit(f"error: --resume goes on with the run's own flags; drop {flag_names(extra)}")
-        args = Args(**dict(resumed["args"], resume=args.resume))
-    if args.load_model is not None:
-        extra = [k for k in given if k not in EVALUATION_FLAGS]
-        if extra:
-            raise SystemExit(f"error: --load-model evaluates the model as it was trained; drop {flag_names(extra)}")
-    args = resolve_args(args)
-    # Argument checks on every distribution built in the hot loops cost more than the networks.
-    torch.distributions.Distribution.set_default_validate_args(False)
-    run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    base_values = ", ".join(f"{k}={getattr(args, k)}" for k in BASE_DEFAULTS[args.base][args.family])
-    print(f"{SCRIPT}.py on {args.env_id}, base {args.base}")
-    print("flags given: " + (", ".join(f"{flag_names([k])} {v}" for k, v in given.items()) or "none"))
-    print(f"base {args.base}: {base_values}")
-    newer = newer_env_version(args.env_id)
-    if newer is not None:
-        print(f"note: gymnasium also has {newer}; this project's results use {args.env_id} (README, 'Env versions')")
+    run = start_run(args, Args, SCRIPT, resolve_args, make_agent)
+    args, device, writer, resumed = run.args, run.device, run.writer, run.resumed
+    if run.loaded is not None:
+        evaluate_all(run.loaded, args, writer, run.dir, device, 0, evaluate)
+        run.close_logs()
+        return run.loaded
 
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
-    torch.backends.cudnn.deterministic = args.torch_deterministic
-    torch.set_num_threads(args.num_threads)
-    device = torch.device("cuda" if args.cuda else "cpu")
-
-    # A model that cannot be loaded is refused before anything is written.
-    loaded = load_model(args.load_model, args, device) if args.load_model else None
-    run_dir = args.resume if resumed is not None else new_run_dir(run_name)
-    print(f"run folder {run_dir} (tensorboard --logdir runs)")
-    if args.track:
-        import wandb
-
-        # before the writer, so that its scalars sync; a resumed run goes on in the same wandb run
-        wandb.init(
-            project=args.wandb_project_name,
-            entity=args.wandb_entity,
-            sync_tensorboard=True,
-            config=asdict(args),
-            name=os.path.basename(run_dir),
-            id=os.path.basename(run_dir),
-            resume="allow",
-            dir=run_dir,
-        )
-    # On resuming, the log goes on in the same folder; what it held past the checkpoint is dropped.
-    writer = SummaryWriter(run_dir, purge_step=resumed["global_step"] + 1 if resumed is not None else None)
-    if resumed is None:
-        writer.add_text("base", f"{args.base}: {base_values}")
-        writer.add_text(
-            "hyperparameters",
-            "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{key}|{value}|" for key, value in asdict(args).items()])),
-        )
-    if loaded is not None:
-        evaluate_all(loaded, args, writer, run_dir, device, 0)
-        close_logs(writer, args)
-        return loaded
-
-    envs = make_vec_env(args, run_name, args.seed, args.num_envs)
+    envs = make_vec_env(args, run.name, args.seed, args.num_envs)
     obs_dim = envs.single_observation_space.shape[0]
-    agent = Agent(obs_dim, envs.single_action_space, args.norm_obs, **model_head(asdict(args))).to(device)
+    agent = make_agent(obs_dim, envs.single_action_space, asdict(args)).to(device)
     optimizer = optim.Adam(
         [
             dict(params=agent.actor_parameters(), lr=args.learning_rate_actor),
@@ -1120,7 +499,6 @@ def main(args: Args):
         fused=True,
     )
     base_lrs = [args.learning_rate_actor, args.learning_rate_critic]
-    model_path = os.path.join(run_dir, f"{SCRIPT}.model")
 
     batch_size = args.num_envs * args.num_steps
     minibatch_size = batch_size // args.num_minibatches
@@ -1140,14 +518,14 @@ def main(args: Args):
     recent_returns = []
     next_obs_raw, _ = envs.reset(seed=args.seed)
     next_obs_raw = torch.tensor(next_obs_raw, device=device)
-    checkpoint_path = os.path.join(run_dir, "checkpoint.pt")
     if resumed is not None:
-        agent.load_state_dict(resumed["agent"])
-        optimizer.load_state_dict(resumed["optimizer"])
-        restore_env_state(envs, resumed["envs"])
-        next_obs_raw, recent_returns = resumed["next_obs_raw"], resumed["recent_returns"]
-        global_step, first_iteration = resumed["global_step"], resumed["iteration"] + 1
-        restore_rng_state(resumed["rng"])
+        with run.restoring():
+            agent.load_state_dict(resumed["agent"])
+            optimizer.load_state_dict(resumed["optimizer"])
+            restore_env_state(envs, resumed["envs"])
+            next_obs_raw, recent_returns = resumed["next_obs_raw"], resumed["recent_returns"]
+            global_step, first_iteration = resumed["global_step"], resumed["iteration"] + 1
+            restore_rng_state(resumed["rng"])
         print(f"resumed at step {global_step}, iteration {first_iteration} of {num_iterations}")
     start_time = last_print = time.time()
     start_step = last_print_step = global_step
@@ -1206,7 +584,7 @@ def main(args: Args):
                     advantages = returns - values
             if not torch.isfinite(r).all():
                 raise SystemExit(
-                    f"error: {args.env_id} returned a non-finite reward before step {global_step}; {last_good(checkpoint_path)}"
+                    f"error: {args.env_id} returned a non-finite reward before step {global_step}; {run.last_good()}"
                 )
 
             # Update
@@ -1228,7 +606,7 @@ def main(args: Args):
                     )
                     bad = next((name for name, value in dict(terms, loss=loss).items() if not torch.isfinite(value)), None)
                     if bad is not None:
-                        raise SystemExit(f"error: non-finite {bad} at step {global_step}; {last_good(checkpoint_path)}")
+                        raise SystemExit(f"error: non-finite {bad} at step {global_step}; {run.last_good()}")
                     clipfracs.append(stats["clipfrac"].item())
                     optimizer.zero_grad()
                     loss.backward()
@@ -1268,7 +646,7 @@ def main(args: Args):
             if args.checkpoint_every > 0 and (iteration % args.checkpoint_every == 0 or iteration == num_iterations):
                 writer.flush()  # the log up to the checkpoint is on disk with it
                 save_checkpoint(
-                    checkpoint_path,
+                    run.checkpoint_path,
                     dict(
                         script=SCRIPT,
                         args=asdict(args),
@@ -1283,63 +661,12 @@ def main(args: Args):
                     ),
                 )
     except KeyboardInterrupt as stop:
-        # A second signal while the files are written is ignored: they are written whole.
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
-        signal.signal(signal.SIGTERM, signal.SIG_IGN)
-        saved_model = args.save_model and save_model(model_path, agent, args, global_step, finished=False)
-        close_logs(writer, args)
-        envs.close()
-        saved = f", the model in {model_path}" if saved_model else ""
-        if not args.save_model:
-            saved += " (no model: --save-model was not given)"
-        if os.path.isfile(checkpoint_path):
-            saved += f"; --resume {run_dir} goes on from its last checkpoint"
-        print(f"stopped by {signal_name(stop)} at step {global_step}: the logs are in {run_dir}{saved}")
-        stop.reported = True
+        run.stopped(stop, agent, global_step, envs)
         raise
 
-    if args.save_model and save_model(model_path, agent, args, global_step, finished=True):
-        print(f"model saved to {model_path}")
-    evaluate_all(agent, args, writer, run_dir, device, global_step)
-    envs.close()
-    close_logs(writer, args)
+    run.finish(agent, global_step, envs, evaluate)
     return agent
 
 
-class Stopped(KeyboardInterrupt):
-    """Ctrl-C or SIGTERM (what stops a run started in the background), raised between two steps of the
-    run, so that the model is saved and the logs closed; it keeps the signal for the exit status."""
-
-
-# The signal that asked the run to stop. The handler only records it: an exception raised in the
-# handler lands wherever the run is, e.g. inside the tensorboard writer holding its lock, and the
-# run could then never close its logs. `check_stop` raises it between steps.
-STOP_SIGNAL = []
-
-
-def stop_on_signal(signum, frame):
-    STOP_SIGNAL.append(signum)
-
-
-def check_stop():
-    """Stops the run here, between two steps, once a signal asked it to."""
-    if STOP_SIGNAL:
-        raise Stopped(STOP_SIGNAL[0])
-
-
-def signal_name(stop: KeyboardInterrupt) -> str:
-    return signal.Signals(stop.args[0]).name if isinstance(stop, Stopped) else "SIGINT"
-
-
 if __name__ == "__main__":
-    # gymnasium warns, in colour, at every make of an older env version; main says it once, plainly
-    warnings.filterwarnings("ignore", message=".*is out of date.*", category=DeprecationWarning)
-    signal.signal(signal.SIGINT, stop_on_signal)
-    signal.signal(signal.SIGTERM, stop_on_signal)
-    try:
-        main(tyro.cli(Args))
-    except KeyboardInterrupt as stop:
-        if not getattr(stop, "reported", False):  # stopped while setting up or evaluating, not training
-            print(f"stopped by {signal_name(stop)}; what was written is in runs/")
-        # 128 + the signal's number, as a shell reports a process its signal ended
-        raise SystemExit(128 + (stop.args[0] if isinstance(stop, Stopped) else signal.SIGINT))
+    cli(main, Args)

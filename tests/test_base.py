@@ -13,6 +13,7 @@ import fbnn_kl_ppo
 import fwvpo_continuous
 import fwvpo_ppo
 import ppo
+from fwvpo_utils.checkpoints import load_model
 
 SCRIPTS = [ppo, bnn_kl_ppo, fbnn_kl_ppo, fwvpo_ppo, fwvpo_continuous]
 
@@ -276,7 +277,7 @@ def test_a_loaded_model_is_built_and_evaluated_with_its_own_base(tmp_path, monke
     ppo.main(ppo.Args(env_id="Hopper-v4", base="cleanrl", save_model=True, **tiny))
     (model,) = glob.glob("runs/*/ppo.model")
     args = ppo.resolve_args(ppo.Args(env_id="Hopper-v4"))  # the default base is the paper's
-    agent = ppo.load_model(model, args, torch.device("cpu"))
+    agent = load_model(model, args, torch.device("cpu"), "ppo", ppo.make_agent)
     assert args.base == "cleanrl" and args.clip_action and args.norm_obs and not args.tanh_mean
     assert "actor_logstd" in dict(agent.named_parameters()) and not agent.tanh_mean
     assert agent.obs_normalizer.enabled

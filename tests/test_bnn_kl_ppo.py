@@ -15,6 +15,7 @@ from torch.distributions import Normal, kl_divergence
 
 import bnn_kl_ppo
 import ppo
+from fwvpo_utils.checkpoints import save_model
 
 CARTPOLE_TINY = dict(num_steps=200, num_minibatches=2, update_epochs=2, total_timesteps=400, eval_episodes=0)
 HOPPER_TINY = dict(num_steps=256, num_minibatches=4, update_epochs=2, total_timesteps=512, eval_episodes=0)
@@ -465,7 +466,7 @@ def test_a_saved_model_loads_and_evaluates_and_a_ppo_model_is_refused(tmp_path, 
 
     obs_dim, action_space = spaces("CartPole-v1")
     ppo_args = ppo.resolve_args(ppo.Args())
-    ppo.save_model("ppo.model", ppo.Agent(obs_dim, action_space, False), ppo_args, 0, finished=True)
+    save_model("ppo.model", "ppo", ppo.Agent(obs_dim, action_space, False), ppo_args, 0, finished=True)
     with pytest.raises(SystemExit) as e:
         bnn_kl_ppo.main(bnn_kl_ppo.Args(env_id="CartPole-v1", load_model="ppo.model"))
     message = str(e.value)

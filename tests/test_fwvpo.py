@@ -17,6 +17,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 import fwvpo_continuous
 import fwvpo_ppo
 import ppo
+from fwvpo_utils.envs import VARIANTS
 
 SPACES = {fwvpo_ppo: gym.spaces.Discrete(2), fwvpo_continuous: gym.spaces.Box(-1, 1, (3,))}
 OBS_DIM = 4
@@ -427,4 +428,4 @@ def test_noisy_training_saves_a_model_that_evaluates_on_the_variants(tmp_path, m
     (model,) = (tmp_path / "runs").glob("*/fwvpo_ppo.model")
     fwvpo_ppo.main(fwvpo_ppo.Args(env_id="CartPole-v1", load_model=str(model), eval_episodes=1, eval_variants=True))
     (result,) = (tmp_path / "runs").glob("*/eval.json")
-    assert len(json.loads(result.read_text())) == 1 + len(fwvpo_ppo.VARIANTS["CartPole"])
+    assert len(json.loads(result.read_text())) == 1 + len(VARIANTS["CartPole"])

@@ -12,6 +12,10 @@ from gymnasium.envs.classic_control.cartpole import CartPoleEnv
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 import ppo
+from fwvpo_utils.checkpoints import load_model
+from fwvpo_utils.envs import VARIANTS, CartPoleVariant
+from fwvpo_utils.flags import env_family
+from fwvpo_utils.runs import Stopped, new_run_dir, stop_on_signal
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TINY = dict(num_steps=128, num_minibatches=2, update_epochs=2, eval_episodes=2)
@@ -107,9 +111,11 @@ def test_smoke_training_logs_and_saves_a_model_that_evaluates_in_a_fresh_process
 
 
 def test_a_signal_is_only_recorded_by_the_handler_and_raised_between_steps(monkeypatch):
-    monkeypatch.setattr(ppo, "STOP_SIGNAL", [])
-    ppo.stop_on_signal(signal.SIGTERM, None)  # raises nothing where the run is: it may hold a library's lock
-    with pytest.raises(ppo.Stopped) as stop:
+    import fwvpo_utils.runs
+
+    monkeypatch.setattr(fwvpo_utils.runs, "STOP_SIGNAL", [])
+    stop_on_signal(signal.SIGTERM, None)  # raises nothing where the run is: it may hold a library's lock
+    with pytest.raises(Stopped) as stop:
         ppo.check_stop()
     assert stop.value.args[0] == signal.SIGTERM
 
@@ -145,7 +151,7 @@ def test_loaded_model_freezes_observation_statistics(tmp_path, monkeypatch):
     model = os.path.join(only_run_dir(), "ppo.model")
     args = ppo.resolve_args(ppo.Args(env_id="Hopper-v4"))
     assert not args.norm_obs  # the paper's base: the model's own statistics must win
-    agent = ppo.load_model(model, args, torch.device("cpu"))
+    agent = load_model(model, args, torch.device("cpu"), "ppo", ppo.make_agent)
     before = {k: v.clone() for k, v in agent.obs_normalizer.state_dict().items()}
     ppo.evaluate(agent, args, 2, torch.device("cpu"))
     for k, v in agent.obs_normalizer.state_dict().items():
@@ -304,7 +310,7 @@ def cartpole_step(env, state, action):
 
 def test_cartpole_variant_differs_in_exactly_theta_dot_term_and_gravity():
     x = 10
-    variant = ppo.CartPoleVariant(gravity_offset=x)
+    variant = CartPoleVariant(gravity_offset=x)
     original = CartPoleEnv()
     assert variant.gravity == pytest.approx(9.8 + x) and original.gravity == pytest.approx(9.8)
     original.gravity = 9.8 + x
@@ -351,7 +357,7 @@ def test_cartpole_variant_keeps_time_limit():
     ],
 )
 def test_mujoco_variants_set_the_documented_weights(env_id, attrs):
-    variants = ppo.VARIANTS[ppo.env_family(env_id)]
+    variants = VARIANTS[env_family(env_id)]
     assert len(variants) == len(attrs)
     for (_, kwargs), expected in zip(variants, attrs):
         env = ppo.make_base_env(env_id, kwargs).unwrapped
@@ -380,7 +386,13 @@ def test_mujoco_variants_set_the_documented_weights(env_id, attrs):
         (dict(eval_episodes=-1), "--eval-episodes must be >= 0"),
         (dict(paper_obs_noise=True, obs_noise_var=(1.0,)), "not both"),
         (dict(obs_noise_var=(1.0, 2.0)), "2 noise variances given for a 4-dimensional observation"),
-        (dict(obs_noise_var=(-1.0,)), "must be finite and >= 0"),
+        (dict(obs_noise_var=(-1.0,)), "noise variances must be in [0, 10000]"),
+        (dict(obs_noise_var=(1e308,)), "noise variances must be in [0, 10000]"),
+        (dict(num_envs=1024, num_steps=1_000_000), "a rollout of 1024000000 steps (num-envs x num-steps) is past any sensible"),
+        (dict(exp_name="../../../../escaped"), "--exp-name '../../../../escaped' must be 1-100 letters"),
+        (dict(exp_name="a/b"), "must be 1-100 letters"),
+        (dict(exp_name="two\nlines"), "must be 1-100 letters"),
+        (dict(exp_name=""), "must be 1-100 letters"),
         (dict(env_id="MountainCar-v0", paper_obs_noise=True), "gives no observation noise for MountainCar-v0"),
         (dict(env_id="LunarLander-v3"), "LunarLander-v3 cannot be made here: Box2D is not installed"),
         (dict(env_id="Hopper-v3"), "Hopper-v3 cannot be made here: The mujoco v2 and v3"),
@@ -443,7 +455,7 @@ def test_a_non_finite_observation_is_refused_where_the_env_makes_it(tmp_path, mo
 
 def test_two_runs_of_one_name_get_folders_of_their_own(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    first, second = ppo.new_run_dir("same__name"), ppo.new_run_dir("same__name")
+    first, second = new_run_dir("same__name"), new_run_dir("same__name")
     assert first != second and os.path.isdir(first) and os.path.isdir(second)
 
 
@@ -456,7 +468,7 @@ def test_loading_a_crafted_pickle_runs_none_of_its_code(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     torch.save({"script": "ppo", "payload": RunsCode()}, "crafted.model")
     with pytest.raises(SystemExit, match="is not a model file"):
-        ppo.load_model("crafted.model", ppo.resolve_args(ppo.Args()), torch.device("cpu"))
+        load_model("crafted.model", ppo.resolve_args(ppo.Args()), torch.device("cpu"), "ppo", ppo.make_agent)
     assert not os.path.exists("code_ran")
 
 
@@ -467,10 +479,10 @@ def test_a_loaded_model_keeps_its_noise_records_its_steps_and_refuses_training_f
     ckpt = torch.load(model, weights_only=True)
     assert ckpt["global_step"] == 256 and ckpt["finished"]
     args = ppo.resolve_args(ppo.Args(env_id="CartPole-v1"))
-    ppo.load_model(model, args, torch.device("cpu"))
+    load_model(model, args, torch.device("cpu"), "ppo", ppo.make_agent)
     assert args.obs_noise_var == (4.0,)  # evaluated on the noise it was trained with
     args = ppo.resolve_args(ppo.Args(env_id="CartPole-v1", obs_noise_var=(0.0,)))
-    ppo.load_model(model, args, torch.device("cpu"))
+    load_model(model, args, torch.device("cpu"), "ppo", ppo.make_agent)
     assert args.obs_noise_var == (0.0,)  # unless the command says otherwise
     with pytest.raises(SystemExit, match="--load-model evaluates the model as it was trained; drop --learning-rate-actor"):
         ppo.main(ppo.Args(env_id="CartPole-v1", load_model=model, learning_rate_actor=1e-3))

@@ -20,39 +20,12 @@ SHARED = {
     **{
         name: TRAINING
         for name in (
-            "env_family",
-            "obs_noise_variances",
-            "GaussianObsNoise",
-            "FiniteObservations",
             "layer_init",
             "linear_layers",
             "mlp_forward",
             "ObsNormalizer",
             "compute_gae",
             "compute_mc_returns",
-            "check_sizes_and_rates",
-            "adopt_base",
-            "EVALUATION_FLAGS",
-            "new_run_dir",
-            "save_model",
-            "NOT_ENV_STATE",
-            "env_state",
-            "restore_env_state",
-            "rng_state",
-            "restore_rng_state",
-            "save_checkpoint",
-            "read_checkpoint",
-            "last_good",
-            "write_json",
-            "newer_env_version",
-            "flag_names",
-            "close_logs",
-            "Stopped",
-            "STOP_SIGNAL",
-            "stop_on_signal",
-            "check_stop",
-            "signal_name",
-            "evaluate_all",
         )
     },
     **{
@@ -64,7 +37,6 @@ SHARED = {
             "mean_weight_sigma",
             "log_sigma_std",
             "actor_grad_norms",
-            "load_model",
             "evaluate",
         )
     },
@@ -88,15 +60,12 @@ SHARED = {
             "functional_regulariser",
             "draw_measurement_set",
             "gp_prior_cholesky",
-            "resolve_base",
-            "resolve_args",
             "ppo_loss",
         )
     },
-    # Family tables: the both-family scripts' copies here, the FWVPO scripts' by value below.
-    **{name: BOTH for name in ("PAPER_OBS_NOISE", "VARIANTS", "BASE_DEFAULTS", "resolve_base")},
+    "make_agent": BNN,
+    "BNN_LAYERS": ["bnn_kl_ppo.py", "fbnn_kl_ppo.py"],
     # Family code: a FWVPO script holds the copy of its own family only.
-    **{name: [*BOTH, DISCRETE] for name in ("CartPoleVariant", "make_base_env")},
     **{name: [*BOTH, CONTINUOUS] for name in ("action_std_at", "make_env", "make_vec_env", "model_head")},
     "mixture_log_prob": BNN,
     "draw_normal": [*BOTH, CONTINUOUS],
@@ -131,20 +100,19 @@ def _module(script):
     return importlib.import_module(script[: -len(".py")])
 
 
-@pytest.mark.parametrize("name", ["PAPER_OBS_NOISE", "VARIANTS"])
-def test_the_fwvpo_scripts_split_each_env_table_between_them(name):
-    """Each env is in the table of exactly one FWVPO script, with the both-family scripts' value."""
-    full = getattr(_module(BOTH[0]), name)
-    parts = [getattr(_module(s), name) for s in FWVPO]
-    assert not set(parts[0]) & set(parts[1])
-    assert {**parts[0], **parts[1]} == full
+def test_no_script_holds_a_copy_of_the_run_machinery():
+    """What fwvpo_utils holds lives there once: a script that defines one of its names again has forked it."""
+    import fwvpo_utils.checkpoints
+    import fwvpo_utils.envs
+    import fwvpo_utils.flags
+    import fwvpo_utils.runs
 
-
-@pytest.mark.parametrize("script, family", [(DISCRETE, "classic"), (CONTINUOUS, "mujoco")])
-def test_each_fwvpo_script_holds_its_familys_base_values(script, family):
-    full = _module(BOTH[0]).BASE_DEFAULTS
-    assert _module(script).BASE_DEFAULTS == {base: {family: values[family]} for base, values in full.items()}
-    assert _module(script).FAMILY == family
+    machinery = set()
+    for module in (fwvpo_utils.checkpoints, fwvpo_utils.envs, fwvpo_utils.flags, fwvpo_utils.runs):
+        machinery |= set(top_level_definitions(str(Path(module.__file__).relative_to(ROOT))))
+    machinery -= {"resolve_args"}  # each script's own resolve_args calls the shared one, then checks its flags
+    copies = {script: sorted(machinery & set(DEFINITIONS[script])) for script in TRAINING}
+    assert not any(copies.values()), copies
 
 
 def test_fwvpo_main_differs_between_the_families_only_by_the_action_std_schedule():

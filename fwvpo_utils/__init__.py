@@ -1,0 +1,13 @@
+"""The run machinery of this project's scripts, kept once: none of it is part of any algorithm.
+
+As CleanRL keeps `cleanrl_utils` beside its single-file algorithms, each script here holds its whole
+algorithm and imports from this package only what acts around it:
+
+- `flags`: the two PPO bases (`--base paper|cleanrl`) and the flag checks that every script shares.
+- `envs`: the paper's observation noise and env variants, and the wrapper that refuses a NaN observation.
+- `checkpoints`: env and RNG state, checkpoints and model files, written whole or not at all.
+- `runs`: a run's folder, log and lock, `--resume` and `--load-model`, signals and the stop line,
+  evaluation at the end, and the command line.
+
+It imports nothing from the scripts: a script hands it what it needs (its name, its Args, its agent).
+"""

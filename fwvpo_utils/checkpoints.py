@@ -1,0 +1,203 @@
+"""Checkpoints (everything a run needs to go on bit for bit) and model files, each written whole or not at all."""
+
+import copy
+import json
+import os
+import random
+from dataclasses import asdict
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+import torch
+
+from fwvpo_utils.flags import adopt_base
+
+# Attributes of an env or wrapper that are its make-up, not its state: a checkpoint leaves them out.
+NOT_ENV_STATE = {
+    "env",
+    "_saved_kwargs",
+    "_action_space",
+    "_observation_space",
+    "action_space",
+    "observation_space",
+    "_metadata",
+    "metadata",
+    "_cached_spec",
+    "spec",
+    "render_mode",
+    "model",
+    "data",
+    "mujoco_renderer",
+    "func",
+    "_update_running_mean",
+}
+
+
+def env_state(envs) -> list:
+    """What each env needs to go on exactly where it is: the attributes of every wrapper and of the env
+    itself (step counters, running statistics, random generators, CartPole's state), MuJoCo's whole
+    integration state, and the action space's generator."""
+    states = []
+    for env in envs.envs:
+        layers, layer = [], env
+        while layer is not None:
+            layers.append({k: copy.deepcopy(v) for k, v in vars(layer).items() if k not in NOT_ENV_STATE and not callable(v)})
+            layer = getattr(layer, "env", None)
+        base, physics = env.unwrapped, None
+        if hasattr(base, "model") and hasattr(base, "data"):
+            physics = np.empty(mujoco.mj_stateSize(base.model, mujoco.mjtState.mjSTATE_INTEGRATION))
+            mujoco.mj_getState(base.model, base.data, physics, mujoco.mjtState.mjSTATE_INTEGRATION)
+        states.append(dict(layers=layers, physics=physics, action_rng=copy.deepcopy(env.action_space.np_random)))
+    return states
+
+
+def restore_env_state(envs, states: list):
+    """Puts back what env_state took, into envs made and reset as the run first made them."""
+    for env, state in zip(envs.envs, states):
+        layer = env
+        for saved in state["layers"]:
+            for k, v in saved.items():
+                setattr(layer, k, copy.deepcopy(v))
+            layer = getattr(layer, "env", None)
+        if state["physics"] is not None:
+            base = env.unwrapped
+            mujoco.mj_setState(base.model, base.data, state["physics"], mujoco.mjtState.mjSTATE_INTEGRATION)
+        env.action_space._np_random = copy.deepcopy(state["action_rng"])
+
+
+def rng_state() -> dict:
+    return dict(python=random.getstate(), numpy=np.random.get_state(), torch=torch.get_rng_state())
+
+
+def restore_rng_state(state: dict):
+    random.setstate(state["python"])
+    np.random.set_state(state["numpy"])
+    torch.set_rng_state(state["torch"])
+
+
+def save_checkpoint(path: str, state: dict):
+    """The whole training state, written to a temporary file and renamed, and only while every parameter
+    is finite: the checkpoint on disk is always one a run can go on from."""
+    bad = next((name for name, p in state["agent"].items() if p.is_floating_point() and not torch.isfinite(p).all()), None)
+    if bad is not None:
+        raise SystemExit(f"error: non-finite {bad} at step {state['global_step']}; {last_good(path)}")
+    try:
+        torch.save(state, path + ".tmp")
+        os.replace(path + ".tmp", path)
+    except (OSError, RuntimeError) as e:  # torch reports a full disk as a RuntimeError from its writer
+        _remove(path + ".tmp")
+        print(f"error: the checkpoint at step {state['global_step']} could not be written ({_reason(e)}); {last_good(path)}")
+        return False
+    return True
+
+
+def _remove(path: str):
+    try:
+        os.remove(path)
+    except OSError:
+        pass
+
+
+def _reason(e: Exception) -> str:
+    return getattr(e, "strerror", None) or str(e).splitlines()[0]
+
+
+def read_checkpoint(run_dir: str, script: str) -> dict:
+    """A run folder's checkpoint, written by `script`."""
+    path = os.path.join(run_dir, "checkpoint.pt")
+    if not os.path.isfile(path):
+        raise SystemExit(f"error: no checkpoint in {run_dir} (it is written every --checkpoint-every iterations)")
+    try:
+        ckpt = torch.load(path, weights_only=False)
+    except Exception as e:  # a file torch cannot read is a user error, not a crash
+        raise SystemExit(f"error: {path} is not a checkpoint ({type(e).__name__})")
+    if not isinstance(ckpt, dict) or ckpt.get("script") != script:
+        raise SystemExit(f"error: {path} was not written by {script}.py")
+    missing = sorted(CHECKPOINT_KEYS - ckpt.keys())
+    if missing or not isinstance(ckpt["args"], dict):
+        raise SystemExit(f"error: {path} lacks {', '.join(missing) or 'its flags'}; it was written by other code")
+    return ckpt
+
+
+# What every script's checkpoint holds; a script's own state (critics, pool) comes beside it.
+CHECKPOINT_KEYS = {"script", "args", "iteration", "global_step", "agent", "optimizer", "envs", "rng"}
+
+
+def last_good(checkpoint_path: str) -> str:
+    """Where a stopped run can go on from, for its last line."""
+    if not os.path.isfile(checkpoint_path):
+        return "no checkpoint was written yet"
+    try:
+        step = torch.load(checkpoint_path, weights_only=False)["global_step"]
+    except Exception:
+        return f"the checkpoint in {os.path.dirname(checkpoint_path)} cannot be read"
+    return f"the last good checkpoint (step {step}) goes on with --resume {os.path.dirname(checkpoint_path)}"
+
+
+def save_model(path: str, script: str, agent, args, global_step: int, finished: bool):
+    """Written to a temporary file in the same folder, then renamed: a model file is whole or absent."""
+    model = dict(
+        script=script,
+        env_id=args.env_id,
+        args=asdict(args),
+        model=agent.state_dict(),
+        global_step=global_step,
+        finished=finished,
+    )
+    try:
+        torch.save(model, path + ".tmp")
+        os.replace(path + ".tmp", path)
+    except (OSError, RuntimeError) as e:  # a full disk: say so, leave no partial file, and let the run go on
+        _remove(path + ".tmp")
+        print(f"error: the model could not be written to {path}: {_reason(e)}")
+        return False
+    return True
+
+
+def write_json(path: str, data):
+    """JSON written whole or not at all, as save_model writes a model."""
+    with open(path + ".tmp", "w") as f:
+        json.dump(data, f, indent=2)
+    os.replace(path + ".tmp", path)
+
+
+def load_model(path: str, args, device, script: str, make_agent):
+    """An agent from a model file written by `script` for this env, built by make_agent(obs_dim,
+    action_space, model_args); a one-line error otherwise."""
+    if not os.path.isfile(path):
+        raise SystemExit(f"error: no model file at {path}")
+    try:
+        ckpt = torch.load(path, map_location=device, weights_only=True)
+    except Exception as e:  # a file torch cannot read is a user error, not a crash
+        raise SystemExit(f"error: {path} is not a model file ({type(e).__name__})")
+    if not isinstance(ckpt, dict) or ckpt.get("script") != script:
+        raise SystemExit(
+            f"error: {path} was written by {ckpt.get('script') if isinstance(ckpt, dict) else 'something else'}.py, not {script}.py"
+        )
+    missing = {"env_id", "args", "model", "global_step", "finished"} - ckpt.keys()
+    if missing:
+        raise SystemExit(f"error: {path} lacks {', '.join(sorted(missing))}; it was written by an older {script}.py")
+    if ckpt["env_id"] != args.env_id:
+        raise SystemExit(f"error: {path} was trained on {ckpt['env_id']}, not {args.env_id}")
+    probe = gym.make(args.env_id)
+    obs_dim, action_space = probe.observation_space.shape[0], probe.action_space
+    probe.close()
+    a = ckpt["args"]
+    if not isinstance(a, dict) or "base" not in a:
+        raise SystemExit(f"error: {path} predates --base or holds no flags; retrain it")
+    try:
+        agent = make_agent(obs_dim, action_space, a).to(device)
+        adopt_base(args, a)
+    except (KeyError, TypeError, ValueError) as e:
+        raise SystemExit(f"error: {path}'s flags are not {script}.py's ({type(e).__name__}: {e}); retrain it")
+    try:
+        agent.load_state_dict(ckpt["model"])
+    except (RuntimeError, TypeError, AttributeError) as e:
+        raise SystemExit(f"error: {path}'s weights do not fit its own flags: {str(e).splitlines()[0]}")
+    bad = next((k for k, v in agent.state_dict().items() if v.is_floating_point() and not torch.isfinite(v).all()), None)
+    if bad is not None:
+        raise SystemExit(f"error: {path} holds non-finite weights ({bad})")
+    state = "finished" if ckpt["finished"] else "stopped before the end"
+    print(f"loaded {path}: trained {ckpt['global_step']} steps ({state}), base {a['base']}")
+    return agent

@@ -1,0 +1,295 @@
+"""The two PPO bases and the flag checks every script shares (DESIGN.md, "PPO base")."""
+
+import math
+import os
+import re
+from typing import Optional
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+FAMILY_DEFAULTS = {
+    # The paper's Table 2 (classic control).
+    "classic": dict(
+        total_timesteps=500_000,
+        learning_rate_critic=1e-3,
+        update_epochs=80,
+        norm_obs=False,
+    ),
+    # The paper's Table 3 (MuJoCo).
+    "mujoco": dict(
+        total_timesteps=1_000_000,
+        learning_rate_critic=3e-4,
+        update_epochs=10,
+        norm_obs=True,
+    ),
+}
+
+
+# The two PPO bases, by env family: the value of every PPO flag left at `None` (a flag given wins).
+BASE_DEFAULTS = {
+    # Barhate's PPO-PyTorch, the paper's base (appendix G.1), with the paper's Tables 2 and 3. Table 3's
+    # "update every 5 episodes" of at most 2048 steps is Barhate's interval of 5 x the longest episode.
+    "paper": {
+        "classic": dict(
+            num_steps=2000,
+            anneal_lr=False,
+            adam_eps=1e-8,
+            advantage="mc",
+            norm_returns=True,
+            bootstrap_truncation=False,
+            num_minibatches=1,
+            norm_adv=False,
+            clip_vloss=False,
+            ent_coef=0.01,
+            vf_coef=1.0,
+            max_grad_norm=0.0,
+            orthogonal_init=False,
+            norm_obs=False,
+            norm_reward=False,
+        ),
+        "mujoco": dict(
+            num_steps=10240,
+            anneal_lr=False,
+            adam_eps=1e-8,
+            advantage="mc",
+            norm_returns=True,
+            bootstrap_truncation=False,
+            num_minibatches=1,
+            norm_adv=False,
+            clip_vloss=False,
+            ent_coef=0.01,
+            vf_coef=1.0,
+            max_grad_norm=0.0,
+            orthogonal_init=False,
+            norm_obs=False,
+            norm_reward=False,
+            clip_action=False,
+            tanh_mean=True,
+            fixed_action_std=True,
+        ),
+    },
+    # CleanRL's ppo.py and ppo_continuous_action.py.
+    "cleanrl": {
+        "classic": dict(
+            num_steps=2000,
+            anneal_lr=True,
+            adam_eps=1e-5,
+            advantage="gae",
+            norm_returns=False,
+            bootstrap_truncation=True,
+            num_minibatches=4,
+            norm_adv=True,
+            clip_vloss=True,
+            ent_coef=0.01,
+            vf_coef=0.5,
+            max_grad_norm=0.5,
+            orthogonal_init=True,
+            norm_obs=False,
+            norm_reward=False,
+        ),
+        "mujoco": dict(
+            num_steps=2048,
+            anneal_lr=True,
+            adam_eps=1e-5,
+            advantage="gae",
+            norm_returns=False,
+            bootstrap_truncation=True,
+            num_minibatches=32,
+            norm_adv=True,
+            clip_vloss=True,
+            ent_coef=0.0,
+            vf_coef=0.5,
+            max_grad_norm=0.5,
+            orthogonal_init=True,
+            norm_obs=True,
+            norm_reward=True,
+            clip_action=True,
+            tanh_mean=False,
+            fixed_action_std=False,
+        ),
+    },
+}
+
+
+# Diagonal noise covariances of the paper's appendix G.2, by env family.
+PAPER_OBS_NOISE = {
+    "CartPole": [1.0, 1.0, 1.0, 1.0],
+    "Acrobot": [0.5, 0.5, 0.5, 0.5, 10.0, 15.0],
+    "Hopper": 0.1,
+    "Walker2d": 0.1,
+    "Humanoid": 0.1,
+    "HalfCheetah": 2.0,
+}
+
+
+# A run's name is part of a folder's path: no separators, no parent folders, nothing a shell misreads.
+SAFE_NAME = re.compile(r"(?![.-])[A-Za-z0-9._-]{1,100}")
+
+
+MAX_BATCH = 10**6
+# The paper's largest is 15 (Acrobot); a variance past this drowns any observation and overflows float32 draws.
+MAX_NOISE_VAR = 1e4
+
+
+def env_family(env_id: str) -> str:
+    return env_id.split("/")[-1].split("-")[0]
+
+
+def newer_env_version(env_id: str) -> Optional[str]:
+    """The id of the newest registered version of this env, if it is newer than env_id."""
+    spec = gym.spec(env_id)
+    versions = [s for s in gym.registry.values() if (s.namespace, s.name) == (spec.namespace, spec.name) and s.version]
+    newest = max(versions, key=lambda s: s.version, default=spec)
+    return newest.id if spec.version is not None and newest.version > spec.version else None
+
+
+def resolve_base(args, family: str):
+    """Fill every `None` PPO flag from the base for this env's family and check the PPO flags."""
+    args.family = family
+    for name, value in BASE_DEFAULTS[args.base][family].items():
+        if getattr(args, name) is None:
+            setattr(args, name, value)
+    if family == "classic":
+        for name in ("clip_action", "tanh_mean", "fixed_action_std"):
+            if getattr(args, name, None) is not None:
+                raise SystemExit(
+                    f"error: --{name.replace('_', '-')} applies to continuous actions; {args.env_id} has discrete ones"
+                )
+    if args.norm_returns and args.advantage == "gae":
+        raise SystemExit("error: --norm-returns needs --advantage mc; GAE's returns are the critic's own targets")
+    if args.checkpoint_every < 0:
+        raise SystemExit(f"error: --checkpoint-every must be >= 0, got {args.checkpoint_every}")
+    if not 0 < args.adam_eps < 1:
+        raise SystemExit(f"error: --adam-eps must be in (0, 1), got {args.adam_eps}")
+    for name in ("ent_coef", "vf_coef", "max_grad_norm"):
+        if not 0 <= getattr(args, name) < math.inf:
+            raise SystemExit(f"error: --{name.replace('_', '-')} must be >= 0 and finite, got {getattr(args, name)}")
+
+
+def check_sizes_and_rates(args):
+    """Bounds past which a flag is a typo, not an experiment: each gets a one-line error, not a crash,
+    an allocation failure or a run that silently diverges."""
+    if not 0 <= args.seed < 2**32:  # numpy's and the envs' seeds
+        raise SystemExit(f"error: --seed must be in [0, 2^32), got {args.seed}")
+    if args.num_threads > (os.cpu_count() or 1):
+        raise SystemExit(f"error: --num-threads {args.num_threads} is more than this machine's {os.cpu_count()} cores")
+    for name, most in (("total_timesteps", 10**10), ("num_envs", 1024), ("num_steps", 10**6), ("eval_episodes", 10**5)):
+        if getattr(args, name) > most:
+            raise SystemExit(f"error: --{name.replace('_', '-')} {getattr(args, name)} is past any sensible size ({most})")
+    for name in ("learning_rate_actor", "learning_rate_critic"):
+        if not 0 < getattr(args, name) <= 1:
+            raise SystemExit(f"error: --{name.replace('_', '-')} must be in (0, 1], got {getattr(args, name)}")
+    if not 0 < args.clip_coef <= 1:
+        raise SystemExit(f"error: --clip-coef must be in (0, 1], got {args.clip_coef}")
+    if args.target_kl is not None and not 0 < args.target_kl < math.inf:
+        raise SystemExit(f"error: --target-kl must be positive and finite, got {args.target_kl}")
+
+
+def resolve_args(args, script: str, family_only: Optional[str] = None, other_script: Optional[str] = None):
+    """Fill every `None` default from the base and the env's family and check the input, before any training.
+    A script that trains one family names it (`family_only`) and the script that trains the other."""
+    if not SAFE_NAME.fullmatch(args.exp_name):
+        raise SystemExit(
+            f"error: --exp-name {args.exp_name!r} must be 1-100 letters, digits, '.', '_' or '-' (it names a folder under runs/)"
+        )
+    if args.env_id not in gym.registry:
+        raise SystemExit(f"error: unknown env id '{args.env_id}' (see gymnasium.registry for the ids)")
+    try:
+        probe = gym.make(args.env_id)
+    except (ImportError, gym.error.Error) as e:  # registered, but its extra or its package is missing
+        raise SystemExit(f"error: {args.env_id} cannot be made here: {str(e).splitlines()[0]}")
+    obs_space, act_space = probe.observation_space, probe.action_space
+    probe.close()
+    if not (isinstance(obs_space, gym.spaces.Box) and len(obs_space.shape) == 1):
+        raise SystemExit(f"error: {args.env_id} has observation space {obs_space}; only a flat Box is supported")
+    if isinstance(act_space, gym.spaces.Box) and len(act_space.shape) == 1:
+        family = "mujoco"
+    elif isinstance(act_space, gym.spaces.Discrete):
+        family = "classic"
+    else:
+        raise SystemExit(f"error: {args.env_id} has action space {act_space}; only Discrete or a flat Box is supported")
+    if family_only is not None and family != family_only:
+        kind = "continuous" if family == "mujoco" else "discrete"
+        raise SystemExit(f"error: {args.env_id} has {kind} actions, which {script}.py does not train; use {other_script}.py")
+    resolve_base(args, family)
+    for name, value in FAMILY_DEFAULTS[family].items():
+        if getattr(args, name) is None:
+            setattr(args, name, value)
+
+    for name in ("total_timesteps", "num_envs", "num_steps", "num_minibatches", "update_epochs", "num_threads"):
+        if getattr(args, name) <= 0:
+            raise SystemExit(f"error: --{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    for name in ("learning_rate_actor", "learning_rate_critic", "clip_coef"):
+        if not getattr(args, name) > 0:
+            raise SystemExit(f"error: --{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    if not (0 < args.gamma <= 1 and 0 <= args.gae_lambda <= 1):
+        raise SystemExit(f"error: need 0 < gamma <= 1 and 0 <= gae-lambda <= 1, got {args.gamma}, {args.gae_lambda}")
+    if args.eval_episodes < 0:
+        raise SystemExit(f"error: --eval-episodes must be >= 0, got {args.eval_episodes}")
+    check_sizes_and_rates(args)
+    batch_size = args.num_envs * args.num_steps
+    if batch_size > MAX_BATCH:  # the rollout's buffers, several copies of it in the update
+        raise SystemExit(
+            f"error: a rollout of {batch_size} steps (num-envs x num-steps) is past any sensible size ({MAX_BATCH})"
+        )
+    if batch_size % args.num_minibatches != 0:
+        raise SystemExit(
+            f"error: a batch of {batch_size} steps (num-envs x num-steps) does not split into "
+            f"{args.num_minibatches} minibatches"
+        )
+    if args.cuda and not torch.cuda.is_available():
+        raise SystemExit("error: --cuda was given but no CUDA device is available")
+    obs_noise_variances(args, obs_space.shape[0])  # fails early on bad noise flags
+    return args
+
+
+def obs_noise_variances(args, obs_dim: int) -> Optional[np.ndarray]:
+    """The per-dimension variances of the observation noise the flags ask for, or None."""
+    if args.paper_obs_noise and args.obs_noise_var is not None:
+        raise SystemExit("error: give either --paper-obs-noise or --obs-noise-var, not both")
+    if args.paper_obs_noise:
+        family = env_family(args.env_id)
+        if family not in PAPER_OBS_NOISE:
+            raise SystemExit(f"error: the paper gives no observation noise for {args.env_id}; use --obs-noise-var")
+        var = PAPER_OBS_NOISE[family]
+    elif args.obs_noise_var is not None:
+        var = list(args.obs_noise_var)
+    else:
+        return None
+    var = np.broadcast_to(np.asarray(var, dtype=np.float64), (obs_dim,)) if np.size(var) == 1 else np.asarray(var)
+    if var.shape != (obs_dim,):
+        raise SystemExit(f"error: {len(var)} noise variances given for a {obs_dim}-dimensional observation")
+    if np.any(var < 0) or not np.all(var <= MAX_NOISE_VAR):
+        raise SystemExit(f"error: noise variances must be in [0, {MAX_NOISE_VAR:g}], got {var.tolist()}")
+    return var.copy()
+
+
+def adopt_base(args, a: dict):
+    """Evaluate a loaded model as it was trained: its base and every value that base set replace this
+    run's, and so does its observation noise unless this command gives one."""
+    if a.get("base") not in BASE_DEFAULTS or a.get("family") not in BASE_DEFAULTS[a["base"]]:
+        raise ValueError(f"unknown base {a.get('base')!r} or family {a.get('family')!r}")
+    for name in ["base", "family", *BASE_DEFAULTS[a["base"]][a["family"]]]:
+        setattr(args, name, a[name])
+    if not args.paper_obs_noise and args.obs_noise_var is None:
+        args.paper_obs_noise, args.obs_noise_var = a["paper_obs_noise"], a["obs_noise_var"]
+
+
+# The flags that apply to evaluating a loaded model; any other is the model's own.
+EVALUATION_FLAGS = {
+    "exp_name",
+    "seed",
+    "torch_deterministic",
+    "cuda",
+    "num_threads",
+    "capture_video",
+    "load_model",
+    "env_id",
+    "paper_obs_noise",
+    "obs_noise_var",
+    "eval_episodes",
+    "eval_variants",
+    "family",
+}

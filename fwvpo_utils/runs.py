@@ -1,0 +1,309 @@
+"""A run from start to stop: its folder and log, `--resume` and `--load-model`, signals and the stop line,
+evaluation at the end, and the command line."""
+
+import contextlib
+import fcntl
+import itertools
+import os
+import random
+import signal
+import sys
+import time
+import warnings
+from dataclasses import asdict, dataclass, fields
+from typing import Callable, Optional
+
+import numpy as np
+import torch
+import tyro
+from torch.utils.tensorboard import SummaryWriter
+
+from fwvpo_utils.checkpoints import last_good, load_model, read_checkpoint, save_model, write_json
+from fwvpo_utils.envs import VARIANTS
+from fwvpo_utils.flags import BASE_DEFAULTS, EVALUATION_FLAGS, env_family, newer_env_version
+
+
+def new_run_dir(run_name: str) -> str:
+    """A folder of the run's own under runs/: a run never writes into another's, not even into that of
+    a run started in the same second (it takes the next free suffix)."""
+    for k in itertools.count():
+        run_dir = os.path.join("runs", run_name if k == 0 else f"{run_name}_{k}")
+        try:
+            os.makedirs(run_dir)
+            return run_dir
+        except FileExistsError:
+            continue
+        except OSError as e:  # a read-only or full disk
+            raise SystemExit(f"error: the run folder {run_dir} cannot be made: {e.strerror or e}")
+
+
+# The run folders this process holds, each by an open, flock-ed file: a lock lasts as long as its process.
+_LOCKS = {}
+
+
+def lock_run_dir(run_dir: str):
+    """Holds the run folder for this process, so that no second run or resume writes into it at once;
+    a folder another process holds is refused, naming that process."""
+    key = os.path.realpath(run_dir)
+    if key in _LOCKS:  # a run of this same process that ended by an exception
+        return
+    path = os.path.join(run_dir, ".lock")
+    try:
+        f = open(path, "a+")
+    except OSError as e:
+        raise SystemExit(f"error: the run folder {run_dir} cannot be written: {e.strerror or e}")
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        f.seek(0)
+        holder = f.read().strip() or "?"
+        f.close()
+        raise SystemExit(f"error: {run_dir} is in use by process {holder} (a run or a resume of it); wait for it or stop it")
+    f.seek(0)
+    f.truncate()
+    f.write(f"{os.getpid()}\n")
+    f.flush()
+    _LOCKS[key] = f
+
+
+def flag_names(names) -> str:
+    return ", ".join("--" + name.replace("_", "-") for name in names)
+
+
+class Stopped(KeyboardInterrupt):
+    """Ctrl-C or SIGTERM (what stops a run started in the background), raised between two steps of the
+    run, so that the model is saved and the logs closed; it keeps the signal for the exit status."""
+
+
+# The signal that asked the run to stop. The handler only records it: an exception raised in the
+# handler lands wherever the run is, e.g. inside the tensorboard writer holding its lock, and the
+# run could then never close its logs. `check_stop` raises it between steps.
+STOP_SIGNAL = []
+
+
+def stop_on_signal(signum, frame):
+    STOP_SIGNAL.append(signum)
+
+
+def check_stop():
+    """Stops the run here, between two steps, once a signal asked it to."""
+    if STOP_SIGNAL:
+        raise Stopped(STOP_SIGNAL[0])
+
+
+def signal_name(stop: KeyboardInterrupt) -> str:
+    return signal.Signals(stop.args[0]).name if isinstance(stop, Stopped) else "SIGINT"
+
+
+# The flags named on the command line (set by `cli`); None when a script's main is called from Python,
+# where the flags given are those whose value is not the default.
+COMMAND_LINE_FLAGS: Optional[set] = None
+
+
+def given_flags(args, Args) -> dict:
+    defaults = Args()
+    if COMMAND_LINE_FLAGS is not None:
+        return {f.name: getattr(args, f.name) for f in fields(args) if f.name in COMMAND_LINE_FLAGS}
+    return {k: v for k, v in asdict(args).items() if v != getattr(defaults, k)}
+
+
+@dataclass
+class Run:
+    """One run's resolved flags, folder, log and device, and what `--resume` or `--load-model` brought."""
+
+    script: str
+    args: object
+    dir: str
+    name: str
+    writer: SummaryWriter
+    device: torch.device
+    resumed: Optional[dict]
+    loaded: Optional[object]
+
+    @property
+    def checkpoint_path(self) -> str:
+        return os.path.join(self.dir, "checkpoint.pt")
+
+    @property
+    def model_path(self) -> str:
+        return os.path.join(self.dir, f"{self.script}.model")
+
+    @contextlib.contextmanager
+    def restoring(self):
+        """Around putting a checkpoint's state back: state that does not fit this code is one line, not a traceback."""
+        try:
+            yield
+        except (KeyError, TypeError, ValueError, RuntimeError) as e:
+            raise SystemExit(
+                f"error: {self.dir}'s checkpoint does not fit this {self.script}.py ({type(e).__name__}: "
+                f"{str(e).splitlines()[0] if str(e) else e!r}); it was written by other code or other flags"
+            )
+
+    def last_good(self) -> str:
+        return last_good(self.checkpoint_path)
+
+    def close_logs(self):
+        self.writer.close()
+        if self.args.track:
+            import wandb
+
+            wandb.finish()
+
+    def save_model(self, agent, global_step: int, finished: bool) -> bool:
+        return save_model(self.model_path, self.script, agent, self.args, global_step, finished)
+
+    def stopped(self, stop: KeyboardInterrupt, agent, global_step: int, envs):
+        """The run's last words on Ctrl-C or SIGTERM: the model saved if asked, the logs closed, the stop line."""
+        # A second signal while the files are written is ignored: they are written whole.
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        args = self.args
+        saved_model = args.save_model and self.save_model(agent, global_step, finished=False)
+        self.close_logs()
+        envs.close()
+        saved = f", the model in {self.model_path}" if saved_model else ""
+        if not args.save_model:
+            saved += " (no model: --save-model was not given)"
+        if os.path.isfile(self.checkpoint_path):
+            saved += f"; --resume {self.dir} goes on from its last checkpoint"
+        print(f"stopped by {signal_name(stop)} at step {global_step}: the logs are in {self.dir}{saved}")
+        stop.reported = True
+
+    def finish(self, agent, global_step: int, envs, evaluate: Callable):
+        """The end of training: the model saved if asked, the evaluations, the logs closed."""
+        if self.args.save_model and self.save_model(agent, global_step, finished=True):
+            print(f"model saved to {self.model_path}")
+        evaluate_all(agent, self.args, self.writer, self.dir, self.device, global_step, evaluate)
+        envs.close()
+        self.close_logs()
+
+
+def start_run(args, Args, script: str, resolve: Callable, make_agent: Callable) -> Run:
+    """Everything before a script's first env step: `--resume` and `--load-model` read and checked, the
+    flags resolved by the script's `resolve`, printed and seeded, the run folder and its log.
+    `make_agent(obs_dim, action_space, model_args)` builds the agent a model file holds."""
+    given = given_flags(args, Args)
+    resumed = None
+    if args.resume is not None:
+        resumed = read_checkpoint(args.resume, script)
+        extra = [k for k in given if k != "resume"]
+        if extra:
+            raise SystemExit(f"error: --resume goes on with the run's own flags; drop {flag_names(extra)}")
+        unknown = sorted(set(resumed["args"]) - {f.name for f in fields(Args)})
+        if unknown:
+            raise SystemExit(
+                f"error: {args.resume}'s checkpoint has flags {script}.py does not know ({flag_names(unknown)}); "
+                "it was written by other code"
+            )
+        args = Args(**dict(resumed["args"], resume=args.resume))
+    if args.load_model is not None:
+        extra = [k for k in given if k not in EVALUATION_FLAGS]
+        if extra:
+            raise SystemExit(f"error: --load-model evaluates the model as it was trained; drop {flag_names(extra)}")
+    args = resolve(args)
+    if resumed is not None:
+        iterations = max(1, args.total_timesteps // (args.num_envs * args.num_steps))
+        if resumed["iteration"] >= iterations:
+            raise SystemExit(
+                f"error: the run in {args.resume} is finished (step {resumed['global_step']}, iteration "
+                f"{resumed['iteration']} of {iterations}); nothing to resume"
+            )
+    # Argument checks on every distribution built in the hot loops cost more than the networks.
+    torch.distributions.Distribution.set_default_validate_args(False)
+    run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    base_values = ", ".join(f"{k}={getattr(args, k)}" for k in BASE_DEFAULTS[args.base][args.family])
+    print(f"{script}.py on {args.env_id}, base {args.base}")
+    print("flags given: " + (", ".join(f"{flag_names([k])} {v}" for k, v in given.items()) or "none"))
+    print(f"base {args.base}: {base_values}")
+    newer = newer_env_version(args.env_id)
+    if newer is not None:
+        print(f"note: gymnasium also has {newer}; this project's results use {args.env_id} (README, 'Env versions')")
+
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    torch.set_num_threads(args.num_threads)
+    device = torch.device("cuda" if args.cuda else "cpu")
+
+    # A model that cannot be loaded is refused before anything is written.
+    loaded = load_model(args.load_model, args, device, script, make_agent) if args.load_model else None
+    run_dir = args.resume if resumed is not None else new_run_dir(run_name)
+    lock_run_dir(run_dir)
+    print(f"run folder {run_dir} (tensorboard --logdir runs)")
+    if args.track:
+        import wandb
+
+        # before the writer, so that its scalars sync; a resumed run goes on in the same wandb run
+        wandb.init(
+            project=args.wandb_project_name,
+            entity=args.wandb_entity,
+            sync_tensorboard=True,
+            config=asdict(args),
+            name=os.path.basename(run_dir),
+            id=os.path.basename(run_dir),
+            resume="allow",
+            dir=run_dir,
+        )
+    # On resuming, the log goes on in the same folder; what it held past the checkpoint is dropped.
+    writer = SummaryWriter(run_dir, purge_step=resumed["global_step"] + 1 if resumed is not None else None)
+    if resumed is None:
+        writer.add_text("base", f"{args.base}: {base_values}")
+        writer.add_text(
+            "hyperparameters",
+            "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{key}|{value}|" for key, value in asdict(args).items()])),
+        )
+    return Run(script, args, run_dir, run_name, writer, device, resumed, loaded)
+
+
+def evaluate_all(agent, args, writer: SummaryWriter, run_dir: str, device, global_step: int, evaluate: Callable):
+    """Evaluation on the env, then on each paper variant if asked; to tensorboard and eval.json.
+    `evaluate(agent, args, episodes, device, variant, seed)` is the script's: it acts as the script acts."""
+    results = {}
+    if args.eval_episodes > 0:
+        r = evaluate(agent, args, args.eval_episodes, device, seed=args.seed + 10_000)
+        results["original"] = dict(mean=float(r.mean()), std=float(r.std()), returns=r.tolist())
+        writer.add_scalar("eval/episodic_return_mean", r.mean(), global_step)
+        writer.add_scalar("eval/episodic_return_std", r.std(), global_step)
+        print(f"eval {args.env_id}: {r.mean():.1f} ± {r.std():.1f} over {len(r)} episodes")
+        write_json(os.path.join(run_dir, "eval.json"), results)
+    if args.eval_variants:
+        family = env_family(args.env_id)
+        if family not in VARIANTS:
+            print(f"{args.env_id} has no variants in the paper; none evaluated")
+        for i, (name, variant) in enumerate(VARIANTS.get(family, [])):
+            r = evaluate(agent, args, max(args.eval_episodes, 1), device, variant, seed=args.seed + 20_000 + i)
+            results[name] = dict(variant=variant, mean=float(r.mean()), std=float(r.std()), returns=r.tolist())
+            writer.add_scalar("eval_variants/episodic_return_mean", r.mean(), i + 1)
+            writer.add_scalar("eval_variants/episodic_return_std", r.std(), i + 1)
+            print(f"eval variant {i + 1} ({name}): {r.mean():.1f} ± {r.std():.1f}")
+            write_json(os.path.join(run_dir, "eval.json"), results)
+    return results
+
+
+def _named_flags(argv) -> set:
+    """The Args fields a command line names: `--x-y v`, `--x-y=v` and `--no-x-y` all name x_y."""
+    names = set()
+    for token in argv:
+        if token.startswith("--"):
+            name = token[2:].split("=", 1)[0].replace("-", "_")
+            names |= {name, name[3:]} if name.startswith("no_") else {name}
+    return names
+
+
+def cli(main: Callable, Args):
+    """`python <script>.py ...`: the flags parsed, Ctrl-C and SIGTERM caught between steps, and the exit
+    status a shell gives a process its signal ended (128 + its number)."""
+    global COMMAND_LINE_FLAGS
+    # gymnasium warns, in colour, at every make of an older env version; main says it once, plainly
+    warnings.filterwarnings("ignore", message=".*is out of date.*", category=DeprecationWarning)
+    signal.signal(signal.SIGINT, stop_on_signal)
+    signal.signal(signal.SIGTERM, stop_on_signal)
+    try:
+        args = tyro.cli(Args)
+        COMMAND_LINE_FLAGS = _named_flags(sys.argv[1:]) & {f.name for f in fields(Args)}
+        main(args)
+    except KeyboardInterrupt as stop:
+        if not getattr(stop, "reported", False):  # stopped while setting up or evaluating, not training
+            print(f"stopped by {signal_name(stop)}; what was written is in runs/")
+        raise SystemExit(128 + (stop.args[0] if isinstance(stop, Stopped) else signal.SIGINT))

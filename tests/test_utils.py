@@ -1,0 +1,148 @@
+"""The shared run machinery (fwvpo_utils), tested directly: locks, resume checks, writes that fail."""
+
+import glob
+import os
+import subprocess
+import sys
+import textwrap
+
+import pytest
+import torch
+
+import fwvpo_utils.runs
+import ppo
+from fwvpo_utils.checkpoints import read_checkpoint, save_checkpoint
+from fwvpo_utils.runs import lock_run_dir, new_run_dir
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+TINY = dict(num_steps=128, update_epochs=1, eval_episodes=0, checkpoint_every=1, total_timesteps=256)
+
+
+def tiny_run(tmp_path, monkeypatch, **flags) -> str:
+    monkeypatch.chdir(tmp_path)
+    ppo.main(ppo.Args(exp_name="tiny", **dict(TINY, **flags)))
+    (run_dir,) = glob.glob("runs/*tiny*")
+    return run_dir
+
+
+def test_a_run_folder_held_by_another_process_is_refused_naming_it(tmp_path, monkeypatch):
+    monkeypatch.setattr(fwvpo_utils.runs, "_LOCKS", {})
+    holder = subprocess.Popen(
+        [sys.executable, "-c", f"import sys; sys.path.insert(0, {ROOT!r}); from fwvpo_utils.runs import lock_run_dir; "
+         f"lock_run_dir({str(tmp_path)!r}); print('held', flush=True); sys.stdin.read()"],
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        with pytest.raises(SystemExit, match=f"is in use by process {holder.pid}"):
+            lock_run_dir(str(tmp_path))
+    finally:
+        holder.stdin.close()
+        holder.wait()
+    lock_run_dir(str(tmp_path))  # its holder gone, the folder is free
+
+
+def test_resuming_a_finished_run_says_it_is_finished(tmp_path, monkeypatch):
+    run_dir = tiny_run(tmp_path, monkeypatch)
+    with pytest.raises(SystemExit, match=r"is finished \(step 256, iteration 2 of 2\); nothing to resume"):
+        ppo.main(ppo.Args(resume=run_dir))
+
+
+def test_a_checkpoint_from_other_code_is_one_line_and_writes_nothing(tmp_path, monkeypatch):
+    run_dir = tiny_run(tmp_path, monkeypatch, total_timesteps=512, checkpoint_every=1)
+    path = os.path.join(run_dir, "checkpoint.pt")
+    ckpt = torch.load(path, weights_only=False)
+    ckpt["iteration"] = 1  # resumable
+
+    def resume_with(state, message):
+        torch.save(state, path)
+        with pytest.raises(SystemExit, match=message) as e:
+            ppo.main(ppo.Args(resume=run_dir))
+        assert "\n" not in str(e.value)
+
+    resume_with({k: v for k, v in ckpt.items() if k != "args"}, "lacks args; it was written by other code")
+    resume_with(dict(ckpt, args=dict(ckpt["args"], renamed_flag=1)), r"does not know \(--renamed-flag\)")
+    wrong = dict(ckpt["agent"])
+    wrong["critic.0.weight"] = torch.zeros(3, 3)
+    resume_with(dict(ckpt, agent=wrong), "checkpoint does not fit this ppo.py")
+    torch.save({"script": "ppo"}, path)
+    with pytest.raises(SystemExit, match="lacks agent, args, envs"):
+        read_checkpoint(run_dir, "ppo")
+
+
+def test_a_flag_given_with_its_default_value_is_refused_on_resume(tmp_path):
+    common = ["--num-steps", "128", "--update-epochs", "1", "--eval-episodes", "0", "--checkpoint-every", "1"]
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    first = subprocess.run(
+        [sys.executable, os.path.join(ROOT, "ppo.py"), "--seed", "2", "--total-timesteps", "512", *common],
+        cwd=tmp_path, env=env, capture_output=True, text=True,
+    )  # fmt: skip
+    assert first.returncode == 0, first.stderr
+    (run_dir,) = glob.glob(str(tmp_path / "runs" / "*"))
+    ckpt = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)
+    ckpt["iteration"] = 1
+    torch.save(ckpt, os.path.join(run_dir, "checkpoint.pt"))
+    out = subprocess.run(
+        [sys.executable, os.path.join(ROOT, "ppo.py"), "--resume", run_dir, "--seed", "1"],
+        cwd=tmp_path, env=env, capture_output=True, text=True,
+    )  # fmt: skip
+    assert out.returncode == 1 and "--resume goes on with the run's own flags; drop --seed" in out.stderr
+
+
+def test_a_run_folder_that_cannot_be_made_is_one_line(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+
+    def read_only(path, *a, **k):
+        raise PermissionError(13, "Permission denied", path)
+
+    monkeypatch.setattr(os, "makedirs", read_only)
+    with pytest.raises(SystemExit, match="cannot be made: Permission denied"):
+        new_run_dir("name")
+
+
+FULL_DISK = textwrap.dedent(
+    """
+    import os, resource, signal, sys
+    sys.path.insert(0, {root!r})
+    import torch
+    from fwvpo_utils.checkpoints import save_checkpoint, save_model
+    path = {path!r}
+    save_checkpoint(path, dict(agent={{}}, global_step=1))  # the previous, good checkpoint
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit fails with EFBIG, as on a full disk
+    resource.setrlimit(resource.RLIMIT_FSIZE, (100_000, 100_000))
+    big = dict(agent=dict(w=torch.zeros(1_000_000)), global_step=2)
+    print("checkpoint written:", save_checkpoint(path, big))
+    import dataclasses
+    @dataclasses.dataclass
+    class A:
+        env_id: str = "CartPole-v1"
+    class Net(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.w = torch.nn.Parameter(torch.zeros(1_000_000))
+    print("model written:", save_model(path + ".model", "ppo", Net(), A(), 2, True))
+    """
+)
+
+
+def test_a_full_disk_leaves_the_previous_checkpoint_and_no_partial_file(tmp_path):
+    path = str(tmp_path / "checkpoint.pt")
+    out = subprocess.run(
+        [sys.executable, "-c", FULL_DISK.format(root=ROOT, path=path)], capture_output=True, text=True, cwd=tmp_path
+    )
+    assert out.returncode == 0, out.stderr
+    assert "checkpoint written: False" in out.stdout and "model written: False" in out.stdout
+    assert "error: the checkpoint at step 2 could not be written" in out.stdout
+    assert "the last good checkpoint (step 1)" in out.stdout
+    assert sorted(os.listdir(tmp_path)) == ["checkpoint.pt"]
+    assert torch.load(path, weights_only=False)["global_step"] == 1
+
+
+def test_checkpoint_and_model_files_are_written_whole(tmp_path):
+    path = str(tmp_path / "checkpoint.pt")
+    assert save_checkpoint(path, dict(agent=dict(w=torch.ones(3)), global_step=7))
+    assert torch.load(path, weights_only=False)["global_step"] == 7
+    with pytest.raises(SystemExit, match="non-finite w at step 8"):
+        save_checkpoint(path, dict(agent=dict(w=torch.tensor([float("nan")])), global_step=8))
+    assert torch.load(path, weights_only=False)["global_step"] == 7
+    assert os.listdir(tmp_path) == ["checkpoint.pt"]
