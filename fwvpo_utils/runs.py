@@ -203,11 +203,12 @@ def start_run(args, Args, script: str, resolve: Callable, make_agent: Callable) 
     args = resolve(args)
     if resumed is not None:
         iterations = max(1, args.total_timesteps // (args.num_envs * args.num_steps))
-        if resumed["iteration"] >= iterations:
-            raise SystemExit(
-                f"error: the run in {args.resume} is finished (step {resumed['global_step']}, iteration "
+        if resumed["iteration"] >= iterations:  # not an error: a driver may resume every folder it finds
+            print(
+                f"the run in {args.resume} is finished (step {resumed['global_step']}, iteration "
                 f"{resumed['iteration']} of {iterations}); nothing to resume"
             )
+            raise SystemExit(0)
     # Argument checks on every distribution built in the hot loops cost more than the networks.
     torch.distributions.Distribution.set_default_validate_args(False)
     run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"

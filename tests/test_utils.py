@@ -42,10 +42,14 @@ def test_a_run_folder_held_by_another_process_is_refused_naming_it(tmp_path, mon
     lock_run_dir(str(tmp_path))  # its holder gone, the folder is free
 
 
-def test_resuming_a_finished_run_says_it_is_finished(tmp_path, monkeypatch):
+def test_resuming_a_finished_run_says_it_is_finished_and_writes_nothing(tmp_path, monkeypatch, capsys):
     run_dir = tiny_run(tmp_path, monkeypatch)
-    with pytest.raises(SystemExit, match=r"is finished \(step 256, iteration 2 of 2\); nothing to resume"):
+    files = sorted(os.listdir(run_dir))
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as e:
         ppo.main(ppo.Args(resume=run_dir))
+    assert e.value.code == 0 and sorted(os.listdir(run_dir)) == files
+    assert "is finished (step 256, iteration 2 of 2); nothing to resume" in capsys.readouterr().out
 
 
 def test_a_checkpoint_from_other_code_is_one_line_and_writes_nothing(tmp_path, monkeypatch):
