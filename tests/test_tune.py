@@ -1,0 +1,197 @@
+import json
+import math
+import os
+import shutil
+import sys
+
+import pytest
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmark"))
+
+import tune  # noqa: E402
+
+PEAK = 0.03  # the fake training's best coefficient
+ENV = "CartPole-v1"
+
+# A training whose return is a known function of --coef: it rises over the run to a height that
+# peaks at PEAK, logged as the scripts log it; each call is written to calls.txt.
+FAKE = f"""
+import argparse, math, os, sys, time
+from tensorboard.compat.proto.event_pb2 import Event
+from tensorboard.compat.proto.summary_pb2 import Summary
+from tensorboard.summary.writer.event_file_writer import EventFileWriter
+
+p = argparse.ArgumentParser()
+for flag in ("--env-id", "--exp-name"):
+    p.add_argument(flag)
+p.add_argument("--seed", type=int)
+p.add_argument("--total-timesteps", type=int)
+p.add_argument("--coef", type=float, default=1.0)
+p.add_argument("--delay", type=float, default=float(os.environ.get("FAKE_DELAY", "0.15")))
+a, _ = p.parse_known_args()
+with open("calls.txt", "a") as f:
+    f.write(" ".join(sys.argv[1:]) + "\\n")
+w = EventFileWriter(f"runs/{{a.env_id}}__{{a.exp_name}}__{{a.seed}}__{{int(time.time())}}")
+height = 100 * math.exp(-((math.log10(a.coef) - math.log10({PEAK})) ** 2)) + a.seed % 3
+for step in range(25, a.total_timesteps + 1, 25):
+    r = height * step / a.total_timesteps
+    w.add_event(Event(step=step, wall_time=time.time(), summary=Summary(value=[Summary.Value(tag="charts/episodic_return", simple_value=r)])))
+    if step % 100 == 0:
+        w.flush()
+        time.sleep(a.delay)
+w.close()
+"""
+
+ARM = tune.TuneArm("Fake", "fake_train.py", ("--fixed", "1"), (tune.Param("--coef", 1e-3, 10.0, 1.0),))
+BUDGET = tune.TuneBudget("test", steps=400, seeds=(101, 102), trials=10, window=5, grid=4, poll_s=0.02)
+
+
+@pytest.fixture
+def fake(tmp_path):
+    code = tmp_path / "code"
+    code.mkdir()
+    (code / "fake_train.py").write_text(FAKE)
+    (code / "benchmark").mkdir()  # a Ray task runs the shipped code's runner
+    shutil.copy(os.path.join(os.path.dirname(tune.__file__), "runner.py"), code / "benchmark")
+    work = tmp_path / "work"
+    work.mkdir()
+    return dict(code_root=str(code), work_dir=str(work), results_dir=str(tmp_path / "results"))
+
+
+def _calls(fake):
+    path = os.path.join(fake["work_dir"], "calls.txt")
+    return open(path).read().splitlines() if os.path.isfile(path) else []
+
+
+def _height(coef, seed):
+    return 100 * math.exp(-((math.log10(coef) - math.log10(PEAK)) ** 2)) + seed % 3
+
+
+def _check_found(summary):
+    best = summary["best"]
+    coef = float(best["flags"][best["flags"].index("--coef") + 1])
+    assert abs(math.log10(coef / PEAK)) < 0.35, summary["trials"]
+    assert summary["complete"] and summary["trials_stored"] == BUDGET.trials
+    done = [r for r in summary["trials"] if r["state"] == "complete"]
+    assert best["score"] == max(r["score"] for r in done)
+    # the default values are the first trial
+    assert summary["trials"][0]["flags"] == ["--coef", "1"]
+
+
+def test_finds_the_peak_locally_then_runs_nothing_new(fake):
+    summary = tune.tune(ARM, ENV, BUDGET, verbose=False, **fake)
+    _check_found(summary)
+    calls = _calls(fake)
+    assert len(calls) <= BUDGET.trials * len(BUDGET.seeds)
+    assert all("--seed 101" in c or "--seed 102" in c for c in calls)
+    # the pruner stopped some trials part-way, and it was fed the running score
+    pruned = [r for r in summary["trials"] if r["state"] == "pruned"]
+    assert pruned and all(len(r["running_score"]) < BUDGET.grid and r["score"] is None for r in pruned)
+    assert any(max(r["steps_run"]) < BUDGET.steps for r in pruned)
+    assert all(len(r["running_score"]) == BUDGET.grid for r in summary["trials"] if r["state"] == "complete")
+    with open(tune.study_paths(fake["results_dir"], "test", "paper", ENV, "fake")[1]) as f:
+        assert json.load(f) == summary
+    again = tune.tune(ARM, ENV, BUDGET, verbose=False, **fake)
+    assert _calls(fake) == calls
+    assert again == summary
+
+
+def test_the_score_is_the_auc_over_the_tuning_seeds(fake):
+    budget = tune.TuneBudget("test", steps=400, seeds=(101, 102), trials=1, window=5, grid=4, poll_s=0.02)
+    summary = tune.tune(ARM, ENV, budget, verbose=False, **fake)
+    (row,) = summary["trials"]
+    # the fake's return at step s is height * s / 400, one episode every 25 steps; the score at each
+    # grid step (100, 200, 300, 400) the mean of the last 5 episodes at or before it
+    expected = {}
+    for seed in (101, 102):
+        h = _height(1.0, seed)
+        last5 = [[s for s in range(25, 401, 25) if s <= t][-5:] for t in (100, 200, 300, 400)]
+        expected[seed] = sum(sum(h * s / 400 for s in steps) / len(steps) for steps in last5) / 4
+    assert row["seed_scores"] == {str(s): pytest.approx(v, abs=1e-3) for s, v in expected.items()}
+    assert row["score"] == pytest.approx(sum(expected.values()) / 2, abs=1e-3)
+    assert summary["objective"] == tune.OBJECTIVE
+    assert summary["seeds"] == [101, 102] and summary["steps"] == 400
+
+
+def test_finds_the_peak_on_a_local_ray_instance(fake, monkeypatch):
+    pytest.importorskip("ray")
+    monkeypatch.setenv("RAY_AUTH_MODE", "disabled")
+    monkeypatch.setenv("FAKE_DELAY", "0.02")
+    budget = tune.TuneBudget(**{**BUDGET.__dict__, "seeds": (101,)})
+    local = tune.tune(ARM, ENV, budget, verbose=False, **dict(fake, results_dir=fake["results_dir"] + "_local"))
+    on_ray = tune.tune(ARM, ENV, budget, ray_address="local", jobs=1, verbose=False, **fake)
+    _check_found(on_ray)
+    # the same sampler and pruner on the same scores: the same trials, wherever they ran
+    assert [(r["flags"], r["state"], r["score"]) for r in on_ray["trials"]] == [
+        (r["flags"], r["state"], r["score"]) for r in local["trials"]
+    ]
+
+
+def test_an_interrupted_trial_runs_again_with_its_values(fake):
+    import optuna
+    from optuna.storages.journal import JournalFileBackend, JournalStorage
+
+    journal = tune.study_paths(fake["results_dir"], "test", "paper", ENV, "fake")[0]
+    budget = tune.TuneBudget("test", steps=400, seeds=(101,), trials=2, window=5, grid=4, poll_s=0.02)
+    tune.tune(ARM, ENV, tune.TuneBudget(**{**budget.__dict__, "trials": 1}), verbose=False, **fake)
+    study = optuna.load_study(study_name="paper__CartPole-v1__fake__test", storage=JournalStorage(JournalFileBackend(journal)))
+    left = study.ask({"coef": optuna.distributions.FloatDistribution(1e-3, 10.0, log=True)})  # a stopped invocation's
+    before = len(_calls(fake))
+    summary = tune.tune(ARM, ENV, budget, verbose=False, **fake)
+    states = [(r["state"], r["flags"]) for r in summary["trials"]]
+    coef = tune._fmt(left.params["coef"])
+    assert states[1] == ("fail", None) and summary["trials"][1]["error"] == tune.INTERRUPTED
+    assert states[2][0] in ("complete", "pruned") and states[2][1] == ["--coef", coef]
+    assert len(_calls(fake)) == before + 1 and summary["trials_stored"] == 2 and summary["complete"]
+
+
+def test_tuning_and_evaluation_seeds_are_disjoint():
+    from claims import BUDGETS, CLAIMS
+
+    verdict_seeds = {s for b in BUDGETS.values() for c in CLAIMS for s in b.seeds_for(c)}
+    assert verdict_seeds and not verdict_seeds & set(tune.TUNE_SEEDS)
+    for name in ("local", "smoke"):
+        for label in tune.SPACES:
+            arm = tune.tune_arm(label, ENV)
+            assert not verdict_seeds & set(tune.tune_budget(name, ENV, arm).seeds)
+
+
+def test_a_stored_choice_is_read_back_as_flags(fake):
+    assert tune.tuned_flags("Fake", ENV, "test", results_dir=fake["results_dir"]) is None
+    budget = tune.TuneBudget("test", steps=400, seeds=(101,), trials=3, window=5, grid=4, poll_s=0.02)
+    tune.tune(ARM, ENV, tune.TuneBudget(**{**budget.__dict__, "trials": 2}), verbose=False, **fake)
+    summary = tune.tune(ARM, ENV, budget, verbose=False, **fake)
+    flags = tune.tuned_flags("Fake", ENV, "test", results_dir=fake["results_dir"])
+    assert flags == tuple(summary["best"]["flags"])
+    best = max((r for r in summary["trials"] if r["state"] == "complete"), key=lambda r: r["score"])
+    assert flags == ("--coef", best["flags"][1])
+    assert tune.tuned_flags("Fake", "Acrobot-v1", "test", results_dir=fake["results_dir"]) is None
+    # a study short of its trials gives no choice
+    tune.tune(ARM, ENV, tune.TuneBudget(**{**budget.__dict__, "name": "short", "trials": 1}), verbose=False, **fake)
+    path = tune.study_paths(fake["results_dir"], "short", "paper", ENV, "fake")[1]
+    with open(path) as f:
+        short = json.load(f)
+    short["trials_target"], short["complete"] = 5, False
+    with open(path, "w") as f:
+        json.dump(short, f)
+    assert tune.tuned_flags("Fake", ENV, "short", results_dir=fake["results_dir"]) is None
+
+
+def test_every_arm_searches_its_scripts_flags_on_the_same_budget():
+    import dataclasses
+    import importlib
+
+    budgets = set()
+    for label, space in tune.SPACES.items():
+        for env_id in (ENV, "Hopper-v4"):
+            arm = tune.tune_arm(label, env_id)
+            fields = {f.name: f.default for f in dataclasses.fields(importlib.import_module(arm.script[:-3]).Args)}
+            assert "--learning-rate-sigma" in [p.flag for p in space]
+            for p in space:
+                name = p.flag[2:].replace("-", "_")
+                assert name in fields, (arm.script, p.flag)
+                assert fields[name] in (None, p.default), (arm.script, p.flag)
+                assert p.low <= p.default / 1000 and p.high >= p.default * 10
+            b = tune.tune_budget("local", env_id, arm)
+            budgets.add((env_id, b.steps, b.seeds, b.trials, b.window, b.grid))
+    assert budgets == {(ENV, 100_000, (101, 102, 103), 12, 20, 20), ("Hopper-v4", 300_000, (101, 102, 103), 12, 20, 20)}
