@@ -12,7 +12,7 @@ training episode) and its evaluation (eval.json) where it has one.
 A tag names one experiment, and a stopped one goes on: the summary is written after every seed
 (`..._incomplete.json` until all are in), the same command again skips the seeds it holds and resumes
 the others from their checkpoints (runs/<env>__learn_<script>_<tag>__<seed>__*). A new experiment
-needs a new tag.
+needs a new tag: a tag whose stored summary or stopped runs were made with other flags is refused.
 """
 
 import argparse
@@ -27,13 +27,18 @@ import time
 import numpy as np
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from runner import die_with_parent  # noqa: E402
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def episode_returns(run_dir):
-    """The (step, return) of every training episode."""
+    """The (step, return) of every training episode, (0, 2) when none ended."""
     acc = EventAccumulator(run_dir, size_guidance={"scalars": 0})
     acc.Reload()
+    if "charts/episodic_return" not in acc.Tags().get("scalars", []):
+        return np.zeros((0, 2))
     return np.array([(e.step, e.value) for e in acc.Scalars("charts/episodic_return")])
 
 
@@ -67,32 +72,34 @@ def main():
     pending, running = [s for s in opts.seeds if s not in runs], []
     if runs:
         print(f"seeds {sorted(runs)} are stored in {os.path.relpath(path, ROOT)}*.json: not run again", flush=True)
-    # A SIGTERM ends this driver as Ctrl-C does: its runs are stopped, and what finished is written.
-    signal.signal(signal.SIGTERM, signal.default_int_handler)
+    for seed in pending:
+        refuse_other_flags(resumable(opts.env_id, exp, seed), command(opts, exp, seed, extra)[2:])
+    if not os.path.isfile(path + ".json") and not os.path.isfile(path + "_incomplete.json"):
+        # the flags are on disk before any run starts: a stopped invocation is held to them
+        write_summary(path, opts, extra, runs, complete=False)
+    # A SIGTERM ends this driver as Ctrl-C does (its runs are stopped, and what finished is written),
+    # and it exits as the training scripts do, 128 + the signal's number.
+    stopped_by = [signal.SIGINT]
+
+    def stop(signum, frame):
+        stopped_by[0] = signum
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, stop)
     failure, last_report = None, time.time()
     try:
         while (pending or running) and failure is None:
             while pending and len(running) < opts.jobs:
                 seed = pending.pop(0)
-                cmd = [
-                    sys.executable,
-                    opts.script,
-                    "--env-id",
-                    opts.env_id,
-                    "--seed",
-                    str(seed),
-                    "--total-timesteps",
-                    str(opts.total_timesteps),
-                    "--exp-name",
-                    exp,
-                    *extra,
-                ]
+                cmd = command(opts, exp, seed, extra)
                 stopped = resumable(opts.env_id, exp, seed)
                 if stopped is not None:  # its own flags are in its checkpoint
                     cmd = [sys.executable, opts.script, "--resume", os.path.relpath(stopped, ROOT)]
                 log_path = os.path.join(logs, f"{exp}_seed{seed}.log")
                 with open(log_path, "a") as log:
-                    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
+                    proc = subprocess.Popen(
+                        cmd, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT, preexec_fn=die_with_parent()
+                    )
                 running.append((seed, proc, log_path))
                 print(f"started seed {seed} (log {os.path.relpath(log_path, ROOT)}):", " ".join(cmd), flush=True)
             time.sleep(5)
@@ -114,17 +121,20 @@ def main():
                 runs[seed] = dict(
                     run_dir=os.path.relpath(run_dir, ROOT),
                     episodes=len(r),
-                    last=float(r[-opts.last :].mean()),
+                    last=float(r[-opts.last :].mean()) if len(r) else None,
                     curve=[[int(step), float(ret)] for step, ret in curve],
                 )
                 eval_path = os.path.join(run_dir, "eval.json")
                 if os.path.isfile(eval_path):
                     with open(eval_path) as f:
                         runs[seed]["eval"] = json.load(f)
-                print(f"seed {seed}: mean return of the last {opts.last} episodes {runs[seed]['last']:.1f}", flush=True)
+                if len(r):
+                    print(f"seed {seed}: mean return of the last {opts.last} episodes {runs[seed]['last']:.1f}", flush=True)
+                else:
+                    print(f"seed {seed}: no episode ended in its {opts.total_timesteps} steps", flush=True)
                 write_summary(path, opts, extra, runs, complete=not pending and not running)
     except KeyboardInterrupt:
-        failure = "stopped"
+        failure = signal.Signals(stopped_by[0])
     finally:
         for seed, proc, _ in running:  # no run outlives its driver
             proc.terminate()
@@ -132,19 +142,110 @@ def main():
             proc.wait()
 
     written, summary = write_summary(path, opts, extra, runs, complete=failure is None)
-    finished = sorted(runs)  # the summary's seeds, stored ones included
+    finished = [s for s in sorted(runs) if runs[s]["last"] is not None]  # the summary's seeds, stored ones included
     lasts = np.array([runs[s]["last"] for s in finished])
+    none = [s for s in sorted(runs) if runs[s]["last"] is None]
+    what = f"{opts.script} {opts.env_id} {opts.total_timesteps} steps {' '.join(extra)}".rstrip()
     if len(lasts):
         spread = f" ± {summary['std']:.1f} (sample std)" if len(lasts) > 1 else ""
         print(
-            f"{opts.script} {opts.env_id} {opts.total_timesteps} steps {' '.join(extra)}: "
-            f"{lasts.mean():.1f}{spread} over seeds {finished} ({', '.join(f'{x:.1f}' for x in lasts)})"
+            f"{what}: {lasts.mean():.1f}{spread} over seeds {finished} ({', '.join(f'{x:.1f}' for x in lasts)})"
+            + (f"; no episode ended in seeds {none}" if none else "")
         )
+    elif none:
+        print(f"{what}: no episode ended in seeds {none}, so there is no return to report")
     print(f"written to {os.path.relpath(written, ROOT)}")
+    if isinstance(failure, signal.Signals):
+        print(
+            f"stopped by {failure.name}: the seeds that finished are in {os.path.relpath(written, ROOT)}, "
+            "and the same command goes on with the others",
+            flush=True,
+        )
+        raise SystemExit(128 + failure)
     if failure is not None:
         raise SystemExit(
             f"error: {failure}; the seeds that finished are in {os.path.relpath(written, ROOT)}, "
             "and the same command goes on with the others"
+        )
+
+
+def command(opts, exp, seed, extra):
+    return [
+        sys.executable,
+        opts.script,
+        "--env-id",
+        opts.env_id,
+        "--seed",
+        str(seed),
+        "--total-timesteps",
+        str(opts.total_timesteps),
+        "--exp-name",
+        exp,
+        *extra,
+    ]
+
+
+def _same(value, given):
+    """Whether the words `given` after a flag say `value`, the run's arg as its checkpoint holds it."""
+    if isinstance(value, bool):
+        return given in ([], ["True"], ["true"]) if value else given in (["False"], ["false"])
+    if isinstance(value, (list, tuple)):
+        return len(value) == len(given) and all(_same(v, [g]) for v, g in zip(value, given))
+    if len(given) != 1:
+        return False
+    if value is None:
+        return given[0] == "None"
+    if isinstance(value, (int, float)):
+        try:
+            return float(given[0]) == value
+        except ValueError:
+            return False
+    return str(value) == given[0]
+
+
+def flag_differences(args, words):
+    """The flags among a command's words (after its script) that a run with these args was not made with."""
+    differ, i = [], 0
+    while i < len(words):
+        flag = words[i]
+        given = []
+        i += 1
+        if "=" in flag:
+            flag, value = flag.split("=", 1)
+            given = [value]
+        else:
+            while i < len(words) and not words[i].startswith("--"):
+                given.append(words[i])
+                i += 1
+        key = flag[2:].replace("-", "_")
+        if key not in args and key.startswith("no_") and isinstance(args.get(key[3:]), bool) and not given:
+            key, given = key[3:], ["False"]
+        if key not in args:
+            differ.append(f"{flag} (it has no such arg)")
+        elif not _same(args[key], given):
+            differ.append(f"{flag} {' '.join(given)}".rstrip() + f" (it has {args[key]!r})")
+    return differ
+
+
+def refuse_other_flags(run_dir, words):
+    """Exits with one line when the stopped run a seed would resume was made with other flags than `words`:
+    resuming it would file a run of those flags as this experiment."""
+    if run_dir is None:
+        return
+    import torch
+
+    path = os.path.relpath(os.path.join(run_dir, "checkpoint.pt"), ROOT)
+    try:
+        args = torch.load(os.path.join(ROOT, path), map_location="cpu", weights_only=False)["args"]
+        if not isinstance(args, dict):
+            raise TypeError("args is not a dict")
+    except Exception as e:  # any file torch cannot read, or one without the run's args
+        raise SystemExit(f"error: {path} holds no args to compare with this command ({type(e).__name__}); give another --tag")
+    differ = flag_differences(args, words)
+    if differ:
+        raise SystemExit(
+            f"error: {os.path.dirname(path)}, a stopped run of this tag, was not made with {', '.join(differ)}; "
+            "give another --tag (or remove that folder to start it anew)"
         )
 
 
@@ -164,20 +265,30 @@ def stored_seeds(path, total_timesteps, extra):
     # an incomplete summary is the newer one: a finished experiment given more seeds writes it beside the old
     for name in (path + "_incomplete.json", path + ".json"):
         if os.path.isfile(name):
-            with open(name) as f:
-                summary = json.load(f)
-            if summary["total_timesteps"] != total_timesteps or summary["extra"] != extra:
+            try:
+                with open(name) as f:
+                    summary = json.load(f)
+                seeds = {int(seed): run for seed, run in summary["seeds"].items()}
+                total, flags = summary["total_timesteps"], summary["extra"]
+                if not all(isinstance(run, dict) and "last" in run for run in seeds.values()):
+                    raise ValueError("a seed without its return")
+            except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:
+                raise SystemExit(
+                    f"error: {os.path.relpath(name, ROOT)} is not a readable summary ({type(e).__name__}: {e}); "
+                    "remove it (its seeds run again) or give another --tag"
+                )
+            if total != total_timesteps or flags != extra:
                 raise SystemExit(
                     f"error: {os.path.relpath(name, ROOT)} holds this tag's runs with --total-timesteps "
-                    f"{summary['total_timesteps']} and flags {summary['extra']}; give another --tag"
+                    f"{total} and flags {flags}; give another --tag"
                 )
-            return {int(seed): run for seed, run in summary["seeds"].items()}
+            return seeds
     return {}
 
 
 def write_summary(path, opts, extra, runs, complete):
     """The summary, whole or not at all, as <path>.json once every seed is in, else <path>_incomplete.json."""
-    lasts = np.array([runs[s]["last"] for s in sorted(runs)])
+    lasts = np.array([runs[s]["last"] for s in sorted(runs) if runs[s]["last"] is not None])
     summary = dict(
         script=opts.script,
         env_id=opts.env_id,

@@ -11,6 +11,7 @@ local run leaves no result but its checkpoint: the next invocation goes on from 
 from its start).
 """
 
+import fcntl
 import glob
 import hashlib
 import json
@@ -18,9 +19,11 @@ import os
 import platform
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from dataclasses import dataclass
 from typing import Callable, List, Optional, Tuple
@@ -110,14 +113,52 @@ def runs_of(claim, budget, bases) -> List[Run]:
     return list(unique.values())
 
 
+_UNREADABLE_SAID = set()
+
+
+def read_result(path: str) -> Optional[dict]:
+    """A stored result file, or None (said once per file, in one line) when it is not one: a file cut
+    short or edited by hand counts as missing, so the run is made again rather than the report blocked."""
+    try:
+        with open(path) as f:
+            result = json.load(f)
+        problem = _malformed(result)
+    except (OSError, UnicodeDecodeError, ValueError) as e:
+        problem = f"{type(e).__name__}: {e}"
+    if problem is None:
+        return result
+    if path not in _UNREADABLE_SAID:
+        _UNREADABLE_SAID.add(path)
+        where = os.path.relpath(path, ROOT) if path.startswith(ROOT) else path
+        print(f"warning: {where} is not a readable result ({problem}); counted as missing", file=sys.stderr, flush=True)
+    return None
+
+
+def _malformed(result) -> Optional[str]:
+    if not isinstance(result, dict) or not isinstance(result.get("spec"), dict):
+        return "no spec"
+    spec = result["spec"]
+    if spec.get("script") == "gmm_toy.py":
+        if not isinstance(result.get("toy"), list) or not all(isinstance(t, dict) for t in result["toy"]):
+            return "no toy runs"
+    elif not isinstance(result.get("curve"), list) or not all(
+        isinstance(c, list) and len(c) == 2 and all(isinstance(x, (int, float)) for x in c) for c in result["curve"]
+    ):
+        return "no curve of [step, return] pairs"
+    if not isinstance(result.get("versions") or {}, dict) or not isinstance(result.get("eval") or {}, dict):
+        return "versions or eval not an object"
+    if not isinstance(spec.get("seed"), int) or not isinstance(spec.get("args", []), list):
+        return "a spec without its seed or args"
+    return None
+
+
 def load(run: Run, results_dir: str) -> Optional[dict]:
     """The stored result of this run, if there is one for the same command."""
     path = run.path(results_dir)
     if not os.path.isfile(path):
         return None
-    with open(path) as f:
-        result = json.load(f)
-    return result if result.get("spec", {}).get("key") == run.key else None
+    result = read_result(path)
+    return result if result is not None and result["spec"].get("key") == run.key else None
 
 
 # Flags that only add outputs after the training (a saved model, the variants' evaluation) and change
@@ -137,9 +178,10 @@ def shared(run: Run, results_dir: str) -> Optional[dict]:
     for path in sorted(glob.glob(os.path.join(results_dir, "*", run.budget, run.name + ".json"))):
         if path == run.path(results_dir):
             continue
-        with open(path) as f:
-            other = json.load(f)
-        spec = other.get("spec", {})
+        other = read_result(path)
+        if other is None:
+            continue
+        spec = other["spec"]
         if (
             spec.get("script") == run.script
             and _training_args(spec.get("args", [])) == _training_args(run.args)
@@ -239,7 +281,15 @@ def execute(
     begin = time.time()
     os.makedirs(os.path.dirname(log_path), exist_ok=True)
     with open(log_path, "w") as log:
-        proc = subprocess.Popen(argv, cwd=work_dir, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+        proc = subprocess.Popen(
+            argv,
+            cwd=work_dir,
+            env=env,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+            preexec_fn=die_with_parent(),
+        )
         if on_start is not None:
             on_start(proc)
         try:
@@ -280,6 +330,30 @@ def execute(
         with open(eval_path) as f:
             result["eval"] = json.load(f)
     return result
+
+
+_PR_SET_PDEATHSIG = 1
+_LIBC = None
+
+
+def die_with_parent() -> Optional[Callable]:
+    """A preexec_fn that has the kernel send the child SIGTERM when the thread that starts it dies, so
+    that a driver killed with SIGKILL leaves no training behind; None where the kernel cannot (not Linux)."""
+    global _LIBC
+    if not sys.platform.startswith("linux"):
+        return None
+    if _LIBC is None:  # loaded before the fork: the child only calls it
+        import ctypes
+
+        _LIBC = ctypes.CDLL(None, use_errno=True)
+    libc, parent = _LIBC, os.getpid()
+
+    def preexec():
+        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+        if os.getppid() != parent:  # the driver died before the call above: nobody is left to stop it
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    return preexec
 
 
 def _stop(proc):
@@ -336,8 +410,6 @@ def run_local(
 ) -> Tuple[int, List[str]]:
     """Runs `jobs` processes at a time in the repository (their folders land in runs/).
     Returns (runs stored, failures)."""
-    import threading
-
     progress = Progress(len(todo), jobs, progress_every)
     failures, stored = [], 0
     lock = threading.Lock()
@@ -399,7 +471,109 @@ def run_local(
     return stored, failures
 
 
+# ----------------------------------------------------------------------------- one driver per claim
+
+
+def lock_claims(claims_budgets, results_dir: str) -> list:
+    """Takes the lock of each (claim, budget) for this results folder, or exits with one line naming the
+    PID that holds it: two drivers on one claim would each take the other's run folders for their own.
+    The locks (open files) go with the process, however it ends; keep the list until the runs are done."""
+    lock_dir = os.path.join(ROOT, "runs", "reproduce_locks")
+    os.makedirs(lock_dir, exist_ok=True)
+    where = hashlib.sha1(os.path.abspath(results_dir).encode()).hexdigest()[:6]
+    held = []
+    for claim, budget in sorted(set(claims_budgets)):
+        path = os.path.join(lock_dir, f"{claim}_{budget}_{where}.lock")
+        f = open(path, "a+")
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            f.seek(0)
+            pid = f.read().strip() or "unknown"
+            f.close()
+            for other in held:
+                other.close()
+            raise SystemExit(
+                f"error: {claim} at budget {budget} (results in {results_dir}) is being run by another driver, "
+                f"PID {pid} ({os.path.relpath(path, ROOT)}); wait for it to end, or stop it"
+            )
+        f.seek(0)
+        f.truncate()
+        f.write(f"{os.getpid()}\n")
+        f.flush()
+        held.append(f)
+    return held
+
+
 # ----------------------------------------------------------------------------- Ray tasks
+
+RAY_START = "start one with `ray start --head` on the head machine (and `ray start --address HEAD:6379` on each worker), then --ray auto; or --ray local"
+
+
+def _host_port(address: str) -> Tuple[str, int]:
+    default = 10001 if address.startswith("ray://") else 6379  # Ray client's port, the GCS's
+    rest = address.split("://", 1)[-1].split("/", 1)[0]
+    if rest.startswith("["):  # [IPv6]:port
+        host, _, port = rest[1:].partition("]")
+        port = port.lstrip(":")
+    else:
+        host, _, port = rest.rpartition(":") if ":" in rest else (rest, "", "")
+    if not host or (port and not port.isdigit()):
+        raise SystemExit(f"error: --ray {address} is not an address (host:port, ray://host:port, auto or local)")
+    return host, int(port) if port else default
+
+
+def _call_within(seconds: float, fn, *args):
+    """fn(*args) in a thread given `seconds`: a resolver that never answers must not hold the driver."""
+    out = {}
+
+    def call():
+        try:
+            out["value"] = fn(*args)
+        except BaseException as e:  # handed to the caller
+            out["error"] = e
+
+    t = threading.Thread(target=call, daemon=True)
+    t.start()
+    t.join(seconds)
+    if t.is_alive():
+        raise TimeoutError(f"no answer in {seconds:.0f} s")
+    if "error" in out:
+        raise out["error"]
+    return out["value"]
+
+
+def ray_address(address: str, timeout: float = 10.0) -> str:
+    """The address ray.init is to connect to, once something is seen listening there; otherwise one line.
+    ray.init itself waits on an address where nothing answers for longer than anyone waits."""
+    if address == "auto":
+        from ray._private import services
+
+        try:
+            found = services.get_ray_address_from_environment("auto", None)
+        except ConnectionError:
+            raise SystemExit(f"error: --ray auto found no running Ray cluster on this machine; {RAY_START}")
+        if found in (None, "auto", "local"):
+            raise SystemExit(f"error: --ray auto found no running Ray cluster on this machine; {RAY_START}")
+        target = f"{found} (found by --ray auto)"
+    else:
+        found, target = address, address
+    host, port = _host_port(found)
+    try:
+        infos = _call_within(timeout, socket.getaddrinfo, host, port, 0, socket.SOCK_STREAM)
+    except (OSError, TimeoutError) as e:
+        raise SystemExit(f"error: --ray: the host of {target} cannot be resolved ({e})")
+    problem = None
+    for family, kind, proto, _, sockaddr in infos:
+        try:
+            with socket.socket(family, kind, proto) as s:
+                s.settimeout(timeout)
+                s.connect(sockaddr)
+            return address
+        except OSError as e:
+            problem = e
+    hint = f"; {RAY_START}" if address == "auto" else " (is the cluster up? `ray status` on its head says)"
+    raise SystemExit(f"error: --ray: nothing answers at {target} ({problem}){hint}")
 
 
 def _ray_task(spec: dict) -> dict:
@@ -440,7 +614,7 @@ def run_ray(
             configure_logging=False,
         )
     else:
-        ray.init(address=address, runtime_env=runtime_env, log_to_driver=False)
+        ray.init(address=ray_address(address), runtime_env=runtime_env, log_to_driver=False)
     try:
         task = ray.remote(num_cpus=1, max_retries=2)(_ray_task)  # a lost worker: the run again
         cpus = int(ray.cluster_resources().get("CPU", 1))

@@ -42,9 +42,17 @@ def _rs(seed: int):
 
 
 def _estimates(score_dict, func, reps, seed):
-    with warnings.catch_warnings():  # arch's notice that RandomState is deprecated
-        warnings.simplefilter("ignore", FutureWarning)
-        return rly.get_interval_estimates(score_dict, func, reps=reps, random_state=_rs(seed))
+    # rliable's stratified bootstraps draw their resamples from NumPy's global generator, whatever
+    # random_state says: it is seeded for the call (and given back as it was), so that the same
+    # results give the same intervals.
+    saved = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        with warnings.catch_warnings():  # arch's notice that RandomState is deprecated
+            warnings.simplefilter("ignore", FutureWarning)
+            return rly.get_interval_estimates(score_dict, func, reps=reps, random_state=_rs(seed))
+    finally:
+        np.random.set_state(saved)
 
 
 def iqm_mean(scores: np.ndarray, reps: int, seed: int = 0) -> Dict[str, Tuple[float, float, float]]:
