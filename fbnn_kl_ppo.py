@@ -32,7 +32,7 @@ from torch.distributions.categorical import Categorical
 from torch.distributions.normal import Normal
 
 from fwvpo_utils import flags
-from fwvpo_utils.checkpoints import env_state, restore_env_state, restore_rng_state, rng_state, save_checkpoint
+from fwvpo_utils.checkpoints import env_state, restore_env_state, restore_rng_state, rng_state
 from fwvpo_utils.envs import FiniteObservations, GaussianObsNoise, make_base_env
 from fwvpo_utils.flags import obs_noise_variances
 from fwvpo_utils.runs import check_stop, cli, evaluate_all, start_run
@@ -229,6 +229,7 @@ def resolve_args(args: Args) -> Args:
             f"error: need 1 <= --measurement-min <= --measurement-max <= the batch size ({batch_size}), "
             f"got {args.measurement_min} and {args.measurement_max}"
         )
+    flags.check_gp_flags(args)
     return args
 
 
@@ -618,7 +619,10 @@ def gp_prior_cholesky(states: torch.Tensor, lengthscale: float, variance: float,
     s = states.to(torch.float64)
     K = variance * torch.exp(-squared_distances(s, s) / (2 * lengthscale**2))
     K.diagonal().add_(jitter)
-    return torch.linalg.cholesky(K)
+    chol, info = torch.linalg.cholesky_ex(K)
+    if info.item() != 0:
+        raise SystemExit(f"error: the GP prior's covariance on {len(s)} states is not positive definite; raise --gp-jitter")
+    return chol
 
 
 def ssge_score(
@@ -829,9 +833,9 @@ def evaluate(agent: Agent, args: Args, episodes: int, device, variant: Optional[
 
 def main(args: Args):
     run = start_run(args, Args, SCRIPT, resolve_args, make_agent)
-    args, device, writer, resumed = run.args, run.device, run.writer, run.resumed
+    args, device, resumed = run.args, run.device, run.resumed
     if run.loaded is not None:
-        evaluate_all(run.loaded, args, writer, run.dir, device, 0, evaluate)
+        evaluate_all(run.loaded, args, run.open_log(), run.dir, device, 0, evaluate)
         run.close_logs()
         return run.loaded
 
@@ -877,6 +881,7 @@ def main(args: Args):
             global_step, first_iteration = resumed["global_step"], resumed["iteration"] + 1
             restore_rng_state(resumed["rng"])
         print(f"resumed at step {global_step}, iteration {first_iteration} of {num_iterations}")
+    writer = run.open_log()
     start_time = last_print = time.time()
     start_step = last_print_step = global_step
     try:
@@ -1030,23 +1035,21 @@ def main(args: Args):
                     f"| SPS {recent_sps:.0f} | return (last 20) {recent} | ETA {eta / 60:.1f} min",
                     flush=True,
                 )
-            if args.checkpoint_every > 0 and (iteration % args.checkpoint_every == 0 or iteration == num_iterations):
-                writer.flush()  # the log up to the checkpoint is on disk with it
-                save_checkpoint(
-                    run.checkpoint_path,
-                    dict(
-                        script=SCRIPT,
-                        args=asdict(args),
-                        iteration=iteration,
-                        global_step=global_step,
-                        agent=agent.state_dict(),
-                        optimizer=optimizer.state_dict(),
-                        envs=env_state(envs),
-                        next_obs_raw=next_obs_raw,
-                        recent_returns=recent_returns,
-                        rng=rng_state(),
-                    ),
-                )
+            # Everything --resume needs to go on from here bit for bit.
+            run.iteration_done(
+                iteration,
+                num_iterations,
+                dict(
+                    iteration=iteration,
+                    global_step=global_step,
+                    agent=agent.state_dict(),
+                    optimizer=optimizer.state_dict(),
+                    envs=env_state(envs),
+                    next_obs_raw=next_obs_raw,
+                    recent_returns=recent_returns,
+                    rng=rng_state(),
+                ),
+            )
     except KeyboardInterrupt as stop:
         run.stopped(stop, agent, global_step, envs)
         raise

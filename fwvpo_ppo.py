@@ -31,7 +31,7 @@ import tyro
 from torch.distributions.categorical import Categorical
 
 from fwvpo_utils import flags
-from fwvpo_utils.checkpoints import env_state, restore_env_state, restore_rng_state, rng_state, save_checkpoint
+from fwvpo_utils.checkpoints import env_state, restore_env_state, restore_rng_state, rng_state
 from fwvpo_utils.envs import FiniteObservations, GaussianObsNoise, make_base_env
 from fwvpo_utils.flags import obs_noise_variances
 from fwvpo_utils.runs import check_stop, cli, evaluate_all, start_run
@@ -230,6 +230,7 @@ def resolve_args(args: Args) -> Args:
         )
     if args.entropy_hinge_coef > 0 and args.num_function_samples < 2:
         raise SystemExit("error: the entropy hinge needs --num-function-samples >= 2 (a spread across draws)")
+    flags.check_gp_flags(args)
     return args
 
 
@@ -714,7 +715,10 @@ def gp_prior_cholesky(states: torch.Tensor, lengthscale: Optional[float], varian
         # identical states have median 0, and then every lengthscale gives the same kernel
         lengthscale = dist[i, j].median().clamp_min(1e-12)
     kernel = variance * torch.exp(-0.5 * (dist / lengthscale) ** 2)
-    return torch.linalg.cholesky(kernel + jitter * torch.eye(len(x), dtype=x.dtype, device=x.device))
+    chol, info = torch.linalg.cholesky_ex(kernel + jitter * torch.eye(len(x), dtype=x.dtype, device=x.device))
+    if info.item() != 0:
+        raise SystemExit(f"error: the GP prior's covariance on {len(x)} states is not positive definite; raise --gp-jitter")
+    return chol
 
 
 def gp_prior_draws(chol: torch.Tensor, num: int) -> torch.Tensor:
@@ -940,9 +944,9 @@ def evaluate(agent: Agent, args: Args, episodes: int, device, variant: Optional[
 
 def main(args: Args):
     run = start_run(args, Args, SCRIPT, resolve_args, make_agent)
-    args, device, writer, resumed = run.args, run.device, run.writer, run.resumed
+    args, device, resumed = run.args, run.device, run.resumed
     if run.loaded is not None:
-        evaluate_all(run.loaded, args, writer, run.dir, device, 0, evaluate)
+        evaluate_all(run.loaded, args, run.open_log(), run.dir, device, 0, evaluate)
         run.close_logs()
         return run.loaded
 
@@ -1009,6 +1013,7 @@ def main(args: Args):
                 pool.states, pool.size, pool.seen = resumed["pool"]
             restore_rng_state(resumed["rng"])
         print(f"resumed at step {global_step}, iteration {first_iteration} of {num_iterations}")
+    writer = run.open_log()
     start_time = last_print = time.time()
     start_step = last_print_step = global_step
     try:
@@ -1159,26 +1164,24 @@ def main(args: Args):
                     f"| SPS {recent_sps:.0f} | return (last 20) {recent} | ETA {eta / 60:.1f} min",
                     flush=True,
                 )
-            if args.checkpoint_every > 0 and (iteration % args.checkpoint_every == 0 or iteration == num_iterations):
-                writer.flush()  # the log up to the checkpoint is on disk with it
-                save_checkpoint(
-                    run.checkpoint_path,
-                    dict(
-                        script=SCRIPT,
-                        args=asdict(args),
-                        iteration=iteration,
-                        global_step=global_step,
-                        agent=agent.state_dict(),
-                        optimizer=optimizer.state_dict(),
-                        envs=env_state(envs),
-                        next_obs_raw=next_obs_raw,
-                        recent_returns=recent_returns,
-                        rng=rng_state(),
-                        critics=critics.state_dict() if critics is not None else None,
-                        critic_optimizer=critic_optimizer.state_dict() if critics is not None else None,
-                        pool=(pool.states, pool.size, pool.seen) if regularised else None,
-                    ),
-                )
+            # Everything --resume needs to go on from here bit for bit.
+            run.iteration_done(
+                iteration,
+                num_iterations,
+                dict(
+                    iteration=iteration,
+                    global_step=global_step,
+                    agent=agent.state_dict(),
+                    optimizer=optimizer.state_dict(),
+                    envs=env_state(envs),
+                    next_obs_raw=next_obs_raw,
+                    recent_returns=recent_returns,
+                    rng=rng_state(),
+                    critics=critics.state_dict() if critics is not None else None,
+                    critic_optimizer=critic_optimizer.state_dict() if critics is not None else None,
+                    pool=(pool.states, pool.size, pool.seen) if regularised else None,
+                ),
+            )
     except KeyboardInterrupt as stop:
         run.stopped(stop, agent, global_step, envs)
         raise

@@ -232,11 +232,12 @@ def refuse_other_flags(run_dir, words):
     resuming it would file a run of those flags as this experiment."""
     if run_dir is None:
         return
-    import torch
+    sys.path.insert(0, ROOT)
+    from fwvpo_utils.checkpoints import load_checkpoint_file
 
     path = os.path.relpath(os.path.join(run_dir, "checkpoint.pt"), ROOT)
     try:
-        args = torch.load(os.path.join(ROOT, path), map_location="cpu", weights_only=False)["args"]
+        args = load_checkpoint_file(os.path.join(ROOT, path))["args"]
         if not isinstance(args, dict):
             raise TypeError("args is not a dict")
     except Exception as e:  # any file torch cannot read, or one without the run's args

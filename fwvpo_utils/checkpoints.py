@@ -1,8 +1,10 @@
 """Checkpoints (everything a run needs to go on bit for bit) and model files, each written whole or not at all."""
 
+import collections
 import copy
 import json
 import os
+import pickle
 import random
 from dataclasses import asdict
 
@@ -10,6 +12,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 import torch
+from gymnasium.wrappers.utils import RunningMeanStd
 
 from fwvpo_utils.flags import adopt_base
 
@@ -34,6 +37,59 @@ NOT_ENV_STATE = {
 }
 
 
+def plain(value):
+    """A copy of an env attribute in types a weights-only load accepts: numpy's generators, gymnasium's
+    running statistics and deques become tagged dicts of their state; arrays and scalars stay."""
+    if isinstance(value, np.random.Generator):
+        return {"__numpy_generator__": value.bit_generator.state}
+    if isinstance(value, RunningMeanStd):
+        return {"__running_mean_std__": plain(vars(value))}
+    if isinstance(value, collections.deque):
+        return {"__deque__": [plain(v) for v in value], "maxlen": value.maxlen}
+    if isinstance(value, dict):
+        return {k: plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return type(value)(plain(v) for v in value)
+    return copy.deepcopy(value)
+
+
+def unplain(value):
+    """The object `plain` made a copy of."""
+    if isinstance(value, dict) and "__numpy_generator__" in value:
+        state = value["__numpy_generator__"]
+        generator = np.random.Generator(getattr(np.random, state["bit_generator"])())
+        generator.bit_generator.state = state
+        return generator
+    if isinstance(value, dict) and "__running_mean_std__" in value:
+        rms = RunningMeanStd.__new__(RunningMeanStd)
+        rms.__dict__.update(unplain(value["__running_mean_std__"]))
+        return rms
+    if isinstance(value, dict) and "__deque__" in value:
+        return collections.deque((unplain(v) for v in value["__deque__"]), maxlen=value["maxlen"])
+    if isinstance(value, dict):
+        return {k: unplain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return type(value)(unplain(v) for v in value)
+    return copy.deepcopy(value)
+
+
+# What a checkpoint may hold besides tensors and Python's own types: numpy's arrays, scalars and dtypes
+# (the envs' state, MuJoCo's, numpy's RNG state). Anything else, a crafted file's code included, is refused.
+SAFE_GLOBALS = [
+    np.ndarray,
+    np.dtype,
+    np._core.multiarray._reconstruct,
+    np._core.multiarray.scalar,
+    *(getattr(np.dtypes, name) for name in np.dtypes.__all__),
+]
+
+
+def load_checkpoint_file(path: str):
+    """A checkpoint file, loaded weights-only with SAFE_GLOBALS: loading one never runs code from it."""
+    with torch.serialization.safe_globals(SAFE_GLOBALS):
+        return torch.load(path, weights_only=True)
+
+
 def env_state(envs) -> list:
     """What each env needs to go on exactly where it is: the attributes of every wrapper and of the env
     itself (step counters, running statistics, random generators, CartPole's state), MuJoCo's whole
@@ -42,13 +98,13 @@ def env_state(envs) -> list:
     for env in envs.envs:
         layers, layer = [], env
         while layer is not None:
-            layers.append({k: copy.deepcopy(v) for k, v in vars(layer).items() if k not in NOT_ENV_STATE and not callable(v)})
+            layers.append({k: plain(v) for k, v in vars(layer).items() if k not in NOT_ENV_STATE and not callable(v)})
             layer = getattr(layer, "env", None)
         base, physics = env.unwrapped, None
         if hasattr(base, "model") and hasattr(base, "data"):
             physics = np.empty(mujoco.mj_stateSize(base.model, mujoco.mjtState.mjSTATE_INTEGRATION))
             mujoco.mj_getState(base.model, base.data, physics, mujoco.mjtState.mjSTATE_INTEGRATION)
-        states.append(dict(layers=layers, physics=physics, action_rng=copy.deepcopy(env.action_space.np_random)))
+        states.append(dict(layers=layers, physics=physics, action_rng=plain(env.action_space.np_random)))
     return states
 
 
@@ -58,12 +114,12 @@ def restore_env_state(envs, states: list):
         layer = env
         for saved in state["layers"]:
             for k, v in saved.items():
-                setattr(layer, k, copy.deepcopy(v))
+                setattr(layer, k, unplain(v))
             layer = getattr(layer, "env", None)
         if state["physics"] is not None:
             base = env.unwrapped
             mujoco.mj_setState(base.model, base.data, state["physics"], mujoco.mjtState.mjSTATE_INTEGRATION)
-        env.action_space._np_random = copy.deepcopy(state["action_rng"])
+        env.action_space._np_random = unplain(state["action_rng"])
 
 
 def rng_state() -> dict:
@@ -76,10 +132,18 @@ def restore_rng_state(state: dict):
     torch.set_rng_state(state["torch"])
 
 
+def finite(state: dict) -> bool:
+    return _non_finite(state) is None
+
+
+def _non_finite(state: dict):
+    return next((name for name, p in state["agent"].items() if p.is_floating_point() and not torch.isfinite(p).all()), None)
+
+
 def save_checkpoint(path: str, state: dict):
     """The whole training state, written to a temporary file and renamed, and only while every parameter
     is finite: the checkpoint on disk is always one a run can go on from."""
-    bad = next((name for name, p in state["agent"].items() if p.is_floating_point() and not torch.isfinite(p).all()), None)
+    bad = _non_finite(state)
     if bad is not None:
         raise SystemExit(f"error: non-finite {bad} at step {state['global_step']}; {last_good(path)}")
     try:
@@ -109,7 +173,9 @@ def read_checkpoint(run_dir: str, script: str) -> dict:
     if not os.path.isfile(path):
         raise SystemExit(f"error: no checkpoint in {run_dir} (it is written every --checkpoint-every iterations)")
     try:
-        ckpt = torch.load(path, weights_only=False)
+        ckpt = load_checkpoint_file(path)
+    except pickle.UnpicklingError:  # a crafted file: refused, never run
+        raise SystemExit(f"error: {path} holds objects other than a checkpoint's state (tensors, arrays, numbers); refused")
     except Exception as e:  # a file torch cannot read is a user error, not a crash
         raise SystemExit(f"error: {path} is not a checkpoint ({type(e).__name__})")
     if not isinstance(ckpt, dict) or ckpt.get("script") != script:
@@ -129,7 +195,7 @@ def last_good(checkpoint_path: str) -> str:
     if not os.path.isfile(checkpoint_path):
         return "no checkpoint was written yet"
     try:
-        step = torch.load(checkpoint_path, weights_only=False)["global_step"]
+        step = load_checkpoint_file(checkpoint_path)["global_step"]
     except Exception:
         return f"the checkpoint in {os.path.dirname(checkpoint_path)} cannot be read"
     return f"the last good checkpoint (step {step}) goes on with --resume {os.path.dirname(checkpoint_path)}"

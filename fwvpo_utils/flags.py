@@ -293,3 +293,15 @@ EVALUATION_FLAGS = {
     "eval_variants",
     "family",
 }
+
+
+# The GP prior's flags: past these bounds its kernel overflows, vanishes, or loses positive definiteness in
+# float64 (a lengthscale of 1e300 makes every state the same point; a jitter of 1e-300 adds nothing).
+GP_BOUNDS = dict(gp_lengthscale=(1e-6, 1e6), gp_variance=(1e-6, 1e6), gp_jitter=(1e-10, 1e3))
+
+
+def check_gp_flags(args):
+    for name, (low, high) in GP_BOUNDS.items():
+        value = getattr(args, name)
+        if value is not None and not low <= value <= high:
+            raise SystemExit(f"error: --{name.replace('_', '-')} must be in [{low:g}, {high:g}], got {value}")

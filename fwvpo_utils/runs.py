@@ -2,6 +2,7 @@
 evaluation at the end, and the command line."""
 
 import contextlib
+import copy
 import fcntl
 import itertools
 import os
@@ -18,7 +19,7 @@ import torch
 import tyro
 from torch.utils.tensorboard import SummaryWriter
 
-from fwvpo_utils.checkpoints import last_good, load_model, read_checkpoint, save_model, write_json
+from fwvpo_utils.checkpoints import finite, last_good, load_model, read_checkpoint, save_checkpoint, save_model, write_json
 from fwvpo_utils.envs import VARIANTS
 from fwvpo_utils.flags import BASE_DEFAULTS, EVALUATION_FLAGS, env_family, newer_env_version
 
@@ -115,10 +116,43 @@ class Run:
     args: object
     dir: str
     name: str
-    writer: SummaryWriter
     device: torch.device
     resumed: Optional[dict]
     loaded: Optional[object]
+    # The state at the end of the last whole iteration, and the step of the checkpoint on disk.
+    last_state: Optional[dict] = None
+    written_step: Optional[int] = None
+    writer: Optional[SummaryWriter] = None
+
+    def open_log(self) -> SummaryWriter:
+        """The run's tensorboard log (and Weights and Biases run), opened once a resumed run's state is put
+        back: a checkpoint that does not fit leaves nothing written."""
+        args, run_dir, resumed = self.args, self.dir, self.resumed
+        base_values = ", ".join(f"{k}={getattr(args, k)}" for k in BASE_DEFAULTS[args.base][args.family])
+        if args.track:
+            import wandb
+
+            # before the writer, so that its scalars sync; a resumed run goes on in the same wandb run
+            wandb.init(
+                project=args.wandb_project_name,
+                entity=args.wandb_entity,
+                sync_tensorboard=True,
+                config=asdict(args),
+                name=os.path.basename(run_dir),
+                id=os.path.basename(run_dir),
+                resume="allow",
+                dir=run_dir,
+            )
+        # On resuming, the log goes on in the same folder; what it held past the checkpoint is dropped.
+        writer = SummaryWriter(run_dir, purge_step=resumed["global_step"] + 1 if resumed is not None else None)
+        if resumed is None:
+            writer.add_text("base", f"{args.base}: {base_values}")
+            writer.add_text(
+                "hyperparameters",
+                "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{key}|{value}|" for key, value in asdict(args).items()])),
+            )
+        self.writer = writer
+        return writer
 
     @property
     def checkpoint_path(self) -> str:
@@ -143,6 +177,8 @@ class Run:
         return last_good(self.checkpoint_path)
 
     def close_logs(self):
+        if self.writer is None:
+            return
         self.writer.close()
         if self.args.track:
             import wandb
@@ -152,19 +188,38 @@ class Run:
     def save_model(self, agent, global_step: int, finished: bool) -> bool:
         return save_model(self.model_path, self.script, agent, self.args, global_step, finished)
 
+    def iteration_done(self, iteration: int, num_iterations: int, state: dict):
+        """The end of an iteration: its state kept for a stop before the next one, and written as the
+        checkpoint every --checkpoint-every iterations and at the last."""
+        if self.args.checkpoint_every <= 0:
+            return
+        self.last_state = copy.deepcopy(dict(state, script=self.script, args=asdict(self.args)))
+        if iteration % self.args.checkpoint_every == 0 or iteration == num_iterations:
+            self.writer.flush()  # the log up to the checkpoint is on disk with it
+            if save_checkpoint(self.checkpoint_path, self.last_state):
+                self.written_step = state["global_step"]
+
     def stopped(self, stop: KeyboardInterrupt, agent, global_step: int, envs):
-        """The run's last words on Ctrl-C or SIGTERM: the model saved if asked, the logs closed, the stop line."""
+        """The run's last words on Ctrl-C or SIGTERM: the checkpoint of its last whole iteration, the model
+        if asked, the logs closed, and the stop line naming the step --resume goes on from."""
         # A second signal while the files are written is ignored: they are written whole.
         signal.signal(signal.SIGINT, signal.SIG_IGN)
         signal.signal(signal.SIGTERM, signal.SIG_IGN)
         args = self.args
+        state = self.last_state
+        if state is not None and state["global_step"] != self.written_step and finite(state):
+            self.writer.flush()  # a last state exists only once the log is open
+            if save_checkpoint(self.checkpoint_path, state):
+                self.written_step = state["global_step"]
         saved_model = args.save_model and self.save_model(agent, global_step, finished=False)
         self.close_logs()
         envs.close()
         saved = f", the model in {self.model_path}" if saved_model else ""
         if not args.save_model:
             saved += " (no model: --save-model was not given)"
-        if os.path.isfile(self.checkpoint_path):
+        if self.written_step is not None:
+            saved += f"; --resume {self.dir} goes on from step {self.written_step}, the checkpoint's"
+        elif os.path.isfile(self.checkpoint_path):
             saved += f"; --resume {self.dir} goes on from its last checkpoint"
         print(f"stopped by {signal_name(stop)} at step {global_step}: the logs are in {self.dir}{saved}")
         stop.reported = True
@@ -232,29 +287,7 @@ def start_run(args, Args, script: str, resolve: Callable, make_agent: Callable) 
     run_dir = args.resume if resumed is not None else new_run_dir(run_name)
     lock_run_dir(run_dir)
     print(f"run folder {run_dir} (tensorboard --logdir runs)")
-    if args.track:
-        import wandb
-
-        # before the writer, so that its scalars sync; a resumed run goes on in the same wandb run
-        wandb.init(
-            project=args.wandb_project_name,
-            entity=args.wandb_entity,
-            sync_tensorboard=True,
-            config=asdict(args),
-            name=os.path.basename(run_dir),
-            id=os.path.basename(run_dir),
-            resume="allow",
-            dir=run_dir,
-        )
-    # On resuming, the log goes on in the same folder; what it held past the checkpoint is dropped.
-    writer = SummaryWriter(run_dir, purge_step=resumed["global_step"] + 1 if resumed is not None else None)
-    if resumed is None:
-        writer.add_text("base", f"{args.base}: {base_values}")
-        writer.add_text(
-            "hyperparameters",
-            "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{key}|{value}|" for key, value in asdict(args).items()])),
-        )
-    return Run(script, args, run_dir, run_name, writer, device, resumed, loaded)
+    return Run(script, args, run_dir, run_name, device, resumed, loaded)
 
 
 def evaluate_all(agent, args, writer: SummaryWriter, run_dir: str, device, global_step: int, evaluate: Callable):

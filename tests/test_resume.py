@@ -71,3 +71,42 @@ def test_a_resumed_run_is_the_run_never_stopped(script, flags, tmp_path, monkeyp
     assert end_a["global_step"] == end_b["global_step"] == steps
     for key, value in end_a["agent"].items():
         assert torch.equal(value, end_b["agent"][key]), key
+
+
+def test_a_run_stopped_by_a_signal_checkpoints_its_last_whole_iteration(tmp_path, monkeypatch, capsys):
+    """With no checkpoint due yet (--checkpoint-every 10), SIGTERM in the third iteration still leaves
+    one, at the end of the second, and the stop line names its step; resumed, it is the run never stopped."""
+    import fwvpo_utils.runs
+
+    monkeypatch.chdir(tmp_path)
+    flags = dict(TINY, checkpoint_every=10, env_id="CartPole-v1", total_timesteps=4 * TINY["num_steps"])
+    ppo.main(ppo.Args(exp_name="whole", **flags))
+    (whole,) = glob.glob("runs/*whole*")
+
+    calls = {"n": 0}
+    real = ppo.compute_mc_returns
+
+    def signalled_in_the_third_iteration(*a, **k):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            fwvpo_utils.runs.stop_on_signal(15, None)
+        return real(*a, **k)
+
+    monkeypatch.setattr(fwvpo_utils.runs, "STOP_SIGNAL", [])
+    monkeypatch.setattr(ppo, "compute_mc_returns", signalled_in_the_third_iteration)
+    with pytest.raises(fwvpo_utils.runs.Stopped):
+        ppo.main(ppo.Args(exp_name="stopped", **flags))
+    monkeypatch.setattr(ppo, "compute_mc_returns", real)
+    monkeypatch.setattr(fwvpo_utils.runs, "STOP_SIGNAL", [])
+    (stopped,) = glob.glob("runs/*stopped*")
+    out = capsys.readouterr().out
+    assert f"stopped by SIGTERM at step 384: the logs are in {stopped}" in out
+    assert f"--resume {stopped} goes on from step 256" in out
+    assert torch.load(os.path.join(stopped, "checkpoint.pt"), weights_only=False)["global_step"] == 256
+    ppo.main(ppo.Args(resume=stopped))
+    a, b = logged(whole), logged(stopped)
+    assert a == b and len(a["losses/policy_loss"]) == 4
+    end_a = torch.load(os.path.join(whole, "checkpoint.pt"), weights_only=False)
+    end_b = torch.load(os.path.join(stopped, "checkpoint.pt"), weights_only=False)
+    for key, value in end_a["agent"].items():
+        assert torch.equal(value, end_b["agent"][key]), key

@@ -60,9 +60,10 @@ def test_a_checkpoint_from_other_code_is_one_line_and_writes_nothing(tmp_path, m
 
     def resume_with(state, message):
         torch.save(state, path)
+        files = sorted(os.listdir(run_dir))
         with pytest.raises(SystemExit, match=message) as e:
             ppo.main(ppo.Args(resume=run_dir))
-        assert "\n" not in str(e.value)
+        assert "\n" not in str(e.value) and sorted(os.listdir(run_dir)) == files
 
     resume_with({k: v for k, v in ckpt.items() if k != "args"}, "lacks args; it was written by other code")
     resume_with(dict(ckpt, args=dict(ckpt["args"], renamed_flag=1)), r"does not know \(--renamed-flag\)")
@@ -150,3 +151,78 @@ def test_checkpoint_and_model_files_are_written_whole(tmp_path):
         save_checkpoint(path, dict(agent=dict(w=torch.tensor([float("nan")])), global_step=8))
     assert torch.load(path, weights_only=False)["global_step"] == 7
     assert os.listdir(tmp_path) == ["checkpoint.pt"]
+
+
+class Crafted:
+    def __reduce__(self):
+        return (os.system, ("echo crafted > ran.txt",))
+
+
+def test_a_crafted_checkpoint_is_refused_and_its_code_never_runs(tmp_path, monkeypatch):
+    run_dir = tiny_run(tmp_path, monkeypatch, total_timesteps=512)
+    path = os.path.join(run_dir, "checkpoint.pt")
+    ckpt = torch.load(path, weights_only=False)
+    ckpt["iteration"] = 1
+    torch.save(dict(ckpt, envs=[Crafted()]), path)
+    with pytest.raises(SystemExit, match="holds objects other than a checkpoint's state") as e:
+        ppo.main(ppo.Args(resume=run_dir))
+    assert "\n" not in str(e.value) and not os.path.exists("ran.txt")
+
+
+@pytest.mark.parametrize("env_id, base", [("CartPole-v1", "paper"), ("Hopper-v4", "cleanrl")])
+def test_a_checkpoint_loads_weights_only_with_every_env_state_in_it(tmp_path, monkeypatch, env_id, base):
+    """The envs' generators, running statistics and episode queues go in as plain state and come back
+    as the objects they were (the resume tests hold the run they give to the run never stopped)."""
+    from fwvpo_utils.checkpoints import load_checkpoint_file
+
+    run_dir = tiny_run(tmp_path, monkeypatch, env_id=env_id, base=base)
+    ckpt = load_checkpoint_file(os.path.join(run_dir, "checkpoint.pt"))
+    assert ckpt["global_step"] == 256 and ckpt["envs"][0]["action_rng"]["__numpy_generator__"]["bit_generator"] == "PCG64"
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (lambda m: m["args"].pop("norm_obs"), "flags are not ppo.py's"),
+        (lambda m: m["args"].update(base="other"), "flags are not ppo.py's"),
+        (lambda m: m.update(args=[1, 2]), "holds no flags"),
+        (lambda m: m["model"]["critic.0.weight"].fill_(float("nan")), "holds non-finite weights"),
+        (lambda m: m["model"].pop("critic.0.weight"), "weights do not fit its own flags"),
+    ],
+)
+def test_a_model_file_that_does_not_fit_is_one_line(tmp_path, monkeypatch, change, message):
+    from fwvpo_utils.checkpoints import load_model
+
+    run_dir = tiny_run(tmp_path, monkeypatch, save_model=True)
+    path = os.path.join(run_dir, "ppo.model")
+    model = torch.load(path, weights_only=True)
+    change(model)
+    torch.save(model, path)
+    with pytest.raises(SystemExit, match=message) as e:
+        load_model(path, ppo.resolve_args(ppo.Args()), torch.device("cpu"), "ppo", ppo.make_agent)
+    assert "\n" not in str(e.value)
+
+
+@pytest.mark.parametrize("script", ["fbnn_kl_ppo", "fwvpo_ppo", "fwvpo_continuous"])
+@pytest.mark.parametrize(
+    "flags, message",
+    [
+        (dict(gp_lengthscale=1e300), "--gp-lengthscale must be in [1e-06, 1e+06], got 1e+300"),
+        (dict(gp_jitter=1e-300), "--gp-jitter must be in [1e-10, 1000], got 1e-300"),
+        (dict(gp_variance=1e30), "--gp-variance must be in [1e-06, 1e+06]"),
+        (dict(obs_noise_var=(1e308,)), "noise variances must be in [0, 10000]"),
+    ],
+)
+def test_the_gp_prior_flags_are_bounded_up_front(script, flags, message):
+    module = __import__(script)
+    env_id = "Hopper-v4" if script == "fwvpo_continuous" else "CartPole-v1"
+    with pytest.raises(SystemExit) as e:
+        module.resolve_args(module.Args(env_id=env_id, **flags))
+    assert message in str(e.value)
+
+
+@pytest.mark.parametrize("script", ["fbnn_kl_ppo", "fwvpo_ppo", "fwvpo_continuous"])
+def test_a_gp_covariance_that_is_not_positive_definite_is_one_line(script):
+    module = __import__(script)
+    with pytest.raises(SystemExit, match="not positive definite; raise --gp-jitter"):
+        module.gp_prior_cholesky(torch.zeros(5, 4), 1.0, 1.0, 0.0)
