@@ -191,7 +191,7 @@ def resolve_args(args: Args) -> Args:
     for name in ("sigma_init", "prior_sigma"):
         if not 0 < getattr(args, name) < math.inf:
             raise SystemExit(f"error: --{name.replace('_', '-')} must be positive and finite, got {getattr(args, name)}")
-    if args.div_coef is None:  # by divergence, from a CartPole sweep (README, "Weight-space baselines")
+    if args.div_coef is None:  # by divergence, from a CartPole sweep (docs/implementation.md, "Weight-space baselines")
         args.div_coef = {"kl": 0.1, "w2": 1.0}.get(args.divergence, 0.0)
     if not 0 <= args.div_coef < math.inf:
         raise SystemExit(f"error: --div-coef must be >= 0 and finite, got {args.div_coef}")
