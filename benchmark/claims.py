@@ -5,15 +5,22 @@ A budget fixes the seeds, the steps and which envs of a claim run:
 
 - `paper`: the paper's steps (its figures run CartPole, Acrobot and MuJoCo curves to several
   million steps; Figure 9 is read "within 2e6 steps"), 10 seeds (the paper ran one, seed 12);
+- `long`: the classic envs to 3M steps (Figure 9 to its 2M), Hopper-v4 alone of the MuJoCo envs to
+  1M, 3 seeds: tens of core-hours a claim, where Figure 5's "after 2e6 steps" can be read;
 - `local`: what fits a 2-core machine in a few hours per claim (classic control 100k steps,
   5 seeds; Hopper only of the MuJoCo envs, 300k steps, 3 seeds; the ablation and the
   sensitivity 3 seeds);
 - `smoke`: seconds; the first env only, one seed, 512 steps of 128-step rollouts, what the tests run.
 
 A comparison is decided by the probability of improvement P(X > Y) across seeds and its 95 %
-stratified bootstrap interval (benchmark/stats.py), on a score: `final` (the mean return of the
-last 20 training episodes at the end), `auc` (that score averaged over the step grid: how fast
-it learns) or a variant's evaluation (mean over its episodes, per seed).
+stratified bootstrap interval (benchmark/stats.py), on a statistic of each seed's curve (`Stat`):
+`final` (the mean return of the last 20 training episodes at the end), `auc` (that score averaged
+over a step grid up to a step: how fast it learns), `windows` (the mean return of each window of
+steps in a span), `lowest` (the lowest running mean of 100 episodes in a span) or a variant's
+evaluation (mean over its episodes, per seed). Each statistic reads the curve up to a step, the
+comparison's horizon: the step its sentence speaks of, else the paper's steps. A budget whose runs
+stop before it computes the statistic on what it has but does not decide the comparison ("not
+tested at the paper's horizon").
 """
 
 from dataclasses import dataclass, field
@@ -65,22 +72,83 @@ GMM_TOY = Arm("KL and W1 from two starts", {"classic": "gmm_toy.py", "mujoco": "
 
 
 @dataclass(frozen=True)
+class Stat:
+    """What a comparison reads of each seed's run. kind: `final`, `auc` (over [0, end]), `windows`
+    (the mean of each `window` steps in [start, end): one value per window), `lowest` (the lowest
+    running mean of `episodes` episodes among those ending in [start, end)) or `variants`. end
+    None: the run's end, whose horizon is the paper's steps."""
+
+    kind: str
+    start: int = 0
+    end: Optional[int] = None
+    window: int = 500_000
+    episodes: int = 100
+
+    def describe(self) -> str:
+        span = f"{_steps(self.start)}–{_steps(self.end)}" if self.end else ""
+        return {
+            "final": "final",
+            "auc": f"auc over 0–{_steps(self.end)}" if self.end else "auc",
+            "windows": f"each {_steps(self.window)} window's mean, {span}",
+            "lowest": f"lowest {self.episodes}-episode running mean, {span}",
+            "variants": "eval",
+        }[self.kind]
+
+
+def _steps(n: Optional[int]) -> str:
+    if n is None:
+        return "the end"
+    return f"{n / 1e6:g}M" if n >= 1_000_000 else f"{n / 1e3:g}k"
+
+
+FINAL = Stat("final")
+AUC_500K = Stat("auc", end=500_000)  # "convergence rate": how much is learnt by 500k, long before any horizon
+VARIANTS = Stat("variants")
+# Figure 5's "unstable after 2e6 steps", against the level reached in the first 1M: its window from
+# 0 is left out, as it is the learning itself.
+EARLY_WINDOWS = Stat("windows", 500_000, 1_000_000)
+LATE_WINDOWS = Stat("windows", 2_000_000, 3_000_000)
+EARLY_LOWEST = Stat("lowest", 500_000, 1_000_000)
+LATE_LOWEST = Stat("lowest", 2_000_000, 3_000_000)
+_STATS = {"final": FINAL, "auc": AUC_500K, "variants": VARIANTS}
+
+
+@dataclass(frozen=True)
 class Test:
     """A comparison of arm x against arm y that the paper's sentence implies.
 
     kind: `greater` (x better than y), `similar` (neither much better), `not_less` (x not
-    materially worse). score: `final`, `auc`, or `variants` (each paper variant, one by one).
-    envs: the envs it applies to (None: all of the claim's). decides: part of the verdict, or
-    only reported.
+    materially worse). score: x's statistic (a Stat, or `final`, `auc`, `variants`); y_score:
+    y's, when another (x and y may then be one arm, its early against its late course; a side
+    with one value per seed is set against each value of the other). envs: the envs it applies
+    to (None: all of the claim's). decides: part of the verdict, or only reported.
     """
 
     x: str
     y: str
     kind: str = "greater"
-    score: str = "final"
+    score: object = "final"
     envs: Optional[Tuple[str, ...]] = None
     decides: bool = True
     says: str = ""
+    y_score: Optional[Stat] = None
+
+    @property
+    def x_stat(self) -> Stat:
+        return _STATS[self.score] if isinstance(self.score, str) else self.score
+
+    @property
+    def y_stat(self) -> Stat:
+        return self.y_score or self.x_stat
+
+    def describe(self) -> str:
+        x, y = self.x_stat.describe(), self.y_stat.describe()
+        return x if x == y else f"{x} against {y}"
+
+    def horizon(self, claim: str, env_id: str) -> int:
+        """The step the sentence speaks of: the statistics' last step, else the paper's steps."""
+        paper = BUDGETS["paper"].steps_for(claim, env_id)
+        return max(s.end or paper for s in (self.x_stat, self.y_stat))
 
 
 @dataclass(frozen=True)
@@ -119,6 +187,7 @@ class Budget:
     claim_flags: Dict[str, Tuple[str, ...]] = field(default_factory=dict)  # last, so they win
     toy_flags: Tuple[str, ...] = ()
     first_env_only: bool = False
+    reduced_envs: bool = False  # a claim's `local_envs` only
     window: int = 20  # training episodes averaged into a score
     grid: int = 20  # fixed steps at which curves are compared
     reps: int = 10000  # bootstrap resamples
@@ -134,6 +203,21 @@ class Budget:
 VARIANTS_FLAGS = ("--save-model", "--eval-variants")
 NOISE = ("--paper-obs-noise",)
 
+UNSTABLE = "the PPO quickly converged [...] but became unstable along the training after 2e6 steps"
+LATE_TESTS = (
+    Test("PPO", "PPO", score=EARLY_WINDOWS, y_score=LATE_WINDOWS, says=UNSTABLE),
+    Test("PPO", "PPO", score=EARLY_LOWEST, y_score=LATE_LOWEST, says=UNSTABLE),
+    Test(
+        "FWVPO",
+        "FWVPO",
+        kind="not_less",
+        score=LATE_WINDOWS,
+        y_score=EARLY_WINDOWS,
+        decides=False,
+        says="(reported) FWVPO after 2e6 steps against its own first 1M",
+    ),
+    Test("FWVPO", "PPO", score=LATE_WINDOWS, decides=False, says="(reported) FWVPO against PPO after 2e6 steps"),
+)
 LEARNING_TESTS_CLASSIC = (
     Test("PPO", "BNN-PPO", score="auc", says="BNN-PPO had a slow convergence rate compared with PPO"),
     Test("BNN-W-PPO", "BNN-PPO", says="BNN-W-PPO was better than both of them"),
@@ -205,14 +289,15 @@ CLAIMS: Dict[str, Claim] = {
         Claim(
             "fig5",
             "Figure 5",
-            "Compared with PPO, BNN-PPO had a slow convergence rate [...] BNN-W-PPO was better than both of them [...] "
+            "the PPO quickly converged after a small number of steps but became unstable along the training after 2e6 "
+            "steps [...] Compared with PPO, BNN-PPO had a slow convergence rate [...] BNN-W-PPO was better than both of them [...] "
             "Two functional BNN-based algorithms achieved better performances than all parametric BNN-based ones, "
             "where fBNN-W-PPO was slightly better than fBNN-KL-PPO (Section 5.2, CartPole).",
             "curves",
             ("CartPole-v1",),
             ALL_SIX,
             VARIANTS_FLAGS,
-            LEARNING_TESTS_CLASSIC,
+            LATE_TESTS + LEARNING_TESTS_CLASSIC,
             (Panel("CartPole-v1", ()),),
         ),
         Claim(
@@ -341,6 +426,16 @@ BUDGETS: Dict[str, Budget] = {
             "hundreds of CPU-hours: run it on a Ray cluster",
         ),
         Budget(
+            "long",
+            {"default": (1, 2, 3)},
+            {"classic": 3_000_000, "mujoco": 1_000_000, "fig9:classic": 2_000_000},
+            reduced_envs=True,
+            note="the classic envs to 3M steps (fig9 to its 2M), Hopper-v4 only of the MuJoCo envs to 1M, 3 seeds; "
+            "tens of core-hours per claim (a seed of FWVPO on CartPole-v1 to 3M is about 3): run it in the "
+            "background, or with --ray on a cluster; the 1M and 3M runs of benchmark/learning.py enter it by "
+            "benchmark/adopt.py",
+        ),
+        Budget(
             "local",
             {
                 "default": (1, 2, 3, 4, 5),
@@ -351,6 +446,7 @@ BUDGETS: Dict[str, Budget] = {
                 "fig9": (1, 2, 3),
             },
             {"classic": 100_000, "mujoco": 300_000},
+            reduced_envs=True,
             note="a few hours per claim on a 2-core machine with --jobs 2: classic control 100k steps and 5 seeds "
             "(fig8 and fig9 3 seeds), Hopper-v4 only of the MuJoCo envs at 300k steps and "
             "3 seeds; gmm_toy.py at its defaults, 5 seeds",
@@ -381,6 +477,27 @@ BUDGETS: Dict[str, Budget] = {
 def envs_of(claim: Claim, budget: Budget) -> Tuple[str, ...]:
     if budget.first_env_only:
         return claim.envs[:1]
-    if budget.name == "local" and claim.local_envs is not None:
+    if budget.reduced_envs and claim.local_envs is not None:
         return claim.local_envs
     return claim.envs
+
+
+# Core-hours of one run per million steps, at one torch thread on a quiet machine: CPU steps per
+# second of each script beside fwvpo_ppo.py's on CartPole-v1 (benchmark/results/README.md, "Cost,
+# quiet machine"), scaled so that it is the 1 core-hour per 1M steps its long runs took. A loaded
+# machine takes up to twice as long.
+CORE_HOURS_PER_MILLION = {
+    ("classic", "ppo.py"): 0.32,
+    ("classic", "bnn_kl_ppo.py"): 0.77,
+    ("classic", "fbnn_kl_ppo.py"): 1.3,
+    ("classic", "fwvpo_ppo.py"): 1.0,
+    ("mujoco", "ppo.py"): 0.23,
+    ("mujoco", "bnn_kl_ppo.py"): 0.29,
+    ("mujoco", "fbnn_kl_ppo.py"): 0.31,
+    ("mujoco", "fwvpo_continuous.py"): 0.33,
+}
+
+
+def core_hours(script: str, env_id: str, steps: int) -> float:
+    """An estimate of one run's cost (0 for the toy, seconds)."""
+    return CORE_HOURS_PER_MILLION.get((family(env_id), script), 0.0) * steps / 1e6

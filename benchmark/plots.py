@@ -1,6 +1,8 @@
 """One PNG per claim, laid out as the paper's figure: learning curves (IQM with its 95 % band,
 one panel per env or per parameter group), variants (mean and 95 % interval per variant, one
-panel per env), and the toy (the paths of mu for KL and W1 from both starts, every seed)."""
+panel per env), and the toy (the paths of mu for KL and W1 from both starts, every seed). Runs of
+a million steps or more also get every seed's running mean (`seeds`), where a late decline or a
+brief collapse shows that an IQM over a step grid smooths away."""
 
 import math
 
@@ -40,6 +42,32 @@ def curves(path, title, panels):
     plt.close(fig)
 
 
+def seeds(path, title, panels, episodes):
+    """panels: [(panel title, {arm: [curve of each seed]})], a curve [(step, return)] per episode: every
+    seed's running mean of `episodes` episodes, a colour per arm."""
+    from windows import running_means
+
+    rows, cols = _grid(len(panels))
+    fig, axes = plt.subplots(rows, cols, figsize=(8 * cols, 4 * rows), squeeze=False)
+    for ax, (ptitle, arms) in zip(axes.flat, panels):
+        for k, (arm, curves) in enumerate(arms.items()):
+            for i, curve in enumerate(curves):
+                ends, means = running_means(curve, episodes)
+                ax.plot(ends, means, color=f"C{k}", linewidth=0.7, label=arm if i == 0 else None)
+        ax.set_title(ptitle)
+        ax.set_xlabel("time steps")
+        ax.set_ylabel(f"mean return of {episodes} episodes")
+        if arms:
+            ax.legend(fontsize=7)
+    for ax in list(axes.flat)[len(panels) :]:
+        ax.axis("off")
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def variants(path, title, panels):
     """panels: [(env, variant names, {arm: est(3, variants)})], variant 0 the original."""
     rows, cols = _grid(len(panels))
@@ -50,11 +78,14 @@ def variants(path, title, panels):
             (line,) = ax.plot(x, est[0], marker="o", label=arm)
             ax.fill_between(x, est[1], est[2], color=line.get_color(), alpha=0.2, linewidth=0)
         ax.set_xticks(x)
-        ax.set_xticklabels(["orig."] + [str(i) for i in range(1, len(names))])
+        ax.set_xticklabels(["orig."] + [str(i) for i in range(1, len(names))] if names else [])
+        if not arms:
+            ax.text(0.5, 0.5, "no variants' evaluation stored", ha="center", va="center", transform=ax.transAxes)
         ax.set_title(env)
         ax.set_xlabel("variant (0: original)")
         ax.set_ylabel("evaluation return (mean, 95 % CI)")
-        ax.legend(fontsize=7)
+        if arms:
+            ax.legend(fontsize=7)
     for ax in list(axes.flat)[len(panels) :]:
         ax.axis("off")
     fig.suptitle(title)

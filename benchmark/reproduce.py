@@ -5,10 +5,14 @@ then compute its statistics, draw its figure and regenerate the report.
     python benchmark/reproduce.py fig5 fig7 --budget local --base both
     python benchmark/reproduce.py fig2 --budget paper --ray auto          # on an existing Ray cluster
     python benchmark/reproduce.py all --budget local --no-run             # the report from what is stored
+    python benchmark/reproduce.py fig5 --budget long --jobs 2             # 3M steps: in the background, for days
     python benchmark/reproduce.py --list
 
-Claims (benchmark/claims.py): fig1 fig5 fig2 fig6 fig3 fig7 fig4 fig8 fig9. Budgets: paper, local,
-smoke. Results: one small JSON per run under benchmark/results/<claim>/<budget>/; figures next to
+Claims (benchmark/claims.py): fig1 fig5 fig2 fig6 fig3 fig7 fig4 fig8 fig9. Budgets, the longest
+first: paper, long, local, smoke; each comparison is decided at the longest that holds runs for it,
+and below its sentence's horizon reads "not tested at the paper's horizon". Runs made by hand with
+benchmark/learning.py enter a budget by benchmark/adopt.py, which checks that each is the run its
+arm would make. Results: one small JSON per run under benchmark/results/<claim>/<budget>/; figures next to
 them (<base>.png); the report in REPRODUCTION.md (the smoke budget's under runs/reproduce_smoke/,
 which git ignores: they test the machinery, not the paper). `--base` is passed to every training script:
 `paper` (default), `cleanrl`, or `both` (each run made under each base, reported separately).
@@ -58,6 +62,56 @@ def _bases(claim, bases):
 
 # ----------------------------------------------------------------------------- analysis
 
+NOT_TESTED = "not tested at the paper's horizon"
+SEEDS_FIGURE_FROM = 1_000_000  # runs this long also get every seed's running mean drawn
+RUNNING_EPISODES = 100
+
+
+def combine(verdicts):
+    """A claim holds when every deciding comparison holds at its horizon and does not hold when one
+    does not; one decided only below its horizon leaves it not tested, unless another is inconclusive."""
+    if not verdicts:
+        return "inconclusive"
+    if "does not hold" in verdicts:
+        return "does not hold"
+    if all(v == "holds" for v in verdicts):
+        return "holds"
+    return "inconclusive" if "inconclusive" in verdicts else NOT_TESTED
+
+
+def stat_values(stat, curves, total, budget):
+    """(seeds x values) of a statistic of each seed's curve, over the steps a run of `total` steps has
+    of its span; None where a seed has no value (no episode in a window, a span past its end)."""
+    import stats
+    import windows
+
+    if stat.kind in ("final", "auc"):
+        end = total if stat.end is None else min(stat.end, total)
+        if stat.kind == "final":
+            return stats.curve_scores(curves, [total], budget.window)
+        return np.nanmean(stats.curve_scores(curves, stats.step_grid(end, budget.grid), budget.window), axis=1)[:, None]
+    end = min(stat.end or total, total)
+    if stat.kind == "windows":
+        rows = [windows.window_means(c, stat.start, end - stat.window + 1, stat.window) for c in curves]
+    else:
+        rows = [[windows.lowest_run(c, stat.episodes, stat.start, end)] for c in curves]
+    if not rows or not rows[0] or any(v is None for row in rows for v in row) or len({len(r) for r in rows}) > 1:
+        return None
+    return np.array(rows, dtype=float)
+
+
+def _paired(x, y):
+    """A side with one value per seed set against each value of the other."""
+    if x.shape[1] == 1 and y.shape[1] > 1:
+        x = np.repeat(x, y.shape[1], axis=1)
+    elif y.shape[1] == 1 and x.shape[1] > 1:
+        y = np.repeat(y, x.shape[1], axis=1)
+    return x, y
+
+
+def _steps(n):
+    return f"{n / 1e6:g}M" if n >= 1_000_000 else f"{n / 1e3:g}k"
+
 
 def analyse(claim, budget, base, results_dir, figure_path):
     """Statistics, verdict and figure of one claim at one budget and base, from stored results;
@@ -71,7 +125,7 @@ def analyse(claim, budget, base, results_dir, figure_path):
     if not have:
         return None
     # A figure drawn from exactly these results (names and end times, kept in figures.json) is not drawn again.
-    inputs = sorted(f"{r.name}@{res.get('finished')}" for r, res in have)
+    inputs = sorted(f"{r.name}@{res.get('finished') or res.get('source_sha1')}" for r, res in have)
     index_path = os.path.join(os.path.dirname(figure_path), "figures.json")
     index = json.load(open(index_path)) if os.path.isfile(index_path) else {}
     stale = not os.path.isfile(figure_path) or index.get(os.path.basename(figure_path)) != inputs
@@ -85,11 +139,16 @@ def analyse(claim, budget, base, results_dir, figure_path):
         stored=len(have),
         rows=[],
         tests=[],
+        windows=[],  # per seed of runs of a million steps or more: its 500k windows and lowest running means
         cells={},  # (env, arm) -> one score per seed, for the results grid
         shared=sorted({f"{r.arm}'s from {res['shared_from']}" for r, res in have if res.get("shared_from")}),
-        commits=sorted({res.get("commit") or "unknown" for _, res in have}),
-        versions=sorted({", ".join(f"{k} {v}" for k, v in res["versions"].items() if v) for _, res in have}),
+        adopted=sorted({res["source"] for _, res in have if res.get("source")}),
+        commits=sorted({res.get("commit") or "not recorded" for _, res in have}),
+        versions=sorted(
+            {", ".join(f"{k} {v}" for k, v in (res.get("versions") or {}).items() if v) for _, res in have} - {""}
+        ),
         figure=figure_path,
+        seeds_figure=None,
     )
     by = {}
     for r, res in have:
@@ -124,35 +183,43 @@ def analyse(claim, budget, base, results_dir, figure_path):
                 text=f"holds for {held} of {n} seeds",
                 verdict=v,
                 decides=True,
+                key=(0, 0, 0),
+                budget=budget.name,
+                seeds=n,
+                at_horizon=True,
+                steps=None,
+                horizon=None,
             )
         )
         if stale:
             plots.toy(figure_path, title, results)
             _write_json(index_path, index)
-        out["verdict"] = stats.combine([v])
+        out["verdict"] = combine([v])
         return out
 
     envs = envs_of(claim, budget)
     owner = CLAIMS[claim.runs_from] if claim.runs_from else claim
-    scores = {}  # (env, arm) -> {"final": [...], "auc": [...], "variants": (names, matrix)}
-    panels = []
+    scores = {}  # (env, arm) -> {"curves": [...], "variants": (names, matrix)}
+    panels, seed_panels = [], []
     for env in envs:
         total = budget.steps_for(owner.name, env)
         grid = stats.step_grid(total, budget.grid)
-        env_curves = {}
+        env_curves, env_seeds = {}, {}
         for arm in claim.arms:
             results = sorted(by.get((env, arm.label), []), key=lambda res: res["spec"]["seed"])
             if not results:
                 continue
             s = scores.setdefault((env, arm.label), {})
             if claim.kind == "curves":
-                m = stats.curve_scores([res["curve"] for res in results], grid, budget.window)
-                s["final"] = m[:, -1]
-                s["auc"] = np.nanmean(m, axis=1)
+                curves = [res["curve"] for res in results]
+                s["curves"] = curves
+                env_seeds[arm.label] = curves
+                m = stats.curve_scores(curves, grid, budget.window)
+                final = m[:, -1]
                 env_curves[arm.label] = (grid, stats.iqm_mean_over_steps(m, budget.reps, seed)["iqm"])
                 seed += 1
-                est = stats.iqm_mean(s["final"][:, None], budget.reps, seed)
-                out["cells"][(env, arm.label)] = s["final"]
+                est = stats.iqm_mean(final[:, None], budget.reps, seed)
+                out["cells"][(env, arm.label)] = final
                 out["rows"].append(
                     dict(
                         env=env,
@@ -160,13 +227,17 @@ def analyse(claim, budget, base, results_dir, figure_path):
                         n=len(results),
                         iqm=_fmt(est["iqm"]),
                         mean=_fmt(est["mean"]),
-                        std=_std(s["final"]),
-                        auc=f"{np.mean(s['auc']):.1f}",
+                        std=_std(final),
+                        auc=f"{np.mean(np.nanmean(m, axis=1)):.1f}",
                     )
                 )
+                if total >= SEEDS_FIGURE_FROM:
+                    for res in results:
+                        means = windows_of(res["curve"], total)
+                        out["windows"].append(dict(env=env, arm=arm.label, seed=res["spec"]["seed"], **means))
             else:
-                evals = [res.get("eval") for res in results]
-                evals = [e for e in evals if e]
+                # Only an evaluation on the variants counts; a run made without --eval-variants has the original alone.
+                evals = [e for e in (res.get("eval") for res in results) if e and len(e) > 1]
                 if not evals:
                     continue
                 names = list(evals[0].keys())
@@ -193,45 +264,121 @@ def analyse(claim, budget, base, results_dir, figure_path):
                 arms = panel.arms if panel and panel.arms else tuple(env_curves)
                 ptitle = env if not panel or panel.title == env else f"{panel.title} ({env})"
                 panels.append((ptitle, {a: env_curves[a] for a in arms if a in env_curves}))
+                if total >= SEEDS_FIGURE_FROM:
+                    seed_panels.append((f"{ptitle}, every seed", {a: env_seeds[a] for a in arms if a in env_seeds}))
         else:
             names = next((scores[(env, a)]["variants"][0] for a in env_curves), [])
             panels.append((env, names, env_curves))
 
-    for test in claim.tests:
-        for env in envs:
+    for i, test in enumerate(claim.tests):
+        for e, env in enumerate(envs):
             if test.envs is not None and env not in test.envs:
                 continue
             sx, sy = scores.get((env, test.x)), scores.get((env, test.y))
             if not sx or not sy:
                 continue
-            if test.score == "variants":
+            total = budget.steps_for(owner.name, env)
+            horizon = test.horizon(owner.name, env)
+            at_horizon = total >= horizon
+            if test.x_stat.kind == "variants":
                 if "variants" not in sx or "variants" not in sy:
                     continue
                 (names, mx), (_, my) = sx["variants"], sy["variants"]
-                pairs = [(n, mx[:, j], my[:, j]) for j, n in enumerate(names) if j > 0]
+                pairs = [(n, mx[:, j : j + 1], my[:, j : j + 1]) for j, n in enumerate(names) if j > 0]
             else:
-                pairs = [(None, sx[test.score], sy[test.score])]
-            for variant, x, y in pairs:
+                pairs = [
+                    (
+                        None,
+                        stat_values(test.x_stat, sx["curves"], total, budget),
+                        stat_values(test.y_stat, sy["curves"], total, budget),
+                    )
+                ]
+            for j, (variant, x, y) in enumerate(pairs):
+                where = env if variant is None else f"{env}, {variant}"
+                row = dict(
+                    says=test.says,
+                    env=where,
+                    decides=test.decides,
+                    key=(i, e, j),
+                    budget=budget.name,
+                    steps=total,
+                    horizon=horizon,
+                    at_horizon=at_horizon,
+                )
+                if x is None or y is None:
+                    row.update(
+                        text=f"{test.describe()}: no value in runs of {_steps(total)} steps",
+                        verdict=NOT_TESTED if not at_horizon else "inconclusive",
+                        seeds=0,
+                    )
+                    out["tests"].append(row)
+                    continue
+                x, y = _paired(x, y)
                 seed += 1
                 p = stats.probability_of_improvement(x, y, budget.reps, seed)
                 v = stats.verdict(test.kind, p[1], p[2])
                 if min(len(x), len(y)) < MIN_SEEDS:
                     v = "inconclusive"  # a bootstrap over one or two seeds decides nothing
-                out["tests"].append(
-                    dict(
-                        says=test.says,
-                        env=env if variant is None else f"{env}, {variant}",
-                        text=f"P({test.x} > {test.y}) on {test.score if variant is None else 'eval'}"
-                        f" = {_fmt(p, 2)} ({test.kind}); {int((x > np.mean(y)).sum())} of "
-                        f"{len(x)} seeds of {test.x} above {test.y}'s mean",
-                        verdict=v,
-                        decides=test.decides,
-                    )
+                same = test.x_stat == test.y_stat
+                on = (
+                    f"P({test.x} > {test.y}) on {test.x_stat.describe() if variant is None else 'eval'}"
+                    if same
+                    else f"P({test.x} on {test.x_stat.describe()} > {test.y} on {test.y_stat.describe()})"
                 )
+                row.update(
+                    text=f"{on} = {_fmt(p, 2)} ({test.kind}); {int((x.mean(1) > np.mean(y)).sum())} of "
+                    f"{len(x)} seeds of {test.x} above {test.y}'s mean",
+                    verdict=v if at_horizon else NOT_TESTED,
+                    seeds=min(len(x), len(y)),
+                )
+                out["tests"].append(row)
     if stale:
         (plots.curves if claim.kind == "curves" else plots.variants)(figure_path, title, panels)
+    if seed_panels:
+        out["seeds_figure"] = figure_path[: -len(".png")] + "_seeds.png"
+        name = os.path.basename(out["seeds_figure"])
+        if not os.path.isfile(out["seeds_figure"]) or index.get(name) != inputs:
+            plots.seeds(
+                out["seeds_figure"],
+                f"{title}: every seed's running mean of {RUNNING_EPISODES} episodes",
+                seed_panels,
+                RUNNING_EPISODES,
+            )
+            index[name] = inputs
+            stale = True
+    if stale:
         _write_json(index_path, index)
-    out["verdict"] = stats.combine([t["verdict"] for t in out["tests"] if t["decides"]])
+    out["verdict"] = combine([t["verdict"] for t in out["tests"] if t["decides"]])
+    return out
+
+
+def windows_of(curve, total, window=500_000):
+    """A long run's course: the mean of each window from `window` on, the lowest running mean of
+    RUNNING_EPISODES episodes in the first 1M (from `window` on) and after 2M."""
+    import windows
+
+    return dict(
+        means=windows.window_means(curve, window, total - window + 1, window),
+        early_lowest=windows.lowest_run(curve, RUNNING_EPISODES, window, 1_000_000),
+        late_lowest=windows.lowest_run(curve, RUNNING_EPISODES, 2_000_000) if total > 2_000_000 else None,
+    )
+
+
+def decided(analyses):
+    """(claim, base) -> each comparison at the longest budget that holds runs for it: MIN_SEEDS seeds
+    of both arms there, else the longest with any."""
+    order = list(BUDGETS)  # longest first
+    found = {}
+    for a in analyses:
+        for t in a["tests"]:
+            found.setdefault((a["claim"].name, a["base"]), {}).setdefault(t["key"], []).append(t)
+    out = {}
+    for group, tests in found.items():
+        chosen = []
+        for key in sorted(tests):
+            ranked = sorted(tests[key], key=lambda t: order.index(t["budget"]))
+            chosen.append(next((t for t in ranked if t["seeds"] >= MIN_SEEDS), ranked[0]))
+        out[group] = chosen
     return out
 
 
@@ -308,38 +455,205 @@ def update_readme(readme_path, analyses):
     os.replace(readme_path + ".tmp", readme_path)
 
 
+def _horizon_note(t):
+    if t["at_horizon"] or t["steps"] is None:
+        return ""
+    return f" (runs of {_steps(t['steps'])} steps; its horizon {_steps(t['horizon'])})"
+
+
+def _counts(verdicts):
+    return (
+        ", ".join(
+            f"{verdicts.count(v)} {v}" for v in ("holds", "does not hold", "inconclusive", NOT_TESTED) if verdicts.count(v)
+        )
+        or "none computed yet"
+    )
+
+
+def verdict_table(analyses, chosen):
+    """One row per claim and base: its verdict from each comparison at the longest budget holding its
+    runs, then its verdict at each budget, the longest first."""
+    budgets = [b for b in BUDGETS if any(a["budget"].name == b for a in analyses)]
+    at = {(a["claim"].name, a["base"], a["budget"].name): a for a in analyses}
+    lines = [
+        "| claim | figure | base | verdict | its deciding comparisons decided at | "
+        + " | ".join(f"at `{b}`" for b in budgets)
+        + " |",
+        "|---|---|---|---|---|" + "---|" * len(budgets),
+    ]
+    for c in CLAIMS.values():
+        for base in _bases(c, ["paper", "cleanrl"]):
+            if (c.name, base) not in chosen:
+                continue
+            dec = [t for t in chosen[(c.name, base)] if t["decides"]]
+            where = (
+                ", ".join(f"{n} at `{b}`" for b in budgets if (n := sum(t["budget"] == b for t in dec))) or "none computed yet"
+            )
+            below = sum(not t["at_horizon"] for t in dec)
+            cells = []
+            for b in budgets:
+                a = at.get((c.name, base, b))
+                if a is None:
+                    cells.append("not run")
+                    continue
+                verdicts = [t["verdict"] for t in a["tests"] if t["decides"]]
+                cells.append(f"**{a['verdict']}** ({_counts(verdicts)}; {a['stored']}/{a['runs']} runs)")
+            lines.append(
+                f"| {c.name} | {c.figure} | {base} | **{combine([t['verdict'] for t in dec])}** | {where}"
+                + (f"; {below} below its horizon" if below else "")
+                + " | "
+                + " | ".join(cells)
+                + " |"
+            )
+    return lines
+
+
+def comparisons_table(chosen):
+    lines = [
+        "| claim | the paper says | where | decided at | statistic | verdict |",
+        "|---|---|---|---|---|---|",
+    ]
+    for (name, base), tests in chosen.items():
+        for t in tests:
+            steps = "" if t["steps"] is None else f" ({_steps(t['steps'])} steps)"
+            lines.append(
+                f"| {name}{'' if base in ('none', 'paper') else f' ({base})'} | {t['says']} | {t['env']} | "
+                f"`{t['budget']}`{steps} | {t['text']} | {t['verdict']}{_horizon_note(t)}"
+                f"{'' if t['decides'] else ' (reported only)'} |"
+            )
+    return lines
+
+
+def left_table(budget, results_dir):
+    """Per claim at a budget (base paper): what is stored, where it came from, what is left, its cost
+    and its commands."""
+    from claims import core_hours
+
+    b = BUDGETS[budget]
+    lines = [
+        f"### Budget `{budget}`: stored and left (base paper)",
+        "",
+        "| claim | stored | left to run | core-hours left (estimate) | commands |",
+        "|---|---|---|---|---|",
+    ]
+    total_left = 0.0
+    for c in CLAIMS.values():
+        runs = runs_of(c, b, _bases(c, ["paper"]))
+        stored, left = {}, {}
+        for r in runs:
+            res = load(r, results_dir)
+            if res is None:
+                left.setdefault(r.arm, []).append(r)
+                continue
+            if res.get("source"):
+                origin = f"from `{res['source']}`"
+            elif res.get("shared_from"):
+                origin = f"{res['shared_from']}'s"
+            else:
+                origin = "run here"
+            if c.runs_from and not (res.get("eval") and len(res["eval"]) > 1):
+                origin += ", no variants' evaluation"
+            stored.setdefault((r.arm, origin), []).append(r.seed)
+        hours = sum(core_hours(r.script, r.env_id, b.steps_for(r.claim, r.env_id)) for rs in left.values() for r in rs)
+        owner = f" ({c.runs_from}'s runs)" if c.runs_from else ""
+        if not c.runs_from:
+            total_left += hours
+        envs = sorted({r.env_id for rs in left.values() for r in rs})
+        lines.append(
+            f"| {c.name}{owner} | "
+            + ("; ".join(f"{arm} seeds {', '.join(map(str, s))} ({o})" for (arm, o), s in stored.items()) or "nothing")
+            + " | "
+            + (
+                "; ".join(f"{arm} {len(rs)} runs" for arm, rs in left.items()) + (f" ({', '.join(envs)})" if envs else "")
+                or "nothing"
+            )
+            + f" | {hours:.1f}{' (counted under ' + c.runs_from + ')' if c.runs_from and hours else ''} | "
+            + (
+                f"`python benchmark/reproduce.py {c.runs_from or c.name} --budget {budget} --jobs 2`; "
+                f"`python benchmark/reproduce.py {c.runs_from or c.name} --budget {budget} --ray auto`"
+                if left
+                else ""
+            )
+            + " |"
+        )
+    lines += [
+        "",
+        f"About {total_left:.0f} core-hours left at `{budget}` under base paper (one torch thread a run, a quiet "
+        "machine; a loaded one up to twice that; `benchmark/claims.py` CORE_HOURS_PER_MILLION). `--jobs 2` runs two "
+        "at a time here; `--ray auto` one CPU a run on a cluster. Each runs only what is not stored, and a stopped run "
+        "goes on from its checkpoint.",
+    ]
+    adopted = sorted(
+        {
+            res["source"]
+            for c in CLAIMS.values()
+            for r in runs_of(c, b, ["paper"])
+            if (res := load(r, results_dir)) and res.get("source")
+        }
+    )
+    if adopted:
+        lines += [
+            "",
+            f"Runs from `benchmark/learning.py` stored at `{budget}` by `python benchmark/adopt.py`, each checked to be "
+            "the command its arm runs (script, env, steps, seed, base, flags; flags that only add outputs aside): "
+            + ", ".join(f"`{p}`" for p in adopted)
+            + ". Those made without `--save-model --eval-variants` hold no variants' evaluation: the variants claims "
+            "that read them (fig7, fig4) have none from them; being stored, they are not run again by `reproduce.py`.",
+        ]
+    return lines
+
+
+def windows_table(a):
+    if not a["windows"]:
+        return []
+    starts = len(a["windows"][0]["means"])
+    head = [f"{_steps(500_000 * (k + 1))}–{_steps(500_000 * (k + 2))}" for k in range(starts)]
+    late = any(w["late_lowest"] is not None for w in a["windows"])
+    lines = [
+        f"Each seed's course: the mean return of each 500k window (the first, from 0, is the learning), and the lowest "
+        f"running mean of {RUNNING_EPISODES} episodes in 500k–1M" + (" and after 2M" if late else "") + ".",
+        "",
+        "| env | arm | seed | "
+        + " | ".join(head)
+        + f" | lowest of {RUNNING_EPISODES}, 500k–1M |"
+        + (" after 2M |" if late else ""),
+        "|---|---|---|" + "---|" * (len(head) + 1 + late),
+    ]
+    show = lambda v: "–" if v is None else f"{v:.0f}"  # noqa: E731
+    for w in a["windows"]:
+        lines.append(
+            f"| {w['env']} | {w['arm']} | {w['seed']} | "
+            + " | ".join(show(m) for m in w["means"])
+            + f" | {show(w['early_lowest'])} |"
+            + (f" {show(w['late_lowest'])} |" if late else "")
+        )
+    return ["", *lines]
+
+
 def report(path, analyses, results_dir):
+    here = os.path.dirname(os.path.abspath(path))
+    chosen = decided(analyses)
     lines = [
         "# Reproduction, claim by claim",
         "",
         "Generated by `benchmark/reproduce.py` from the results stored under "
-        f"`{os.path.relpath(results_dir, os.path.dirname(os.path.abspath(path)))}`; do not edit by hand. "
-        "Scores: the mean return of the last training episodes at the run's end (`final`) or averaged "
-        "over a grid of fixed steps (`auc`), and each variant's evaluation. Intervals: 95 % stratified "
+        f"`{os.path.relpath(results_dir, here)}`; do not edit by hand. "
+        "Scores: the mean return of the last training episodes at the run's end (`final`), averaged "
+        "over a grid of fixed steps up to a step (`auc`), each window's mean return, the lowest running mean of "
+        "100 episodes in a span, and each variant's evaluation. Intervals: 95 % stratified "
         "bootstrap across seeds (rliable); std: sample std. A comparison P(X > Y) holds when its interval "
         "lies above 0.5, does not hold when it lies below; `similar` holds when it lies within "
-        "[0.25, 0.75]; otherwise, or with fewer than 3 seeds an arm, inconclusive at this budget. A claim holds when all its deciding "
-        "comparisons hold.",
+        "[0.25, 0.75]; otherwise, or with fewer than 3 seeds an arm, inconclusive at this budget. Each comparison "
+        'reads its runs up to the step its sentence speaks of (its horizon: Figure 5\'s "after 2e6 steps" 2M–3M, '
+        "a convergence rate the first 500k, a final performance the paper's steps); at a budget whose runs stop "
+        f"before it, it is {NOT_TESTED}, whatever its interval. A claim holds when all its deciding comparisons "
+        "hold, each decided at the longest budget that holds runs for it.",
         "",
     ]
-    budgets = sorted({a["budget"].name for a in analyses})
+    budgets = [b for b in BUDGETS if any(a["budget"].name == b for a in analyses)]
     for b in budgets:
         lines.append(f"- Budget `{b}`: {BUDGETS[b].note}.")
-    lines += [
-        "",
-        "| claim | figure | budget | base | verdict | deciding comparisons | runs stored |",
-        "|---|---|---|---|---|---|---|",
-    ]
-    for a in analyses:
-        dec = [t["verdict"] for t in a["tests"] if t["decides"]]
-        counts = (
-            ", ".join(f"{dec.count(v)} {v}" for v in ("holds", "does not hold", "inconclusive") if dec.count(v))
-            or "none computed yet"
-        )
-        lines.append(
-            f"| {a['claim'].name} | {a['claim'].figure} | {a['budget'].name} | {a['base']} | "
-            f"**{a['verdict']}** | {counts} | {a['stored']}/{a['runs']} |"
-        )
+    lines += ["", *verdict_table(analyses, chosen)]
     for b in budgets:
         done = {(a["claim"].name, a["base"]) for a in analyses if a["budget"].name == b}
         missing = [
@@ -351,6 +665,10 @@ def report(path, analyses, results_dir):
         ]
         if missing:
             lines += ["", f"Not run at budget `{b}`: " + "; ".join(missing) + "."]
+    lines += ["", "## Each comparison where it is decided", "", *comparisons_table(chosen)]
+    lines += ["", "## What is stored and what is left"]
+    for b in budgets:
+        lines += ["", *left_table(b, results_dir)]
     lines += ["", "## The results grid", "", *grids(analyses)]
     for a in analyses:
         c, b = a["claim"], a["budget"]
@@ -372,24 +690,27 @@ def report(path, analyses, results_dir):
             )
             + f"{a['stored']} of {a['runs']} runs stored"
             + (f" ({'; '.join(a['shared'])}: the same training, not run twice)" if a["shared"] else "")
+            + (f"; from benchmark/learning.py: {', '.join(f'`{p}`' for p in a['adopted'])}" if a["adopted"] else "")
             + ".",
             "",
-            f"![{c.name}]({os.path.relpath(a['figure'], os.path.dirname(os.path.abspath(path)))})",
-            "",
-            f"**Verdict at this budget: {a['verdict']}.**",
+            f"![{c.name}]({os.path.relpath(a['figure'], here)})",
             "",
         ]
+        if a["seeds_figure"]:
+            lines += [f"![{c.name}, every seed]({os.path.relpath(a['seeds_figure'], here)})", ""]
+        lines += [f"**Verdict at this budget: {a['verdict']}.**", ""]
         if c.kind == "toy":
             lines += [f"- {r['arm']}: {r['text']}" for r in a["rows"]]
         elif c.kind == "curves":
             lines += [
-                "| env | arm | seeds | final IQM [95 % CI] | final mean [95 % CI] | sample std | auc (mean) |",
+                "| env | arm | seeds | final IQM [95 % CI] | final mean [95 % CI] | sample std | auc over the run (mean) |",
                 "|---|---|---|---|---|---|---|",
             ]
             lines += [
                 f"| {r['env']} | {r['arm']} | {r['n']} | {r['iqm']} | {r['mean']} | {r['std']} | {r['auc']} |"
                 for r in a["rows"]
             ]
+            lines += windows_table(a)
         else:
             lines += [
                 "| env | arm | variant | seeds | mean [95 % CI] | IQM [95 % CI] | sample std |",
@@ -399,12 +720,18 @@ def report(path, analyses, results_dir):
                 f"| {r['env']} | {r['arm']} | {r['variant']} | {r['n']} | {r['mean']} | {r['iqm']} | {r['std']} |"
                 for r in a["rows"]
             ]
+            if not a["rows"]:
+                lines.append("| no run stored with the variants' evaluation | | | | | | |")
         lines += ["", "| the paper says | where | statistic | verdict |", "|---|---|---|---|"]
         lines += [
-            f"| {t['says']} | {t['env']} | {t['text']} | {t['verdict']}{'' if t['decides'] else ' (reported only)'} |"
+            f"| {t['says']} | {t['env']} | {t['text']} | {t['verdict']}{_horizon_note(t)}"
+            f"{'' if t['decides'] else ' (reported only)'} |"
             for t in a["tests"]
         ]
-        lines += ["", f"Commits: {', '.join(a['commits'])}. Packages: {'; '.join(a['versions'])}."]
+        lines += [
+            "",
+            f"Commits: {', '.join(a['commits'])}. Packages: {'; '.join(a['versions']) or 'not recorded'}.",
+        ]
     with open(path + ".tmp", "w") as f:
         f.write("\n".join(lines) + "\n")
     os.replace(path + ".tmp", path)
@@ -513,18 +840,32 @@ def main(argv=None):
     if todo and not opts.no_run:
         log_dir = os.path.join(ROOT, "runs", "reproduce_logs")
         begin = time.time()
-        # A SIGTERM stops the driver as Ctrl-C does: its runs are stopped, what finished is stored.
-        previous = signal.signal(signal.SIGTERM, signal.default_int_handler)
+        locks = runner.lock_claims({(r.claim, r.budget) for r in todo}, results_dir)
+        # A SIGTERM stops the driver as Ctrl-C does (its runs are stopped, what finished is stored), and
+        # it exits as the training scripts do, 128 + the signal's number.
+        stopped_by = [signal.SIGINT]
+
+        def stop(signum, frame):
+            stopped_by[0] = signum
+            raise KeyboardInterrupt
+
+        previous = signal.signal(signal.SIGTERM, stop)
         try:
             if opts.ray:
                 stored, failures = runner.run_ray(todo, results_dir, opts.ray, opts.progress_every, opts.jobs)
             else:
                 stored, failures = runner.run_local(todo, results_dir, opts.jobs, log_dir, opts.progress_every)
         except KeyboardInterrupt:
-            print("stopped: the runs that finished are stored; the others go on from their checkpoints next time", flush=True)
-            return 130
+            print(
+                f"stopped by {signal.Signals(stopped_by[0]).name}: the runs that finished are stored; "
+                "the others go on from their checkpoints next time",
+                flush=True,
+            )
+            return 128 + stopped_by[0]
         finally:
             signal.signal(signal.SIGTERM, previous)
+            for f in locks:
+                f.close()
         print(f"ran {stored} runs in {time.time() - begin:.0f} s", flush=True)
     else:
         print("ran 0 runs", flush=True)

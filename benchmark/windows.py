@@ -18,42 +18,43 @@ import numpy as np
 def windows(curve, window: int, total: int):
     """Mean return of the episodes ending in [k * window, (k + 1) * window) for k = 1, 2, ...; None where
     no episode ends in a window."""
-    steps, returns = np.asarray(curve, dtype=float).T
+    return window_means(curve, window, total, window)
+
+
+def window_means(curve, start: int, end: int, window: int):
+    """Mean return of the episodes ending in each [a, a + window) for a = start, start + window, ... below
+    end; None where no episode ends in one."""
+    steps, returns = np.asarray(curve, dtype=float).reshape(-1, 2).T
     means = []
-    for start in range(window, total, window):
-        inside = returns[(steps >= start) & (steps < start + window)]
+    for a in range(start, end, window):
+        inside = returns[(steps >= a) & (steps < a + window)]
         means.append(float(inside.mean()) if len(inside) else None)
     return means
 
 
-def lowest_run(curve, episodes: int, after: int):
-    """The lowest mean of `episodes` consecutive episodes among those ending after step `after`."""
-    steps, returns = np.asarray(curve, dtype=float).T
-    means = np.convolve(returns, np.ones(episodes) / episodes, mode="valid")
-    late = means[steps[episodes - 1 :] >= after]
+def running_means(curve, episodes: int):
+    """(the step each mean's last episode ended at, the mean of `episodes` consecutive episodes)."""
+    steps, returns = np.asarray(curve, dtype=float).reshape(-1, 2).T
+    if len(returns) < episodes:
+        return steps[:0], returns[:0]
+    return steps[episodes - 1 :], np.convolve(returns, np.ones(episodes) / episodes, mode="valid")
+
+
+def lowest_run(curve, episodes: int, after: int, before=None):
+    """The lowest mean of `episodes` consecutive episodes among those whose last ends at or after step
+    `after` (and before step `before`, if given)."""
+    ends, means = running_means(curve, episodes)
+    late = means[(ends >= after) & (ends < (np.inf if before is None else before))]
     return float(late.min()) if len(late) else None
 
 
 def plot(summaries, episodes: int, path: str):
     """Every seed's running mean of `episodes` episodes against the step its last one ended at, one
     colour per summary, into a PNG at `path`."""
-    import matplotlib
+    import plots
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(8, 4))
-    for k, summary in enumerate(summaries):
-        for i, run in enumerate(summary["seeds"].values()):
-            steps, returns = np.asarray(run["curve"], dtype=float).T
-            means = np.convolve(returns, np.ones(episodes) / episodes, mode="valid")
-            ax.plot(steps[episodes - 1 :], means, color=f"C{k}", linewidth=0.7, label=summary["script"] if i == 0 else None)
-    ax.set_xlabel("time steps")
-    ax.set_ylabel(f"mean return of {episodes} episodes")
-    ax.set_title(f"{summaries[0]['env_id']}, every seed")
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    curves = {summary["script"]: [run["curve"] for run in summary["seeds"].values()] for summary in summaries}
+    plots.seeds(path, None, [(f"{summaries[0]['env_id']}, every seed", curves)], episodes)
     print(f"wrote {path}")
 
 

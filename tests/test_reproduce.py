@@ -51,9 +51,12 @@ def _check_written(results, n_runs):
     assert "P(FWVPO > PPO) on final = " in report  # the probability of improvement and its interval
     assert "| CartPole-v1 | FWVPO | 1 |" in report  # its IQM row
     assert "| algorithm | CartPole-v1 noise |" in report and "| FWVPO | " in report  # the results grid
+    verdicts = ("**holds**", "**does not hold**", "**inconclusive**", f"**{reproduce.NOT_TESTED}**")
     for line in report.splitlines():
-        if line.startswith("| fig"):
-            assert any(v in line for v in ("**holds**", "**does not hold**", "**inconclusive**")), line
+        if line.startswith("| fig") and " | Figure " in line:  # the verdict table's rows
+            assert any(v in line for v in verdicts), line
+    # 512 steps are far below every horizon: nothing is decided, nothing reads "does not hold"
+    assert "| fig6 | Figure 6 | paper | **not tested at the paper's horizon** |" in report
     return stored
 
 
@@ -141,7 +144,8 @@ def test_a_run_stopped_before_its_result_was_stored_goes_on_from_its_checkpoint(
             assert json.load(f)["run_dir"] == os.path.relpath(run_dir, ROOT)  # the same folder, not a new one
         log = os.path.join(ROOT, "runs", "reproduce_logs", "fig6", "smoke", os.path.basename(path)[:-5] + ".log")
         with open(log) as f:
-            assert "resumed at step 512" in f.read()
+            log_text = f.read()  # its checkpoint at the end: taken up, with nothing left to train
+            assert "resumed at step 512" in log_text or "is finished (step 512" in log_text
     finally:
         shutil.rmtree(run_dir, ignore_errors=True)
 
