@@ -40,39 +40,12 @@ SCRIPT = "bnn_kl_ppo"
 
 
 # --help shows a flag's default as None where --base and the env's family set it: say so instead.
-FROM_BASE = tyro.conf.arg(help_behavior_hint="(default: by --base and the env's family, as above)")
+FROM_BASE = tyro.conf.arg(help_behavior_hint="(default: by --base and the env's family)")
 
 
 @dataclass
 class Args:
-    exp_name: str = SCRIPT
-    """the name of this experiment, part of the run folder's name"""
-    seed: int = 1
-    """seed of the experiment"""
-    torch_deterministic: bool = True
-    """if toggled, `torch.backends.cudnn.deterministic=True`"""
-    cuda: bool = False
-    """if toggled, train on CUDA (an error if none is available)"""
-    num_threads: int = 1
-    """torch CPU threads; one is fastest for these small networks"""
-    capture_video: bool = False
-    """if toggled, record videos of the first env to `videos/<run_name>`"""
-    track: bool = False
-    """if toggled, track the run with Weights and Biases, the tensorboard scalars synced (WANDB_MODE=offline: no network)"""
-    wandb_project_name: str = "fwvpo"
-    """the Weights and Biases project"""
-    wandb_entity: Optional[str] = None
-    """the Weights and Biases entity (team)"""
-    save_model: bool = False
-    """if toggled, save weights, observation statistics and args to `runs/<run_name>/<script>.model`"""
-    load_model: Optional[str] = None
-    """skip training: load this model file and only evaluate it"""
-    checkpoint_every: int = 10
-    """write the whole training state to `runs/<run>/checkpoint.pt` every this many iterations and at the end (0: never)"""
-    resume: Optional[str] = None
-    """go on with the run in this folder from its checkpoint, with the run's own flags, in the same folder and log"""
-
-    # Environment
+    # Environment and budget
     env_id: str = "CartPole-v1"
     """the id of the environment"""
     total_timesteps: Annotated[Optional[int], FROM_BASE] = None
@@ -83,6 +56,24 @@ class Args:
     """if toggled, add the paper's Gaussian observation noise for this env (appendix G.2)"""
     obs_noise_var: Optional[tuple[float, ...]] = None
     """explicit per-dimension variances of Gaussian observation noise (one value applies to all)"""
+
+    # Bayesian actor
+    bnn_layers: Annotated[Optional[int], FROM_BASE] = None
+    """how many of the actor's last linear layers are Bayesian, 1 to 3 (family default: 3 classic control, 2 MuJoCo)"""
+    num_function_samples: int = 10
+    """weight draws per minibatch for the surrogate and for log pi_old"""
+    sigma_init: float = 0.5
+    """initial standard deviation of each Bayesian weight as a fraction of its layer's prior scale: sigma_init / sqrt(fan-in)"""
+    learning_rate_sigma: float = 3e-3
+    """the learning rate of every rho (sigma = softplus(rho)), in its own Adam group with eps 1e-8 (not annealed)"""
+    ratio: Literal["mixture", "paired"] = "paired"
+    """the surrogate's ratio: varpi(a|s; theta_i) / pi_old(a|s) (mixture) or / varpi(a|s; theta_old,i), theta_i and theta_old,i from one eps_i (paired)"""
+    divergence: Literal["none", "kl", "w2"] = "kl"
+    """weight-space divergence to the prior: none (BNN-PPO), kl (BNN-KL-PPO), w2 (BNN-W-PPO)"""
+    prior_sigma: float = 1.0
+    """scale of the weight prior, per layer by fan-in: N(0, prior_sigma^2 / fan-in) for a layer's weights and biases"""
+    div_coef: Optional[float] = None
+    """coefficient of the divergence, in evidence-lower-bound units (summed over weights, divided by the update's transitions; default: 0.1 for kl, 1 for w2)"""
 
     # PPO: each flag whose default is None takes its value from --base and the env's family
     base: Literal["paper", "cleanrl"] = "paper"
@@ -142,32 +133,42 @@ class Args:
     """continuous actions: a fixed action std, 0.6 lowered by 0.05 every 250k steps to 0.1 (Barhate); off: a learned
     state-independent log-std (paper: on; cleanrl: off)"""
 
-    # Bayesian actor
-    bnn_layers: Annotated[Optional[int], FROM_BASE] = None
-    """how many of the actor's last linear layers are Bayesian, 1 to 3 (family default: 3 classic control, 2 MuJoCo)"""
-    num_function_samples: int = 10
-    """weight draws per minibatch for the surrogate and for log pi_old"""
-    sigma_init: float = 0.5
-    """initial standard deviation of each Bayesian weight as a fraction of its layer's prior scale: sigma_init / sqrt(fan-in)"""
-    learning_rate_sigma: float = 3e-3
-    """the learning rate of every rho (sigma = softplus(rho)), in its own Adam group with eps 1e-8 (not annealed)"""
-    ratio: Literal["mixture", "paired"] = "paired"
-    """the surrogate's ratio: varpi(a|s; theta_i) / pi_old(a|s) (mixture) or / varpi(a|s; theta_old,i), theta_i and theta_old,i from one eps_i (paired)"""
-    divergence: Literal["none", "kl", "w2"] = "kl"
-    """weight-space divergence to the prior: none (BNN-PPO), kl (BNN-KL-PPO), w2 (BNN-W-PPO)"""
-    prior_sigma: float = 1.0
-    """scale of the weight prior, per layer by fan-in: N(0, prior_sigma^2 / fan-in) for a layer's weights and biases"""
-    div_coef: Optional[float] = None
-    """coefficient of the divergence, in evidence-lower-bound units (summed over weights, divided by the update's transitions; default: 0.1 for kl, 1 for w2)"""
-
-    family: tyro.conf.Suppress[Optional[str]] = None
-    """set from the env: `classic` (discrete actions) or `mujoco` (continuous actions)"""
-
     # Evaluation
     eval_episodes: int = 10
     """episodes of evaluation after training (0: none)"""
     eval_variants: bool = False
     """if toggled, also evaluate on each of the paper's environment variants (appendix G.3)"""
+
+    # Run: logging, checkpoints, models
+    exp_name: str = SCRIPT
+    """the name of this experiment, part of the run folder's name"""
+    seed: int = 1
+    """seed of the experiment"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    cuda: bool = False
+    """if toggled, train on CUDA (an error if none is available)"""
+    num_threads: int = 1
+    """torch CPU threads; one is fastest for these small networks"""
+    capture_video: bool = False
+    """if toggled, record videos of the first env to `videos/<run_name>`"""
+    track: bool = False
+    """if toggled, track the run with Weights and Biases, the tensorboard scalars synced (WANDB_MODE=offline: no network)"""
+    wandb_project_name: str = "fwvpo"
+    """the Weights and Biases project"""
+    wandb_entity: Optional[str] = None
+    """the Weights and Biases entity (team)"""
+    save_model: bool = False
+    """if toggled, save weights, observation statistics and args to `runs/<run_name>/<script>.model`"""
+    load_model: Optional[str] = None
+    """skip training: load this model file and only evaluate it"""
+    checkpoint_every: int = 10
+    """write the whole training state to `runs/<run>/checkpoint.pt` every this many iterations and at the end (0: never)"""
+    resume: Optional[str] = None
+    """go on with the run in this folder from its checkpoint, with the run's own flags, in the same folder and log"""
+
+    family: tyro.conf.Suppress[Optional[str]] = None
+    """set from the env: `classic` (discrete actions) or `mujoco` (continuous actions)"""
 
 
 # Bayesian layers of the actor by env family, as the paper's Tables 2 and 3 give them.

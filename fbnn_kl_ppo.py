@@ -41,39 +41,12 @@ SCRIPT = "fbnn_kl_ppo"
 
 
 # --help shows a flag's default as None where --base and the env's family set it: say so instead.
-FROM_BASE = tyro.conf.arg(help_behavior_hint="(default: by --base and the env's family, as above)")
+FROM_BASE = tyro.conf.arg(help_behavior_hint="(default: by --base and the env's family)")
 
 
 @dataclass
 class Args:
-    exp_name: str = SCRIPT
-    """the name of this experiment, part of the run folder's name"""
-    seed: int = 1
-    """seed of the experiment"""
-    torch_deterministic: bool = True
-    """if toggled, `torch.backends.cudnn.deterministic=True`"""
-    cuda: bool = False
-    """if toggled, train on CUDA (an error if none is available)"""
-    num_threads: int = 1
-    """torch CPU threads; one is fastest for these small networks"""
-    capture_video: bool = False
-    """if toggled, record videos of the first env to `videos/<run_name>`"""
-    track: bool = False
-    """if toggled, track the run with Weights and Biases, the tensorboard scalars synced (WANDB_MODE=offline: no network)"""
-    wandb_project_name: str = "fwvpo"
-    """the Weights and Biases project"""
-    wandb_entity: Optional[str] = None
-    """the Weights and Biases entity (team)"""
-    save_model: bool = False
-    """if toggled, save weights, observation statistics and args to `runs/<run_name>/<script>.model`"""
-    load_model: Optional[str] = None
-    """skip training: load this model file and only evaluate it"""
-    checkpoint_every: int = 10
-    """write the whole training state to `runs/<run>/checkpoint.pt` every this many iterations and at the end (0: never)"""
-    resume: Optional[str] = None
-    """go on with the run in this folder from its checkpoint, with the run's own flags, in the same folder and log"""
-
-    # Environment
+    # Environment and budget
     env_id: str = "CartPole-v1"
     """the id of the environment"""
     total_timesteps: Annotated[Optional[int], FROM_BASE] = None
@@ -84,6 +57,40 @@ class Args:
     """if toggled, add the paper's Gaussian observation noise for this env (appendix G.2)"""
     obs_noise_var: Optional[tuple[float, ...]] = None
     """explicit per-dimension variances of Gaussian observation noise (one value applies to all)"""
+
+    # Bayesian actor
+    bnn_layers: Annotated[Optional[int], FROM_BASE] = None
+    """how many of the actor's last linear layers are Bayesian, 1 to 3 (family default: 3 classic control, 2 MuJoCo)"""
+    num_function_samples: int = 10
+    """function draws per minibatch for the surrogate and for log pi_old (the functional KL has its own)"""
+    sigma_init: float = 0.5
+    """initial standard deviation of each Bayesian weight as a fraction of its layer's prior scale: sigma_init / sqrt(fan-in)"""
+    learning_rate_sigma: float = 3e-3
+    """the learning rate of every rho (sigma = softplus(rho)), in its own Adam group with eps 1e-8 (not annealed)"""
+    ratio: Literal["mixture", "paired"] = "paired"
+    """the surrogate's ratio: varpi(a|s; theta_i) / pi_old(a|s) (mixture) or / varpi(a|s; theta_old,i), theta_i and theta_old,i from one eps_i (paired)"""
+
+    # Functional KL to a GP prior
+    kl_coef: float = 1e-4
+    """coefficient of KL[q(f(S)) || p0(f(S))] on each minibatch's measurement set S (0: BNN-PPO)"""
+    kl_function_samples: int = 256
+    """function draws on S for the functional KL's score estimate only (one extra actor pass): SSGE needs many where |S| is large"""
+    gp_lengthscale: float = 1.0
+    """lengthscale of the GP prior's RBF kernel, on the states as the agent sees them"""
+    gp_variance: float = 1.0
+    """variance of the GP prior's RBF kernel, the same for every output (logit or action mean)"""
+    gp_jitter: float = 1e-4
+    """added to the diagonal of the GP prior's covariance on S before the Cholesky"""
+    measurement_geom_p: float = 0.03
+    """parameter of the geometric distribution of the measurement-set size, in (0, 1]"""
+    measurement_min: int = 32
+    """the smallest measurement set: |S| = measurement-min - 1 + Geometric(measurement-geom-p)"""
+    measurement_max: int = 256
+    """the largest measurement set (larger draws are capped), and the size of the diagnostic's set"""
+    ssge_num_eigs: Optional[int] = None
+    """how many eigenpairs, the largest, SSGE keeps (default: as many as --ssge-eig-ratio asks)"""
+    ssge_eig_ratio: float = 0.99
+    """SSGE keeps the fewest largest eigenpairs whose eigenvalues reach this fraction of their sum"""
 
     # PPO: each flag whose default is None takes its value from --base and the env's family
     base: Literal["paper", "cleanrl"] = "paper"
@@ -143,48 +150,42 @@ class Args:
     """continuous actions: a fixed action std, 0.6 lowered by 0.05 every 250k steps to 0.1 (Barhate); off: a learned
     state-independent log-std (paper: on; cleanrl: off)"""
 
-    # Bayesian actor
-    bnn_layers: Annotated[Optional[int], FROM_BASE] = None
-    """how many of the actor's last linear layers are Bayesian, 1 to 3 (family default: 3 classic control, 2 MuJoCo)"""
-    num_function_samples: int = 10
-    """function draws per minibatch for the surrogate and for log pi_old (the functional KL has its own)"""
-    sigma_init: float = 0.5
-    """initial standard deviation of each Bayesian weight as a fraction of its layer's prior scale: sigma_init / sqrt(fan-in)"""
-    learning_rate_sigma: float = 3e-3
-    """the learning rate of every rho (sigma = softplus(rho)), in its own Adam group with eps 1e-8 (not annealed)"""
-    ratio: Literal["mixture", "paired"] = "paired"
-    """the surrogate's ratio: varpi(a|s; theta_i) / pi_old(a|s) (mixture) or / varpi(a|s; theta_old,i), theta_i and theta_old,i from one eps_i (paired)"""
-
-    # Functional KL to a GP prior
-    kl_coef: float = 1e-4
-    """coefficient of KL[q(f(S)) || p0(f(S))] on each minibatch's measurement set S (0: BNN-PPO)"""
-    kl_function_samples: int = 256
-    """function draws on S for the functional KL's score estimate only (one extra actor pass): SSGE needs many where |S| is large"""
-    gp_lengthscale: float = 1.0
-    """lengthscale of the GP prior's RBF kernel, on the states as the agent sees them"""
-    gp_variance: float = 1.0
-    """variance of the GP prior's RBF kernel, the same for every output (logit or action mean)"""
-    gp_jitter: float = 1e-4
-    """added to the diagonal of the GP prior's covariance on S before the Cholesky"""
-    measurement_geom_p: float = 0.03
-    """parameter of the geometric distribution of the measurement-set size, in (0, 1]"""
-    measurement_min: int = 32
-    """the smallest measurement set: |S| = measurement-min - 1 + Geometric(measurement-geom-p)"""
-    measurement_max: int = 256
-    """the largest measurement set (larger draws are capped), and the size of the diagnostic's set"""
-    ssge_num_eigs: Optional[int] = None
-    """how many eigenpairs, the largest, SSGE keeps (default: as many as --ssge-eig-ratio asks)"""
-    ssge_eig_ratio: float = 0.99
-    """SSGE keeps the fewest largest eigenpairs whose eigenvalues reach this fraction of their sum"""
-
-    family: tyro.conf.Suppress[Optional[str]] = None
-    """set from the env: `classic` (discrete actions) or `mujoco` (continuous actions)"""
-
     # Evaluation
     eval_episodes: int = 10
     """episodes of evaluation after training (0: none)"""
     eval_variants: bool = False
     """if toggled, also evaluate on each of the paper's environment variants (appendix G.3)"""
+
+    # Run: logging, checkpoints, models
+    exp_name: str = SCRIPT
+    """the name of this experiment, part of the run folder's name"""
+    seed: int = 1
+    """seed of the experiment"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    cuda: bool = False
+    """if toggled, train on CUDA (an error if none is available)"""
+    num_threads: int = 1
+    """torch CPU threads; one is fastest for these small networks"""
+    capture_video: bool = False
+    """if toggled, record videos of the first env to `videos/<run_name>`"""
+    track: bool = False
+    """if toggled, track the run with Weights and Biases, the tensorboard scalars synced (WANDB_MODE=offline: no network)"""
+    wandb_project_name: str = "fwvpo"
+    """the Weights and Biases project"""
+    wandb_entity: Optional[str] = None
+    """the Weights and Biases entity (team)"""
+    save_model: bool = False
+    """if toggled, save weights, observation statistics and args to `runs/<run_name>/<script>.model`"""
+    load_model: Optional[str] = None
+    """skip training: load this model file and only evaluate it"""
+    checkpoint_every: int = 10
+    """write the whole training state to `runs/<run>/checkpoint.pt` every this many iterations and at the end (0: never)"""
+    resume: Optional[str] = None
+    """go on with the run in this folder from its checkpoint, with the run's own flags, in the same folder and log"""
+
+    family: tyro.conf.Suppress[Optional[str]] = None
+    """set from the env: `classic` (discrete actions) or `mujoco` (continuous actions)"""
 
 
 # Bayesian layers of the actor by env family, as the paper's Tables 2 and 3 give them.

@@ -42,39 +42,12 @@ FAMILY, OTHER_SCRIPT = "classic", "fwvpo_continuous"
 
 
 # --help shows a flag's default as None where --base sets it: say so instead.
-FROM_BASE = tyro.conf.arg(help_behavior_hint="(default: by --base, as above)")
+FROM_BASE = tyro.conf.arg(help_behavior_hint="(default: by --base)")
 
 
 @dataclass
 class Args:
-    exp_name: str = SCRIPT
-    """the name of this experiment, part of the run folder's name"""
-    seed: int = 1
-    """seed of the experiment"""
-    torch_deterministic: bool = True
-    """if toggled, `torch.backends.cudnn.deterministic=True`"""
-    cuda: bool = False
-    """if toggled, train on CUDA (an error if none is available)"""
-    num_threads: int = 1
-    """torch CPU threads; one is fastest for these small networks"""
-    capture_video: bool = False
-    """if toggled, record videos of the first env to `videos/<run_name>`"""
-    track: bool = False
-    """if toggled, track the run with Weights and Biases, the tensorboard scalars synced (WANDB_MODE=offline: no network)"""
-    wandb_project_name: str = "fwvpo"
-    """the Weights and Biases project"""
-    wandb_entity: Optional[str] = None
-    """the Weights and Biases entity (team)"""
-    save_model: bool = False
-    """if toggled, save weights, observation statistics and args to `runs/<run_name>/<script>.model`"""
-    load_model: Optional[str] = None
-    """skip training: load this model file and only evaluate it"""
-    checkpoint_every: int = 10
-    """write the whole training state to `runs/<run>/checkpoint.pt` every this many iterations and at the end (0: never)"""
-    resume: Optional[str] = None
-    """go on with the run in this folder from its checkpoint, with the run's own flags, in the same folder and log"""
-
-    # Environment
+    # Environment and budget
     env_id: str = "CartPole-v1"
     """the id of the environment"""
     total_timesteps: int = 500_000
@@ -85,6 +58,52 @@ class Args:
     """if toggled, add the paper's Gaussian observation noise for this env (appendix G.2)"""
     obs_noise_var: Optional[tuple[float, ...]] = None
     """explicit per-dimension variances of Gaussian observation noise (one value applies to all)"""
+
+    # Bayesian actor
+    bnn_layers: int = 3
+    """how many of the actor's last linear layers are Bayesian, 1 to 3 (the paper's Table 2)"""
+    num_function_samples: int = 10
+    """weight draws per minibatch for the surrogate and for log pi_old"""
+    sigma_init: float = 0.5
+    """initial standard deviation of each Bayesian weight as a fraction of its layer's prior scale: sigma_init / sqrt(fan-in)"""
+    learning_rate_sigma: float = 3e-3
+    """the learning rate of every rho (sigma = softplus(rho)), in its own Adam group with eps 1e-8 (not annealed)"""
+    ratio: Literal["mixture", "paired"] = "paired"
+    """the surrogate's ratio: varpi(a|s; theta_i) / pi_old(a|s) (mixture) or / varpi(a|s; theta_old,i), theta_i and theta_old,i from one eps_i (paired)"""
+
+    # FWVPO, eq. (12)
+    alpha_old: float = 0.1
+    """alpha1, the coefficient of W[q_old || q]^2 (0: off, with its critic)"""
+    alpha_prior: float = 0.01
+    """alpha2, the coefficient of W[q || p0]^2 (0: off, with its critic)"""
+    alpha_marginal: float = 0.1
+    """alpha3, the coefficient of W_Y, eq. (11) (0: off, with its critic)"""
+    entropy_hinge_coef: float = 0.0
+    """coefficient of a hinge proxy for the entropy condition of eq. (12) (0: off)"""
+    entropy_rho: float = 1.0
+    """rho of the entropy condition H(q) - H(p0) - 1/(2 rho) >= 0"""
+    critic_steps: int = 10
+    """steps of each Lipschitz critic before every regularised actor step (Algorithm 1, lines 10-12)"""
+    critic_lr: float = 0.01
+    """the Lipschitz critics' learning rate"""
+    critic_width: int = 32
+    """hidden units in each of the two hidden layers of a Lipschitz critic"""
+    regularise_every: int = 1
+    """train the critics and add the regulariser on every k-th minibatch only (1: every one, as the paper)"""
+
+    # GP prior and measurement sets
+    gp_lengthscale: Optional[float] = None
+    """the RBF kernel's lengthscale (default: the median distance between the states of each measurement set)"""
+    gp_variance: float = 1.0
+    """the RBF kernel's variance, the prior variance of every output of f"""
+    gp_jitter: float = 1e-4
+    """added to the kernel's diagonal before its Cholesky factorisation"""
+    measurement_size: int = 64
+    """states drawn from the pool for each measurement set, joined by as many from the rollout"""
+    pool_size: int = 10_000
+    """states a random policy collects into the pool before training (appendix G.1)"""
+    pool_capacity: int = 100_000
+    """the most states the pool keeps; past it, a uniform sample of all states added"""
 
     # PPO: each flag whose default is None takes its value from --base
     base: Literal["paper", "cleanrl"] = "paper"
@@ -136,60 +155,42 @@ class Args:
     norm_reward: Annotated[Optional[bool], FROM_BASE] = None
     """scale rewards by a running std of the discounted return and clip them to [-10, 10] (both bases: off)"""
 
-    # Bayesian actor
-    bnn_layers: int = 3
-    """how many of the actor's last linear layers are Bayesian, 1 to 3 (the paper's Table 2)"""
-    num_function_samples: int = 10
-    """weight draws per minibatch for the surrogate and for log pi_old"""
-    sigma_init: float = 0.5
-    """initial standard deviation of each Bayesian weight as a fraction of its layer's prior scale: sigma_init / sqrt(fan-in)"""
-    learning_rate_sigma: float = 3e-3
-    """the learning rate of every rho (sigma = softplus(rho)), in its own Adam group with eps 1e-8 (not annealed)"""
-    ratio: Literal["mixture", "paired"] = "paired"
-    """the surrogate's ratio: varpi(a|s; theta_i) / pi_old(a|s) (mixture) or / varpi(a|s; theta_old,i), theta_i and theta_old,i from one eps_i (paired)"""
-
-    # FWVPO, eq. (12)
-    alpha_old: float = 0.1
-    """alpha1, the coefficient of W[q_old || q]^2 (0: off, with its critic)"""
-    alpha_prior: float = 0.01
-    """alpha2, the coefficient of W[q || p0]^2 (0: off, with its critic)"""
-    alpha_marginal: float = 0.1
-    """alpha3, the coefficient of W_Y, eq. (11) (0: off, with its critic)"""
-    entropy_hinge_coef: float = 0.0
-    """coefficient of a hinge proxy for the entropy condition of eq. (12) (0: off)"""
-    entropy_rho: float = 1.0
-    """rho of the entropy condition H(q) - H(p0) - 1/(2 rho) >= 0"""
-    critic_steps: int = 10
-    """steps of each Lipschitz critic before every regularised actor step (Algorithm 1, lines 10-12)"""
-    critic_lr: float = 0.01
-    """the Lipschitz critics' learning rate"""
-    critic_width: int = 32
-    """hidden units in each of the two hidden layers of a Lipschitz critic"""
-    regularise_every: int = 1
-    """train the critics and add the regulariser on every k-th minibatch only (1: every one, as the paper)"""
-
-    # GP prior and measurement sets
-    gp_lengthscale: Optional[float] = None
-    """the RBF kernel's lengthscale (default: the median distance between the states of each measurement set)"""
-    gp_variance: float = 1.0
-    """the RBF kernel's variance, the prior variance of every output of f"""
-    gp_jitter: float = 1e-4
-    """added to the kernel's diagonal before its Cholesky factorisation"""
-    measurement_size: int = 64
-    """states drawn from the pool for each measurement set, joined by as many from the rollout"""
-    pool_size: int = 10_000
-    """states a random policy collects into the pool before training (appendix G.1)"""
-    pool_capacity: int = 100_000
-    """the most states the pool keeps; past it, a uniform sample of all states added"""
-
-    family: tyro.conf.Suppress[Optional[str]] = None
-    """`classic` (discrete actions), as a saved model records it"""
-
     # Evaluation
     eval_episodes: int = 10
     """episodes of evaluation after training (0: none)"""
     eval_variants: bool = False
     """if toggled, also evaluate on each of the paper's environment variants (appendix G.3)"""
+
+    # Run: logging, checkpoints, models
+    exp_name: str = SCRIPT
+    """the name of this experiment, part of the run folder's name"""
+    seed: int = 1
+    """seed of the experiment"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    cuda: bool = False
+    """if toggled, train on CUDA (an error if none is available)"""
+    num_threads: int = 1
+    """torch CPU threads; one is fastest for these small networks"""
+    capture_video: bool = False
+    """if toggled, record videos of the first env to `videos/<run_name>`"""
+    track: bool = False
+    """if toggled, track the run with Weights and Biases, the tensorboard scalars synced (WANDB_MODE=offline: no network)"""
+    wandb_project_name: str = "fwvpo"
+    """the Weights and Biases project"""
+    wandb_entity: Optional[str] = None
+    """the Weights and Biases entity (team)"""
+    save_model: bool = False
+    """if toggled, save weights, observation statistics and args to `runs/<run_name>/<script>.model`"""
+    load_model: Optional[str] = None
+    """skip training: load this model file and only evaluate it"""
+    checkpoint_every: int = 10
+    """write the whole training state to `runs/<run>/checkpoint.pt` every this many iterations and at the end (0: never)"""
+    resume: Optional[str] = None
+    """go on with the run in this folder from its checkpoint, with the run's own flags, in the same folder and log"""
+
+    family: tyro.conf.Suppress[Optional[str]] = None
+    """`classic` (discrete actions), as a saved model records it"""
 
 
 def resolve_args(args: Args) -> Args:

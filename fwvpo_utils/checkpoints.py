@@ -164,7 +164,10 @@ def _remove(path: str):
 
 
 def _reason(e: Exception) -> str:
-    return getattr(e, "strerror", None) or str(e).splitlines()[0]
+    if isinstance(e, OSError):
+        return e.strerror or str(e)
+    # torch's writer reports a write cut short (a full disk, a file-size limit) as its own RuntimeError
+    return f"the write stopped part way: a full disk or a file-size limit? ({str(e).splitlines()[0][:80]})"
 
 
 def read_checkpoint(run_dir: str, script: str) -> dict:

@@ -1,18 +1,23 @@
 """A run from start to stop: its folder and log, `--resume` and `--load-model`, signals and the stop line,
 evaluation at the end, and the command line."""
 
+import ast
 import contextlib
 import copy
 import fcntl
+import inspect
 import itertools
 import os
 import random
+import re
 import signal
 import sys
+import textwrap
 import time
+import typing
 import warnings
-from dataclasses import asdict, dataclass, fields
-from typing import Callable, Optional
+from dataclasses import asdict, dataclass, field, fields, make_dataclass
+from typing import Annotated, Callable, Optional
 
 import numpy as np
 import torch
@@ -325,6 +330,81 @@ def _named_flags(argv) -> set:
     return names
 
 
+def _sections(Args) -> list:
+    """Args' fields by the section comments of its source, each `(title, [(field, docstring)])`: a line
+    `    # Title: more` after a blank line opens a section."""
+    lines = inspect.getsource(Args).splitlines()
+    tree = ast.parse(textwrap.dedent("\n".join(lines)))
+    body = tree.body[0].body
+    sections, title = [], "options"
+    field_at = {}
+    for k, node in enumerate(body):
+        if isinstance(node, ast.AnnAssign):
+            nxt = body[k + 1] if k + 1 < len(body) else None
+            doc = nxt.value.value if isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant) else None
+            doc = " ".join(doc.split()) if doc else doc  # one paragraph: --help wraps it to the terminal
+            field_at[node.lineno] = (node.target.id, doc)
+    for number, line in enumerate(lines, 1):
+        if re.match(r"^    # \S", line) and (not lines[number - 2].strip() or lines[number - 2].startswith("class ")):
+            title = line.strip()[2:].split(":")[0]
+            sections.append((title, []))
+        elif number in field_at:
+            if not sections:
+                sections.append((title, []))
+            sections[-1][1].append(field_at[number])
+    return sections
+
+
+def _tri_state(annotation) -> bool:
+    """Optional[bool] set by --base when not given: on the command line a --x/--no-x pair."""
+    return typing.get_origin(annotation) is typing.Union and set(typing.get_args(annotation)) == {bool, type(None)}
+
+
+def _grouped(Args):
+    """A dataclass of one nested dataclass per section of Args, their flags unprefixed: the same flags as
+    Args, in --help by section. Returns it and the names of the tri-state booleans."""
+    types = typing.get_type_hints(Args, include_extras=True)
+    defaults = {f.name: f for f in fields(Args)}
+    groups, tri = [], set()
+    for i, (title, members) in enumerate(_sections(Args)):
+        spec = []
+        for name, doc in members:
+            annotation, hint = types[name], None
+            if typing.get_origin(annotation) is typing.Annotated:
+                extras = annotation.__metadata__
+                if any(getattr(e, "__name__", "") == "Suppress" or "Suppress" in repr(e) for e in extras):
+                    continue
+                hint = next((e.help_behavior_hint for e in extras if getattr(e, "help_behavior_hint", None)), None)
+                annotation = typing.get_args(annotation)[0]
+            default, metavar = defaults[name].default, None
+            if _tri_state(annotation) and default is None:
+                annotation, default = bool, False
+                tri.add(name)
+            elif hint is not None and typing.get_origin(annotation) is typing.Union:  # None means "by the base"
+                inner = next(a for a in typing.get_args(annotation) if a is not type(None))
+                choices = typing.get_args(inner) if typing.get_origin(inner) is typing.Literal else None
+                metavar = "{" + ",".join(choices) + "}" if choices else inner.__name__.upper()
+            config = tyro.conf.arg(help=doc, help_behavior_hint=hint, metavar=metavar)
+            spec.append((name, Annotated[annotation, config], field(default=default)))
+        group = make_dataclass(f"Group{i}", spec)
+        spec_field = Annotated[group, tyro.conf.OmitArgPrefixes, tyro.conf.arg(name=title)]
+        groups.append((f"group{i}", spec_field, field(default_factory=group)))
+    return make_dataclass("Flags", groups), tri
+
+
+def parse_args(Args, argv, description=None):
+    """Args from a command line, --help by section (env and budget, the algorithm's, PPO's, the run's)."""
+    view, tri = _grouped(Args)
+    parsed = tyro.cli(view, args=argv, description=description)
+    named = _named_flags(argv)
+    values = {}
+    for group in fields(parsed):
+        for f in fields(getattr(parsed, group.name)):
+            value = getattr(getattr(parsed, group.name), f.name)
+            values[f.name] = value if f.name not in tri or f.name in named else None
+    return Args(**values)
+
+
 def cli(main: Callable, Args):
     """`python <script>.py ...`: the flags parsed, Ctrl-C and SIGTERM caught between steps, and the exit
     status a shell gives a process its signal ended (128 + its number)."""
@@ -334,7 +414,7 @@ def cli(main: Callable, Args):
     signal.signal(signal.SIGINT, stop_on_signal)
     signal.signal(signal.SIGTERM, stop_on_signal)
     try:
-        args = tyro.cli(Args)
+        args = parse_args(Args, sys.argv[1:], sys.modules[main.__module__].__doc__)
         COMMAND_LINE_FLAGS = _named_flags(sys.argv[1:]) & {f.name for f in fields(Args)}
         main(args)
     except KeyboardInterrupt as stop:

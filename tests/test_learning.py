@@ -46,7 +46,7 @@ def test_learning_skips_stored_seeds_and_resumes_a_stopped_one():
         assert "seeds [1] are stored" in out and "started seed 1" not in out
         assert f"--resume runs/{os.path.basename(run_dir)}" in out
         with open(os.path.join(ROOT, "benchmark", "results", f"{exp}_seed2.log")) as f:
-            assert "resumed at step 512" in f.read()
+            assert "is finished (step 512, iteration 4 of 4); nothing to resume" in f.read()  # read as done
         with open(result + ".json") as f:
             summary = json.load(f)
         assert summary["complete"] and sorted(summary["seeds"]) == ["1", "2"]

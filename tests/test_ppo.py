@@ -388,7 +388,10 @@ def test_mujoco_variants_set_the_documented_weights(env_id, attrs):
         (dict(obs_noise_var=(1.0, 2.0)), "2 noise variances given for a 4-dimensional observation"),
         (dict(obs_noise_var=(-1.0,)), "noise variances must be in [0, 10000]"),
         (dict(obs_noise_var=(1e308,)), "noise variances must be in [0, 10000]"),
-        (dict(num_envs=1024, num_steps=1_000_000), "a rollout of 1024000000 steps (num-envs x num-steps) is past any sensible"),
+        (
+            dict(num_envs=1024, num_steps=1_000_000),
+            "a rollout of 1024000000 steps (num-envs x num-steps) is past any sensible",
+        ),
         (dict(exp_name="../../../../escaped"), "--exp-name '../../../../escaped' must be 1-100 letters"),
         (dict(exp_name="a/b"), "must be 1-100 letters"),
         (dict(exp_name="two\nlines"), "must be 1-100 letters"),

@@ -226,3 +226,23 @@ def test_a_gp_covariance_that_is_not_positive_definite_is_one_line(script):
     module = __import__(script)
     with pytest.raises(SystemExit, match="not positive definite; raise --gp-jitter"):
         module.gp_prior_cholesky(torch.zeros(5, 4), 1.0, 1.0, 0.0)
+
+
+@pytest.mark.parametrize("script", ["ppo", "bnn_kl_ppo", "fbnn_kl_ppo", "fwvpo_ppo", "fwvpo_continuous"])
+def test_the_command_line_reads_args_by_section_with_flat_names(script, capsys):
+    from fwvpo_utils.runs import parse_args
+
+    module = __import__(script)
+    assert parse_args(module.Args, []) == module.Args()
+    args = parse_args(module.Args, ["--seed", "3", "--no-anneal-lr", "--adam-eps", "1e-5", "--save-model", "--norm-obs"])
+    expected = module.Args(seed=3, anneal_lr=False, adam_eps=1e-5, save_model=True, norm_obs=True)
+    assert args == expected and args.norm_adv is None  # a base-set flag not given stays the base's to set
+    with pytest.raises(SystemExit):
+        parse_args(module.Args, ["--help"])
+    out = capsys.readouterr().out
+    lines = [line.strip(" │╭╮─") for line in out.splitlines()]
+    titles = [line[: -len(" options")] if line != "options" else line for line in lines if line.endswith("options")]
+    own = {"ppo": [], "bnn_kl_ppo": ["Bayesian actor"], "fbnn_kl_ppo": ["Bayesian actor", "Functional KL to a GP prior"]}
+    fwvpo = ["Bayesian actor", "FWVPO, eq. (12)", "GP prior and measurement sets"]
+    assert titles == ["options", "Environment and budget", *own.get(script, fwvpo), "PPO", "Evaluation", "Run"]
+    assert "{None,True,False}" not in out and "--anneal-lr, --no-anneal-lr" in out
