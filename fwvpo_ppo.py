@@ -17,7 +17,6 @@ actions is fwvpo_continuous.py.
 import contextlib
 import copy
 import math
-import time
 from dataclasses import asdict, dataclass
 from typing import Annotated, Literal, Optional
 
@@ -193,77 +192,20 @@ class Args:
     """`classic` (discrete actions), as a saved model records it"""
 
 
-def resolve_args(args: Args) -> Args:
-    """Every `None` default filled from the base and the env's family and every shared flag checked
-    (fwvpo_utils.flags), then this script's own flags."""
-    args = flags.resolve_args(args, SCRIPT, FAMILY, OTHER_SCRIPT)
-    if not 1 <= args.bnn_layers <= 3:
-        raise SystemExit(f"error: --bnn-layers must be 1, 2 or 3, got {args.bnn_layers}")
-    if not 1 <= args.num_function_samples <= 1000:
-        raise SystemExit(f"error: --num-function-samples must be in [1, 1000], got {args.num_function_samples}")
-    if not 0 < args.sigma_init <= 10:  # a fraction of the prior's scale: past 10 the network is noise
-        raise SystemExit(f"error: --sigma-init must be in (0, 10], got {args.sigma_init}")
-    if not 0 < args.learning_rate_sigma < math.inf:
-        raise SystemExit(f"error: --learning-rate-sigma must be positive and finite, got {args.learning_rate_sigma}")
-    for name in ("alpha_old", "alpha_prior", "alpha_marginal", "entropy_hinge_coef"):
-        if not 0 <= getattr(args, name) < math.inf:
-            raise SystemExit(f"error: --{name.replace('_', '-')} must be >= 0 and finite, got {getattr(args, name)}")
-    for name in ("sigma_init", "entropy_rho", "critic_lr", "gp_variance", "gp_jitter"):
-        if not 0 < getattr(args, name) < math.inf:
-            raise SystemExit(f"error: --{name.replace('_', '-')} must be positive and finite, got {getattr(args, name)}")
-    for name in ("critic_steps", "critic_width", "regularise_every", "measurement_size"):
-        if getattr(args, name) <= 0:
-            raise SystemExit(f"error: --{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
-    for name, most in (("critic_steps", 1000), ("critic_width", 4096), ("measurement_size", 10_000), ("pool_capacity", 10**7)):
-        if getattr(args, name) > most:
-            raise SystemExit(f"error: --{name.replace('_', '-')} {getattr(args, name)} is past any sensible size ({most})")
-    if args.gp_lengthscale is not None and not 0 < args.gp_lengthscale < math.inf:
-        raise SystemExit(f"error: --gp-lengthscale must be positive and finite, got {args.gp_lengthscale}")
-    if not args.measurement_size <= args.pool_size <= args.pool_capacity:
-        raise SystemExit(
-            f"error: need measurement-size <= pool-size <= pool-capacity, got "
-            f"{args.measurement_size}, {args.pool_size}, {args.pool_capacity}"
-        )
-    if args.num_envs * args.num_steps < args.measurement_size:
-        raise SystemExit(
-            f"error: a rollout of {args.num_envs * args.num_steps} steps cannot give the {args.measurement_size} "
-            "rollout states of a measurement set; lower --measurement-size"
-        )
-    if args.entropy_hinge_coef > 0 and args.num_function_samples < 2:
-        raise SystemExit("error: the entropy hinge needs --num-function-samples >= 2 (a spread across draws)")
-    flags.check_gp_flags(args)
-    return args
-
-
-# ----------------------------------------------------------------------------------------------
-# Environments: observation noise (Section 5.3) and the paper's variants (Section 5.4)
-# ----------------------------------------------------------------------------------------------
-
-
-def make_env(
-    env_id,
-    idx,
-    capture_video,
-    run_name,
-    gamma,
-    noise_var,
-    seed,
-    variant=None,
-    train=True,
-    norm_reward=False,
-):
+# Environments -------------------------------------------------------------------------------------
+def make_env(args: Args, idx: int, run_name: str, noise_var, seed: int, variant=None, train=True):
     def thunk():
-        if capture_video and idx == 0:
-            env = make_base_env(env_id, variant, render_mode="rgb_array")
+        if args.capture_video and train and idx == 0:
+            env = make_base_env(args.env_id, variant, render_mode="rgb_array")
             env = gym.wrappers.RecordVideo(env, f"videos/{run_name}")
         else:
-            env = make_base_env(env_id, variant)
+            env = make_base_env(args.env_id, variant)
         env = FiniteObservations(env)
         if noise_var is not None:
             env = GaussianObsNoise(env, noise_var, seed)
         env = gym.wrappers.RecordEpisodeStatistics(env)
-        if norm_reward and train:
-            env = gym.wrappers.NormalizeReward(env, gamma=gamma)
+        if args.norm_reward and train:
+            env = gym.wrappers.NormalizeReward(env, gamma=args.gamma)
             env = gym.wrappers.TransformReward(env, lambda reward: np.clip(reward, -10, 10))
         env.action_space.seed(seed)
         return env
@@ -272,31 +214,12 @@ def make_env(
 
 
 def make_vec_env(args: Args, run_name: str, seed: int, num_envs: int, variant=None, train=True):
-    obs_dim = gym.make(args.env_id).observation_space.shape[0]
-    noise_var = obs_noise_variances(args, obs_dim)
-    return gym.vector.SyncVectorEnv(
-        [
-            make_env(
-                args.env_id,
-                i,
-                args.capture_video and train,
-                run_name,
-                args.gamma,
-                noise_var,
-                seed + i,
-                variant,
-                train,
-                bool(args.norm_reward),
-            )
-            for i in range(num_envs)
-        ],
-        autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
-    )
+    noise_var = obs_noise_variances(args, gym.make(args.env_id).observation_space.shape[0])
+    envs = [make_env(args, i, run_name, noise_var, seed + i, variant, train) for i in range(num_envs)]
+    return gym.vector.SyncVectorEnv(envs, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
 
 
-# ----------------------------------------------------------------------------------------------
-# Networks
-# ----------------------------------------------------------------------------------------------
+# Networks -----------------------------------------------------------------------------------------
 def layer_init(layer, std=np.sqrt(2), bias_const=0.0, orthogonal=True):
     """CleanRL's orthogonal initialisation; `orthogonal` off keeps PyTorch's default, as Barhate's code does."""
     if orthogonal:
@@ -590,9 +513,7 @@ class LipschitzCritics(nn.Module):
         return gap, penalty
 
 
-# ----------------------------------------------------------------------------------------------
-# Algorithm
-# ----------------------------------------------------------------------------------------------
+# Algorithm ----------------------------------------------------------------------------------------
 def compute_mc_returns(rewards, terminations, truncations, final_values, gamma, normalise):
     """Barhate's Monte-Carlo returns over a rollout of shape [T, num_envs]: the discounted sum of rewards
     to the end of each episode; an episode unfinished at the rollout's end is summed to the rollout's end
@@ -907,12 +828,52 @@ def actor_grad_norms(agent, parts: dict) -> dict:
     return norms
 
 
-# ----------------------------------------------------------------------------------------------
-# Saving, loading, evaluation
-# ----------------------------------------------------------------------------------------------
+# Flags, models, evaluation ------------------------------------------------------------------------
 def model_head(a: dict) -> dict:
     """The Agent's base-dependent construction arguments from a model's (or this run's) args."""
     return dict(orthogonal_init=bool(a["orthogonal_init"]))
+
+
+def resolve_args(args: Args) -> Args:
+    """Every `None` default filled from the base and the env's family and every shared flag checked
+    (fwvpo_utils.flags), then this script's own flags."""
+    args = flags.resolve_args(args, SCRIPT, FAMILY, OTHER_SCRIPT)
+    if not 1 <= args.bnn_layers <= 3:
+        raise SystemExit(f"error: --bnn-layers must be 1, 2 or 3, got {args.bnn_layers}")
+    if not 1 <= args.num_function_samples <= 1000:
+        raise SystemExit(f"error: --num-function-samples must be in [1, 1000], got {args.num_function_samples}")
+    if not 0 < args.sigma_init <= 10:  # a fraction of the prior's scale: past 10 the network is noise
+        raise SystemExit(f"error: --sigma-init must be in (0, 10], got {args.sigma_init}")
+    if not 0 < args.learning_rate_sigma < math.inf:
+        raise SystemExit(f"error: --learning-rate-sigma must be positive and finite, got {args.learning_rate_sigma}")
+    for name in ("alpha_old", "alpha_prior", "alpha_marginal", "entropy_hinge_coef"):
+        if not 0 <= getattr(args, name) < math.inf:
+            raise SystemExit(f"error: --{name.replace('_', '-')} must be >= 0 and finite, got {getattr(args, name)}")
+    for name in ("sigma_init", "entropy_rho", "critic_lr", "gp_variance", "gp_jitter"):
+        if not 0 < getattr(args, name) < math.inf:
+            raise SystemExit(f"error: --{name.replace('_', '-')} must be positive and finite, got {getattr(args, name)}")
+    for name in ("critic_steps", "critic_width", "regularise_every", "measurement_size"):
+        if getattr(args, name) <= 0:
+            raise SystemExit(f"error: --{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    for name, most in (("critic_steps", 1000), ("critic_width", 4096), ("measurement_size", 10_000), ("pool_capacity", 10**7)):
+        if getattr(args, name) > most:
+            raise SystemExit(f"error: --{name.replace('_', '-')} {getattr(args, name)} is past any sensible size ({most})")
+    if args.gp_lengthscale is not None and not 0 < args.gp_lengthscale < math.inf:
+        raise SystemExit(f"error: --gp-lengthscale must be positive and finite, got {args.gp_lengthscale}")
+    if not args.measurement_size <= args.pool_size <= args.pool_capacity:
+        raise SystemExit(
+            f"error: need measurement-size <= pool-size <= pool-capacity, got "
+            f"{args.measurement_size}, {args.pool_size}, {args.pool_capacity}"
+        )
+    if args.num_envs * args.num_steps < args.measurement_size:
+        raise SystemExit(
+            f"error: a rollout of {args.num_envs * args.num_steps} steps cannot give the {args.measurement_size} "
+            "rollout states of a measurement set; lower --measurement-size"
+        )
+    if args.entropy_hinge_coef > 0 and args.num_function_samples < 2:
+        raise SystemExit("error: the entropy hinge needs --num-function-samples >= 2 (a spread across draws)")
+    flags.check_gp_flags(args)
+    return args
 
 
 def make_agent(obs_dim: int, action_space, a: dict) -> Agent:
@@ -938,11 +899,7 @@ def evaluate(agent: Agent, args: Args, episodes: int, device, variant: Optional[
     return np.array(returns[:episodes])
 
 
-# ----------------------------------------------------------------------------------------------
-# Main
-# ----------------------------------------------------------------------------------------------
-
-
+# Main ---------------------------------------------------------------------------------------------
 def main(args: Args):
     run = start_run(args, Args, SCRIPT, resolve_args, make_agent)
     args, device, resumed = run.args, run.device, run.resumed
@@ -1015,8 +972,7 @@ def main(args: Args):
             restore_rng_state(resumed["rng"])
         print(f"resumed at step {global_step}, iteration {first_iteration} of {num_iterations}")
     writer = run.open_log()
-    start_time = last_print = time.time()
-    start_step = last_print_step = global_step
+    run.start_clock(global_step)
     try:
         for iteration in range(first_iteration, num_iterations + 1):
             if args.anneal_lr:
@@ -1136,7 +1092,6 @@ def main(args: Args):
             var_y = np.var(y_true)
             explained_var = np.nan if var_y == 0 else 1 - np.var(y_true - y_pred) / var_y
 
-            sps = int((global_step - start_step) / (time.time() - start_time))
             writer.add_scalar("charts/learning_rate_actor", optimizer.param_groups[0]["lr"], global_step)
             writer.add_scalar("charts/learning_rate_critic", optimizer.param_groups[1]["lr"], global_step)
             for name, value in {**terms, **reg_terms}.items():
@@ -1145,7 +1100,7 @@ def main(args: Args):
             writer.add_scalar("losses/approx_kl", stats["approx_kl"].item(), global_step)
             writer.add_scalar("losses/clipfrac", np.mean(clipfracs), global_step)
             writer.add_scalar("losses/explained_variance", explained_var, global_step)
-            writer.add_scalar("charts/SPS", sps, global_step)
+            writer.add_scalar("charts/SPS", run.sps(global_step), global_step)
             for name, value in grad_norms.items():
                 writer.add_scalar(name, value, global_step)
             with torch.no_grad():
@@ -1154,17 +1109,7 @@ def main(args: Args):
                 # a spread needs two draws, whatever --num-function-samples is
                 spread = function_spread(agent, b_obs, max(2, args.num_function_samples))
                 writer.add_scalar("charts/function_spread", spread, global_step)
-            if time.time() - last_print > 10 or iteration == num_iterations:
-                # the ETA from the speed since the last line, which tracks a change in the machine's load
-                recent_sps = (global_step - last_print_step) / max(time.time() - last_print, 1e-9)
-                last_print, last_print_step = time.time(), global_step
-                eta = (args.total_timesteps - global_step) / max(recent_sps, 1)
-                recent = f"{np.mean(recent_returns):.1f}" if recent_returns else "n/a"
-                print(
-                    f"step {global_step}/{args.total_timesteps} ({100 * global_step / args.total_timesteps:.0f}%) "
-                    f"| SPS {recent_sps:.0f} | return (last 20) {recent} | ETA {eta / 60:.1f} min",
-                    flush=True,
-                )
+            run.progress(global_step, iteration == num_iterations, recent_returns)
             # Everything --resume needs to go on from here bit for bit.
             run.iteration_done(
                 iteration,

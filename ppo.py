@@ -9,7 +9,6 @@ script's algorithm and nothing else.
 """
 
 import math
-import time
 from dataclasses import asdict, dataclass
 from typing import Annotated, Literal, Optional
 
@@ -145,45 +144,22 @@ class Args:
     """set from the env: `classic` (discrete actions) or `mujoco` (continuous actions)"""
 
 
-def resolve_args(args: Args) -> Args:
-    """Every `None` default filled from the base and the env's family and every shared flag checked
-    (fwvpo_utils.flags), then this script's own flags."""
-    args = flags.resolve_args(args, SCRIPT)
-    return args
-
-
-# ----------------------------------------------------------------------------------------------
-# Environments: observation noise (Section 5.3) and the paper's variants (Section 5.4)
-# ----------------------------------------------------------------------------------------------
-
-
-def make_env(
-    env_id,
-    idx,
-    capture_video,
-    run_name,
-    gamma,
-    noise_var,
-    seed,
-    variant=None,
-    train=True,
-    norm_reward=False,
-    clip_action=False,
-):
+# Environments -------------------------------------------------------------------------------------
+def make_env(args: Args, idx: int, run_name: str, noise_var, seed: int, variant=None, train=True):
     def thunk():
-        if capture_video and idx == 0:
-            env = make_base_env(env_id, variant, render_mode="rgb_array")
+        if args.capture_video and train and idx == 0:
+            env = make_base_env(args.env_id, variant, render_mode="rgb_array")
             env = gym.wrappers.RecordVideo(env, f"videos/{run_name}")
         else:
-            env = make_base_env(env_id, variant)
+            env = make_base_env(args.env_id, variant)
         env = FiniteObservations(env)
         if noise_var is not None:
             env = GaussianObsNoise(env, noise_var, seed)
         env = gym.wrappers.RecordEpisodeStatistics(env)
-        if clip_action:
+        if args.clip_action:
             env = gym.wrappers.ClipAction(env)
-        if norm_reward and train:
-            env = gym.wrappers.NormalizeReward(env, gamma=gamma)
+        if args.norm_reward and train:
+            env = gym.wrappers.NormalizeReward(env, gamma=args.gamma)
             env = gym.wrappers.TransformReward(env, lambda reward: np.clip(reward, -10, 10))
         env.action_space.seed(seed)
         return env
@@ -192,32 +168,12 @@ def make_env(
 
 
 def make_vec_env(args: Args, run_name: str, seed: int, num_envs: int, variant=None, train=True):
-    obs_dim = gym.make(args.env_id).observation_space.shape[0]
-    noise_var = obs_noise_variances(args, obs_dim)
-    return gym.vector.SyncVectorEnv(
-        [
-            make_env(
-                args.env_id,
-                i,
-                args.capture_video and train,
-                run_name,
-                args.gamma,
-                noise_var,
-                seed + i,
-                variant,
-                train,
-                bool(args.norm_reward),
-                bool(args.clip_action),
-            )
-            for i in range(num_envs)
-        ],
-        autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
-    )
+    noise_var = obs_noise_variances(args, gym.make(args.env_id).observation_space.shape[0])
+    envs = [make_env(args, i, run_name, noise_var, seed + i, variant, train) for i in range(num_envs)]
+    return gym.vector.SyncVectorEnv(envs, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
 
 
-# ----------------------------------------------------------------------------------------------
-# Networks
-# ----------------------------------------------------------------------------------------------
+# Networks -----------------------------------------------------------------------------------------
 def layer_init(layer, std=np.sqrt(2), bias_const=0.0, orthogonal=True):
     """CleanRL's orthogonal initialisation; `orthogonal` off keeps PyTorch's default, as Barhate's code does."""
     if orthogonal:
@@ -371,9 +327,7 @@ class Agent(nn.Module):
         return action, dist.log_prob(action), dist.entropy(), self.critic(x)
 
 
-# ----------------------------------------------------------------------------------------------
-# Algorithm
-# ----------------------------------------------------------------------------------------------
+# Algorithm ----------------------------------------------------------------------------------------
 def action_std_at(global_step: int) -> float:
     """Barhate's fixed action std at a step: 0.6, lowered by 0.05 every 250k steps, down to 0.1."""
     return max(0.1, round(0.6 - 0.05 * (global_step // 250_000), 4))
@@ -442,9 +396,7 @@ def ppo_loss(agent, obs, actions, logprobs, advantages, returns, values, args):
     return loss, terms, dict(old_approx_kl=old_approx_kl, approx_kl=approx_kl, clipfrac=clipfrac)
 
 
-# ----------------------------------------------------------------------------------------------
-# Saving, loading, evaluation
-# ----------------------------------------------------------------------------------------------
+# Flags, models, evaluation ------------------------------------------------------------------------
 def model_head(a: dict) -> dict:
     """The Agent's base-dependent construction arguments from a model's (or this run's) args."""
     return dict(
@@ -452,6 +404,13 @@ def model_head(a: dict) -> dict:
         tanh_mean=bool(a["tanh_mean"]),
         fixed_action_std=bool(a["fixed_action_std"]),
     )
+
+
+def resolve_args(args: Args) -> Args:
+    """Every `None` default filled from the base and the env's family and every shared flag checked
+    (fwvpo_utils.flags), then this script's own flags."""
+    args = flags.resolve_args(args, SCRIPT)
+    return args
 
 
 def make_agent(obs_dim: int, action_space, a: dict) -> Agent:
@@ -475,11 +434,7 @@ def evaluate(agent: Agent, args: Args, episodes: int, device, variant: Optional[
     return np.array(returns[:episodes])
 
 
-# ----------------------------------------------------------------------------------------------
-# Main
-# ----------------------------------------------------------------------------------------------
-
-
+# Main ---------------------------------------------------------------------------------------------
 def main(args: Args):
     run = start_run(args, Args, SCRIPT, resolve_args, make_agent)
     args, device, resumed = run.args, run.device, run.resumed
@@ -529,8 +484,7 @@ def main(args: Args):
             restore_rng_state(resumed["rng"])
         print(f"resumed at step {global_step}, iteration {first_iteration} of {num_iterations}")
     writer = run.open_log()
-    start_time = last_print = time.time()
-    start_step = last_print_step = global_step
+    run.start_clock(global_step)
     try:
         for iteration in range(first_iteration, num_iterations + 1):
             if args.anneal_lr:
@@ -622,7 +576,6 @@ def main(args: Args):
             var_y = np.var(y_true)
             explained_var = np.nan if var_y == 0 else 1 - np.var(y_true - y_pred) / var_y
 
-            sps = int((global_step - start_step) / (time.time() - start_time))
             writer.add_scalar("charts/learning_rate_actor", optimizer.param_groups[0]["lr"], global_step)
             writer.add_scalar("charts/learning_rate_critic", optimizer.param_groups[1]["lr"], global_step)
             if args.fixed_action_std:
@@ -633,18 +586,8 @@ def main(args: Args):
             writer.add_scalar("losses/approx_kl", stats["approx_kl"].item(), global_step)
             writer.add_scalar("losses/clipfrac", np.mean(clipfracs), global_step)
             writer.add_scalar("losses/explained_variance", explained_var, global_step)
-            writer.add_scalar("charts/SPS", sps, global_step)
-            if time.time() - last_print > 10 or iteration == num_iterations:
-                # the ETA from the speed since the last line, which tracks a change in the machine's load
-                recent_sps = (global_step - last_print_step) / max(time.time() - last_print, 1e-9)
-                last_print, last_print_step = time.time(), global_step
-                eta = (args.total_timesteps - global_step) / max(recent_sps, 1)
-                recent = f"{np.mean(recent_returns):.1f}" if recent_returns else "n/a"
-                print(
-                    f"step {global_step}/{args.total_timesteps} ({100 * global_step / args.total_timesteps:.0f}%) "
-                    f"| SPS {recent_sps:.0f} | return (last 20) {recent} | ETA {eta / 60:.1f} min",
-                    flush=True,
-                )
+            writer.add_scalar("charts/SPS", run.sps(global_step), global_step)
+            run.progress(global_step, iteration == num_iterations, recent_returns)
             # Everything --resume needs to go on from here bit for bit.
             run.iteration_done(
                 iteration,

@@ -129,6 +129,29 @@ class Run:
     written_step: Optional[int] = None
     writer: Optional[SummaryWriter] = None
 
+    def start_clock(self, global_step: int):
+        self.clock = dict(start=time.time(), start_step=global_step, last=time.time(), last_step=global_step)
+
+    def sps(self, global_step: int) -> int:
+        """Steps per second since this process started training."""
+        return int((global_step - self.clock["start_step"]) / (time.time() - self.clock["start"]))
+
+    def progress(self, global_step: int, last_iteration: bool, recent_returns: list):
+        """A progress line every 10 s and at the end, with the ETA from the speed since the previous line,
+        which tracks a change in the machine's load."""
+        now, clock, total = time.time(), self.clock, self.args.total_timesteps
+        if now - clock["last"] <= 10 and not last_iteration:
+            return
+        recent_sps = (global_step - clock["last_step"]) / max(now - clock["last"], 1e-9)
+        clock["last"], clock["last_step"] = now, global_step
+        eta = (total - global_step) / max(recent_sps, 1)
+        recent = f"{np.mean(recent_returns):.1f}" if recent_returns else "n/a"
+        print(
+            f"step {global_step}/{total} ({100 * global_step / total:.0f}%) "
+            f"| SPS {recent_sps:.0f} | return (last 20) {recent} | ETA {eta / 60:.1f} min",
+            flush=True,
+        )
+
     def open_log(self) -> SummaryWriter:
         """The run's tensorboard log (and Weights and Biases run), opened once a resumed run's state is put
         back: a checkpoint that does not fit leaves nothing written."""
