@@ -333,20 +333,18 @@ def execute(
 
 
 _PR_SET_PDEATHSIG = 1
-_LIBC = None
 
 
 def die_with_parent() -> Optional[Callable]:
     """A preexec_fn that has the kernel send the child SIGTERM when the thread that starts it dies, so
     that a driver killed with SIGKILL leaves no training behind; None where the kernel cannot (not Linux)."""
-    global _LIBC
     if not sys.platform.startswith("linux"):
         return None
-    if _LIBC is None:  # loaded before the fork: the child only calls it
-        import ctypes
+    import ctypes
 
-        _LIBC = ctypes.CDLL(None, use_errno=True)
-    libc, parent = _LIBC, os.getpid()
+    # loaded here, before the fork, so the child only calls it; and not kept in a module global, which
+    # would stop this module from being pickled by value for Ray's workers
+    libc, parent = ctypes.CDLL(None, use_errno=True), os.getpid()
 
     def preexec():
         libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
@@ -586,21 +584,19 @@ def _ray_task(spec: dict) -> dict:
         shutil.rmtree(work_dir, ignore_errors=True)
 
 
-def run_ray(
-    todo: List[Run], results_dir: str, address: str, progress_every: float = 30.0, local_cpus: int = 1
-) -> Tuple[int, List[str]]:
-    """Each run a Ray task of one CPU; `address` a cluster's (or `auto`), or `local` for an instance
-    started here with `local_cpus` CPUs. The code travels as the job's working_dir, so the
-    workers need the same Python packages but no shared filesystem."""
+def ray_start(address: str, code_root: str, local_cpus: int, task_module):
+    """Ray started for this project's tasks: `address` a cluster's (or `auto`), or `local` for an instance
+    started here with `local_cpus` CPUs. The code under `code_root` travels as the job's working_dir and
+    `task_module` (whose functions are the tasks) goes by value, so the workers import nothing of
+    benchmark/ and need no shared filesystem."""
     import ray
     import ray.cloudpickle
 
-    # The task's code goes by value: the workers import nothing of benchmark/.
-    ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    ray.cloudpickle.register_pickle_by_value(task_module)
     runtime_env = {
-        "working_dir": ROOT,
+        "working_dir": code_root,
         "excludes": ["runs/", ".venv/", ".git/", "benchmark/results/", "videos/", "*.model", "__pycache__/"],
-        "env_vars": {"OMP_NUM_THREADS": "1", "FWVPO_GIT_COMMIT": git_commit(ROOT) or ""},
+        "env_vars": {"OMP_NUM_THREADS": "1", "FWVPO_GIT_COMMIT": git_commit(code_root) or ""},
     }
     if address == "local":
         # A new instance on this machine, whatever RAY_ADDRESS or a running cluster say. Ray binds
@@ -615,6 +611,17 @@ def run_ray(
         )
     else:
         ray.init(address=ray_address(address), runtime_env=runtime_env, log_to_driver=False)
+
+
+def run_ray(
+    todo: List[Run], results_dir: str, address: str, progress_every: float = 30.0, local_cpus: int = 1
+) -> Tuple[int, List[str]]:
+    """Each run a Ray task of one CPU; `address` a cluster's (or `auto`), or `local` for an instance
+    started here with `local_cpus` CPUs. The code travels as the job's working_dir, so the
+    workers need the same Python packages but no shared filesystem."""
+    import ray
+
+    ray_start(address, ROOT, local_cpus, sys.modules[__name__])
     try:
         task = ray.remote(num_cpus=1, max_retries=2)(_ray_task)  # a lost worker: the run again
         cpus = int(ray.cluster_resources().get("CPU", 1))

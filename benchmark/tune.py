@@ -309,25 +309,8 @@ class RayRun:
 def ray_init(address: str, code_root: str, local_cpus: int = 1):
     """As runner.run_ray starts Ray: the code travels as the job's working_dir."""
     import ray
-    import ray.cloudpickle
 
-    ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])  # the task's code; it imports runner there
-    runtime_env = {
-        "working_dir": code_root,
-        "excludes": ["runs/", ".venv/", ".git/", "benchmark/results/", "videos/", "*.model", "__pycache__/"],
-        "env_vars": {"OMP_NUM_THREADS": "1", "FWVPO_GIT_COMMIT": runner.git_commit(code_root) or ""},
-    }
-    if address == "local":
-        ray.init(
-            address="local",
-            num_cpus=local_cpus,
-            include_dashboard=False,
-            runtime_env=runtime_env,
-            log_to_driver=False,
-            configure_logging=False,
-        )
-    else:
-        ray.init(address=runner.ray_address(address), runtime_env=runtime_env, log_to_driver=False)
+    runner.ray_start(address, code_root, local_cpus, sys.modules[__name__])  # the task's code; it imports runner there
     return ray.remote(num_cpus=1, max_retries=0)(_ray_seed_task)
 
 
