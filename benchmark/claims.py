@@ -21,9 +21,13 @@ evaluation (mean over its episodes, per seed). Each statistic reads the curve up
 comparison's horizon: the step its sentence speaks of, else the paper's steps. A budget whose runs
 stop before it computes the statistic on what it has but does not decide the comparison ("not
 tested at the paper's horizon").
+
+A regularised arm is its `default` variant (the values set before any tuning) and, once its tuning
+study (benchmark/tune.py) is finished, also its `tuned` variant beside it, on which the comparisons
+are decided (`with_tuned`).
 """
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Dict, Optional, Tuple
 
 CLASSIC = ("CartPole-v1", "Acrobot-v1")
@@ -36,12 +40,14 @@ def family(env_id: str) -> str:
 
 @dataclass(frozen=True)
 class Arm:
-    """One line of a figure: a script (per env family) and its flags."""
+    """One line of a figure: a script (per env family) and its flags. tunes: the label of the arm
+    whose tuning study (benchmark/tune.py) gives this one its `tuned` variant, None if none does."""
 
     label: str
     script: Dict[str, str]  # family -> script
     flags: Tuple[str, ...] = ()
     base_flag: bool = True  # whether the script takes --base
+    tunes: Optional[str] = None
 
     @property
     def slug(self) -> str:
@@ -51,23 +57,23 @@ class Arm:
         return self.script[family(env_id)]
 
 
-def _arm(label, script, *flags):
-    return Arm(label, {"classic": script, "mujoco": script}, tuple(flags))
+def _arm(label, script, *flags, tunes=None):
+    return Arm(label, {"classic": script, "mujoco": script}, tuple(flags), tunes=tunes)
 
 
 PPO = _arm("PPO", "ppo.py")
-BNN_PPO = _arm("BNN-PPO", "bnn_kl_ppo.py", "--divergence", "none")
-BNN_KL = _arm("BNN-KL-PPO", "bnn_kl_ppo.py", "--divergence", "kl")
-BNN_W = _arm("BNN-W-PPO", "bnn_kl_ppo.py", "--divergence", "w2")
-FBNN_KL = _arm("fBNN-KL-PPO", "fbnn_kl_ppo.py")
+BNN_PPO = _arm("BNN-PPO", "bnn_kl_ppo.py", "--divergence", "none", tunes="BNN-PPO")
+BNN_KL = _arm("BNN-KL-PPO", "bnn_kl_ppo.py", "--divergence", "kl", tunes="BNN-KL-PPO")
+BNN_W = _arm("BNN-W-PPO", "bnn_kl_ppo.py", "--divergence", "w2", tunes="BNN-W-PPO")
+FBNN_KL = _arm("fBNN-KL-PPO", "fbnn_kl_ppo.py", tunes="fBNN-KL-PPO")
 FWVPO_SCRIPTS = {"classic": "fwvpo_ppo.py", "mujoco": "fwvpo_continuous.py"}
 
 
-def fwvpo(label="FWVPO", *flags):
-    return Arm(label, FWVPO_SCRIPTS, tuple(flags))
+def fwvpo(label="FWVPO", *flags, tunes=None):
+    return Arm(label, FWVPO_SCRIPTS, tuple(flags), tunes=tunes)
 
 
-FWVPO = fwvpo()
+FWVPO = fwvpo(tunes="FWVPO")
 GMM_TOY = Arm("KL and W1 from two starts", {"classic": "gmm_toy.py", "mujoco": "gmm_toy.py"}, (), base_flag=False)
 
 
@@ -272,7 +278,7 @@ def _sens_tests():
     return tuple(tests)
 
 
-CLAIMS: Dict[str, Claim] = {
+DEFAULT_CLAIMS: Dict[str, Claim] = {
     c.name: c
     for c in [
         Claim(
@@ -378,9 +384,9 @@ CLAIMS: Dict[str, Claim] = {
             ("CartPole-v1",),
             (
                 FWVPO,
-                fwvpo("no old posterior (alpha-old 0)", "--alpha-old", "0"),
-                fwvpo("no prior (alpha-prior 0)", "--alpha-prior", "0"),
-                fwvpo("no marginal (alpha-marginal 0)", "--alpha-marginal", "0"),
+                fwvpo("no old posterior (alpha-old 0)", "--alpha-old", "0", tunes="FWVPO"),
+                fwvpo("no prior (alpha-prior 0)", "--alpha-prior", "0", tunes="FWVPO"),
+                fwvpo("no marginal (alpha-marginal 0)", "--alpha-marginal", "0", tunes="FWVPO"),
             ),
             (),
             (
@@ -412,6 +418,84 @@ CLAIMS: Dict[str, Claim] = {
         ),
     ]
 }
+
+# The `tuned` variants (issue 26). An arm whose `tunes` names a regularised arm keeps today's values
+# as its `default` variant and, once that arm's tuning study is finished, gets a second arm beside
+# it, the same flags with the study's choice after the arm's own and before its ablation (the last
+# flag given wins: "no prior (alpha-prior 0) (tuned)" is the tuned FWVPO without its prior term).
+# Every comparison naming such an arm is then made twice: on `tuned`, which decides, and on
+# `default`, reported only. The study is the local budget's on the claim's family: CartPole-v1 for
+# classic control, Hopper-v4 for MuJoCo, under base paper (also read for base cleanrl's runs).
+# fig9 is FWVPO's sensitivity to its other flags, at the values the rest of the paper uses: it
+# stays on `default`.
+TUNED = " (tuned)"
+UNTUNED = ("fig9",)
+TUNED_ARMS = ("BNN-PPO", "BNN-KL-PPO", "BNN-W-PPO", "fBNN-KL-PPO", "FWVPO")
+TUNING_ENV = {"classic": "CartPole-v1", "mujoco": "Hopper-v4"}
+_BASE_ARMS = {a.label: a for a in (BNN_PPO, BNN_KL, BNN_W, FBNN_KL, FWVPO)}
+
+
+def tuning_env(claim: Claim) -> str:
+    return TUNING_ENV[family(claim.envs[0])]
+
+
+def tune_command(arm_label: str, env_id: str) -> str:
+    env = "" if env_id == "CartPole-v1" else f" --env-id {env_id}"
+    return f"python benchmark/tune.py {arm_label}{env} --budget local"
+
+
+def tuned_arm(arm: Arm, flags: Tuple[str, ...]) -> Arm:
+    base = _BASE_ARMS[arm.tunes]
+    assert arm.flags[: len(base.flags)] == base.flags, arm.label
+    own = arm.flags[len(base.flags) :]
+    return Arm(arm.label + TUNED, arm.script, (*base.flags, *flags, *own), arm.base_flag, arm.tunes)
+
+
+def with_tuned(claim: Claim, tune_dir: Optional[str] = None) -> Claim:
+    """The claim with a `tuned` arm beside each arm whose study is finished, and its comparisons
+    decided on them; the claim itself where none is."""
+    import tune
+
+    if claim.kind == "toy" or claim.name in UNTUNED:
+        return claim
+    env_id = tuning_env(claim)
+    found = {}
+    for a in claim.arms:
+        if a.tunes and (flags := tune.tuned_flags(a.tunes, env_id, results_dir=tune_dir or tune.TUNE_DIR)):
+            found[a.label] = tuned_arm(a, flags)
+    if not found:
+        return claim
+    arms = tuple(x for a in claim.arms for x in (a, *((found[a.label],) if a.label in found else ())))
+    tests = []
+    for t in claim.tests:
+        if t.x in found or t.y in found:
+            x, y = (found[t.x].label if t.x in found else t.x), (found[t.y].label if t.y in found else t.y)
+            tests += [replace(t, decides=False), replace(t, x=x, y=y)]
+        else:
+            tests.append(t)
+    panels = tuple(
+        replace(p, arms=tuple(x for a in p.arms for x in (a, *((found[a].label,) if a in found else ()))))
+        for p in claim.panels
+    )
+    return replace(claim, arms=arms, tests=tuple(tests), panels=panels)
+
+
+def claims_tuned_by(arm_label: str, env_id: str) -> Tuple[str, ...]:
+    """The claims whose `tuned` variants that study would give."""
+    return tuple(
+        c.name
+        for c in DEFAULT_CLAIMS.values()
+        if c.kind != "toy" and c.name not in UNTUNED and tuning_env(c) == env_id and any(a.tunes == arm_label for a in c.arms)
+    )
+
+
+def build_claims(tune_dir: Optional[str] = None) -> Dict[str, Claim]:
+    """The claims, with the `tuned` variants of the studies finished under tune_dir (default
+    benchmark/results/tune)."""
+    return {name: with_tuned(c, tune_dir) for name, c in DEFAULT_CLAIMS.items()}
+
+
+CLAIMS: Dict[str, Claim] = build_claims()
 
 SMOKE_TRAIN = ("--num-steps", "128", "--update-epochs", "2", "--eval-episodes", "1")
 

@@ -32,7 +32,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import runner  # noqa: E402
-from claims import BUDGETS, CLAIMS, envs_of  # noqa: E402
+from claims import BUDGETS, CLAIMS, NOISE, TUNED, envs_of  # noqa: E402
 from runner import RESULTS, ROOT, load, runs_of  # noqa: E402
 
 MIN_SEEDS = 3  # seeds each arm needs before a comparison can hold or fail
@@ -410,7 +410,7 @@ def grid(analyses, budget, base):
         "| algorithm | " + " | ".join(f"{env} {condition}" for env, condition, _ in columns) + " |",
         "|---|" + "---|" * len(columns),
     ]
-    for arm in GRID_ARMS:
+    for arm in (label for a in GRID_ARMS for label in (a, a + TUNED)):
         cells = []
         for env, _, a in columns:
             x = a["cells"].get((env, arm))
@@ -630,6 +630,91 @@ def windows_table(a):
     return ["", *lines]
 
 
+def tuning_lines(tune_dir=None):
+    """Each tuning study the claims read: finished (its choice) or not (the command that makes it)."""
+    import tune
+    from claims import TUNED_ARMS, TUNING_ENV, UNTUNED, claims_tuned_by, tune_command
+
+    tune_dir = tune_dir or tune.TUNE_DIR
+    lines = [
+        "## Tuned and default values",
+        "",
+        "The `tuned` variant of an arm is the best finished trial of its tuning study at the local budget, base paper "
+        "(`benchmark/tune.py`: the mean return over the whole run on seeds 101–103, which no verdict uses), once the "
+        "study holds all its trials: the CartPole-v1 study for the classic-control claims, the Hopper-v4 one for the "
+        "MuJoCo claims; fig8's ablations are the tuned FWVPO's, "
+        f"{', '.join(UNTUNED)} stays on `default`. Under base cleanrl the same values are used.",
+        "",
+        "| arm | study | claims | state | tuned values | command |",
+        "|---|---|---|---|---|---|",
+    ]
+    for env_id in TUNING_ENV.values():
+        for label in TUNED_ARMS:
+            users = claims_tuned_by(label, env_id)
+            if not users:
+                continue
+            path = tune.study_paths(tune_dir, "local", "paper", env_id, tune.tune_arm(label, env_id).slug)[1]
+            summary = json.load(open(path)) if os.path.isfile(path) else None
+            flags = tune.tuned_flags(label, env_id, results_dir=tune_dir)
+            if flags:
+                best, default = summary["best"], summary.get("default") or {}
+                was = f"{default['score']:.1f}" if default.get("score") is not None else default.get("state", "–")
+                state = (
+                    f"tuned: trial {best['number']} of {summary['trials_stored']}, score {best['score']:.1f} "
+                    f"(`default`'s trial: {was})"
+                )
+                values = f"`{' '.join(flags)}`"
+            else:
+                held = (
+                    f"{summary['trials_stored']} of {summary['trials_target']} trials stored" if summary else "no study stored"
+                )
+                state, values = f"not tuned yet ({held})", "–"
+            lines.append(f"| {label} | {env_id} | {', '.join(users)} | {state} | {values} | `{tune_command(label, env_id)}` |")
+    return lines
+
+
+def direct_search_lines(a, results_dir):
+    """Beside a noisy claim's envs: the best return of a memoryless policy found by
+    benchmark/direct_search.py on the same noisy env, or the command that finds it."""
+    import direct_search
+
+    claim = a["claim"]
+    if not set(NOISE) <= set(claim.flags):
+        return []
+    envs = [e for e in envs_of(claim, a["budget"]) if any(k[0] == e for k in a["cells"])]
+    if not envs:
+        return []
+    lines = [
+        "",
+        "What a memoryless policy reaches on the same noisy env: the best return found by a direct search over "
+        "linear and one-hidden-layer (8 tanh) policies acting on the one observation they see "
+        "(`benchmark/direct_search.py`, a cross-entropy method; the mean of its evaluation episodes, on seeds no "
+        "training run uses, ± its standard error). The arms' scores are their last training episodes' mean.",
+        "",
+    ]
+    for env in envs:
+        path = direct_search.result_path(env, True, os.path.join(results_dir, "direct_search"))
+        arms = ", ".join(
+            f"{arm} {np.mean(x):.1f}"
+            for (e, arm), x in a["cells"].items()
+            if e == env and arm in ("PPO", "FWVPO", "FWVPO" + TUNED)
+        )
+        if not os.path.isfile(path):
+            lines.append(f"- {env}: not searched yet (`python benchmark/direct_search.py {env}`); {arms}.")
+            continue
+        with open(path) as f:
+            r = json.load(f)
+        kinds = ", ".join(
+            f"{k} {v['eval_mean']:.1f} ± {v['eval_se']:.1f} ({v['parameters']} parameters)" for k, v in r["kinds"].items()
+        )
+        lines.append(
+            f"- {env}: best {r['best']['eval_mean']:.1f} ± {r['best']['eval_se']:.1f} ({r['best']['kind']}) over "
+            f"{r['settings']['eval_episodes']} episodes ({kinds}; a random policy {r['random_policy']['mean']:.1f}; "
+            f"`{r['command']}`); {arms}."
+        )
+    return lines
+
+
 def report(path, analyses, results_dir):
     here = os.path.dirname(os.path.abspath(path))
     chosen = decided(analyses)
@@ -649,6 +734,12 @@ def report(path, analyses, results_dir):
         f"before it, it is {NOT_TESTED}, whatever its interval. A claim holds when all its deciding comparisons "
         "hold, each decided at the longest budget that holds runs for it.",
         "",
+        "Each regularised arm (BNN-PPO for its `--learning-rate-sigma`, BNN-KL-PPO, BNN-W-PPO, fBNN-KL-PPO, FWVPO) "
+        "has two variants: `default`, the values set before any tuning (the arm's plain label), and `tuned`, the "
+        'choice of its finished tuning study (`benchmark/tune.py`, labelled "… (tuned)"), shown side by side. '
+        "Where `tuned` exists the verdicts rest on it and the comparisons on `default` are reported only; where it "
+        'does not they rest on `default` (each study\'s state and command: "Tuned and default values").',
+        "",
     ]
     budgets = [b for b in BUDGETS if any(a["budget"].name == b for a in analyses)]
     for b in budgets:
@@ -665,6 +756,7 @@ def report(path, analyses, results_dir):
         ]
         if missing:
             lines += ["", f"Not run at budget `{b}`: " + "; ".join(missing) + "."]
+    lines += ["", *tuning_lines()]
     lines += ["", "## Each comparison where it is decided", "", *comparisons_table(chosen)]
     lines += ["", "## What is stored and what is left"]
     for b in budgets:
@@ -711,6 +803,7 @@ def report(path, analyses, results_dir):
                 for r in a["rows"]
             ]
             lines += windows_table(a)
+            lines += direct_search_lines(a, results_dir)
         else:
             lines += [
                 "| env | arm | variant | seeds | mean [95 % CI] | IQM [95 % CI] | sample std |",

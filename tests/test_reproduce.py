@@ -20,6 +20,9 @@ import reproduce  # noqa: E402
 import stats  # noqa: E402
 
 CLAIMS = ["fig1", "fig6"]
+# fig6 holds a third arm once FWVPO's tuning study is finished (claims.py's `tuned` variants)
+FIG6_RUNS = len(reproduce.runs_of(reproduce.CLAIMS["fig6"], reproduce.BUDGETS["smoke"], ["paper"]))
+RUNS = 1 + FIG6_RUNS
 
 
 def _stored(results):
@@ -47,7 +50,10 @@ def _check_written(results, n_runs):
     assert "budget `smoke`" in report
     # what was not run is named, with its command: fig5 under both bases, fig6 under the other
     assert "Not run at budget `smoke`: fig5 under base paper (" in report
-    assert "fig6 under base cleanrl (2 runs: `python benchmark/reproduce.py fig6 --budget smoke --base cleanrl`)" in report
+    assert (
+        f"fig6 under base cleanrl ({FIG6_RUNS} runs: `python benchmark/reproduce.py fig6 --budget smoke --base cleanrl`)"
+        in report
+    )
     assert "P(FWVPO > PPO) on final = " in report  # the probability of improvement and its interval
     assert "| CartPole-v1 | FWVPO | 1 |" in report  # its IQM row
     assert "| algorithm | CartPole-v1 noise |" in report and "| FWVPO | " in report  # the results grid
@@ -100,10 +106,10 @@ def local_run(tmp_path_factory):
 
 def test_smoke_local_then_nothing_new(local_run):
     results, out = local_run
-    assert "3 runs, 0 stored, 3 to run" in out and "ran 3 runs" in out
-    stored = _check_written(results, 3)
+    assert f"{RUNS} runs, 0 stored, {RUNS} to run" in out and f"ran {RUNS} runs" in out
+    stored = _check_written(results, RUNS)
     out = _main(results)
-    assert "3 runs, 3 stored, 0 to run" in out and "ran 0 runs" in out
+    assert f"{RUNS} runs, {RUNS} stored, 0 to run" in out and "ran 0 runs" in out
     assert _stored(results) == stored  # no result rewritten
 
 
@@ -139,7 +145,7 @@ def test_a_run_stopped_before_its_result_was_stored_goes_on_from_its_checkpoint(
     (run_dir,) = glob.glob(os.path.join(ROOT, "runs", f"{spec['env_id']}__{exp}__1__*"))
     try:
         out = _main(results)
-        assert "3 runs, 2 stored, 1 to run" in out and "ran 1 runs" in out
+        assert f"{RUNS} runs, {RUNS - 1} stored, 1 to run" in out and "ran 1 runs" in out
         with open(path) as f:
             assert json.load(f)["run_dir"] == os.path.relpath(run_dir, ROOT)  # the same folder, not a new one
         log = os.path.join(ROOT, "runs", "reproduce_logs", "fig6", "smoke", os.path.basename(path)[:-5] + ".log")
@@ -197,8 +203,8 @@ def test_smoke_ray_runs_what_is_missing(local_run, tmp_path):
         env=dict(os.environ, OMP_NUM_THREADS="1", RAY_ADDRESS=""),
     )
     assert proc.returncode == 0, proc.stdout + proc.stderr
-    assert "3 runs, 1 stored, 2 to run" in proc.stdout and "ran 2 runs" in proc.stdout
-    stored = _check_written(results, 3)
+    assert f"{RUNS} runs, {RUNS - 2} stored, 2 to run" in proc.stdout and "ran 2 runs" in proc.stdout
+    stored = _check_written(results, RUNS)
     for p in missing:  # made in a worker's temporary folder, gone now: only the returned result is here
         with open(p) as f:
             assert not os.path.exists(os.path.join(ROOT, json.load(f)["run_dir"]))
