@@ -107,9 +107,9 @@ COMMAND_LINE_FLAGS: Optional[set] = None
 
 
 def given_flags(args, Args) -> dict:
-    defaults = Args()
     if COMMAND_LINE_FLAGS is not None:
         return {f.name: getattr(args, f.name) for f in fields(args) if f.name in COMMAND_LINE_FLAGS}
+    defaults = Args()
     return {k: v for k, v in asdict(args).items() if v != getattr(defaults, k)}
 
 
