@@ -30,10 +30,9 @@ import tyro
 from torch.distributions.normal import Normal
 
 from fwvpo_utils import flags
-from fwvpo_utils.checkpoints import env_state, restore_env_state, restore_rng_state, rng_state
 from fwvpo_utils.envs import FiniteObservations, GaussianObsNoise, make_base_env
 from fwvpo_utils.flags import obs_noise_variances
-from fwvpo_utils.runs import check_stop, cli, evaluate_all, start_run
+from fwvpo_utils.runs import check_stop, cli, start_run
 
 SCRIPT = "fwvpo_continuous"
 # The env family this script trains (continuous actions); the other one has its own script.
@@ -630,6 +629,12 @@ class StatePool:
         self.states[slot[keep]] = rest[keep]
         self.seen += len(states)
 
+    def state_dict(self):
+        return self.states, self.size, self.seen
+
+    def load_state_dict(self, state):
+        self.states, self.size, self.seen = state
+
     def sample(self, k: int) -> torch.Tensor:
         """k distinct states of the pool, uniformly."""
         return self.states[torch.randperm(self.size, device=self.states.device)[:k]]
@@ -939,11 +944,9 @@ def evaluate(agent: Agent, args: Args, episodes: int, device, variant: Optional[
 # Main ---------------------------------------------------------------------------------------------
 def main(args: Args):
     run = start_run(args, Args, SCRIPT, resolve_args, make_agent)
-    args, device, resumed = run.args, run.device, run.resumed
-    if run.loaded is not None:
-        evaluate_all(run.loaded, args, run.open_log(), run.dir, device, 0, evaluate)
-        run.close_logs()
-        return run.loaded
+    args, device = run.args, run.device
+    if run.loaded is not None:  # --load-model: evaluate, do not train
+        return run.evaluate_loaded(evaluate)
 
     envs = make_vec_env(args, run.name, args.seed, args.num_envs)
     obs_dim = envs.single_observation_space.shape[0]
@@ -964,10 +967,10 @@ def main(args: Args):
     # FWVPO's state across iterations: the pool, the warm-started critics, and a copy for q_old.
     names = active_critics(args)
     regularised = bool(names) or args.entropy_hinge_coef > 0
-    critics = critic_optimizer = old_actor = None
+    critics = critic_optimizer = old_actor = pool = None
     if regularised:
         pool = StatePool(args.pool_capacity, obs_dim, device)
-        if resumed is None:  # a resumed run's pool is in its checkpoint
+        if run.resumed is None:  # a resumed run's pool is in its checkpoint
             print(f"collecting the measurement pool: {args.pool_size} states of a random policy (appendix G.1)")
             pool.add(random_policy_states(args, args.pool_size, args.seed + 30_000).to(device))
     if names:
@@ -990,26 +993,12 @@ def main(args: Args):
     final_values = torch.zeros((T, E), device=device)
     values = torch.zeros((T, E), device=device)
 
-    global_step, first_iteration = 0, 1
-    recent_returns = []
+    # What a checkpoint holds of the run, by key; --resume puts it back.
+    state = dict(agent=agent, optimizer=optimizer, critics=critics, critic_optimizer=critic_optimizer, pool=pool)
     next_obs_raw, _ = envs.reset(seed=args.seed)
     next_obs_raw = torch.tensor(next_obs_raw, device=device)
-    if resumed is not None:
-        with run.restoring():
-            agent.load_state_dict(resumed["agent"])
-            optimizer.load_state_dict(resumed["optimizer"])
-            restore_env_state(envs, resumed["envs"])
-            next_obs_raw, recent_returns = resumed["next_obs_raw"], resumed["recent_returns"]
-            global_step, first_iteration = resumed["global_step"], resumed["iteration"] + 1
-            if critics is not None:
-                critics.load_state_dict(resumed["critics"])
-                critic_optimizer.load_state_dict(resumed["critic_optimizer"])
-            if regularised:
-                pool.states, pool.size, pool.seen = resumed["pool"]
-            restore_rng_state(resumed["rng"])
-        print(f"resumed at step {global_step}, iteration {first_iteration} of {num_iterations}")
-    writer = run.open_log()
-    run.start_clock(global_step)
+    global_step, first_iteration, next_obs_raw, recent_returns = run.begin(state, envs, next_obs_raw)
+    writer = run.writer
     try:
         for iteration in range(first_iteration, num_iterations + 1):
             if args.anneal_lr:
@@ -1150,25 +1139,7 @@ def main(args: Args):
                 # a spread needs two draws, whatever --num-function-samples is
                 spread = function_spread(agent, b_obs, max(2, args.num_function_samples))
                 writer.add_scalar("charts/function_spread", spread, global_step)
-            run.progress(global_step, iteration == num_iterations, recent_returns)
-            # Everything --resume needs to go on from here bit for bit.
-            run.iteration_done(
-                iteration,
-                num_iterations,
-                dict(
-                    iteration=iteration,
-                    global_step=global_step,
-                    agent=agent.state_dict(),
-                    optimizer=optimizer.state_dict(),
-                    envs=env_state(envs),
-                    next_obs_raw=next_obs_raw,
-                    recent_returns=recent_returns,
-                    rng=rng_state(),
-                    critics=critics.state_dict() if critics is not None else None,
-                    critic_optimizer=critic_optimizer.state_dict() if critics is not None else None,
-                    pool=(pool.states, pool.size, pool.seen) if regularised else None,
-                ),
-            )
+            run.iteration_done(iteration, state, envs, global_step, next_obs_raw, recent_returns)
     except KeyboardInterrupt as stop:
         run.stopped(stop, agent, global_step, envs)
         raise

@@ -22,10 +22,9 @@ from torch.distributions.categorical import Categorical
 from torch.distributions.normal import Normal
 
 from fwvpo_utils import flags
-from fwvpo_utils.checkpoints import env_state, restore_env_state, restore_rng_state, rng_state
 from fwvpo_utils.envs import FiniteObservations, GaussianObsNoise, make_base_env
 from fwvpo_utils.flags import obs_noise_variances
-from fwvpo_utils.runs import check_stop, cli, evaluate_all, start_run
+from fwvpo_utils.runs import check_stop, cli, start_run
 
 SCRIPT = "ppo"
 
@@ -437,11 +436,9 @@ def evaluate(agent: Agent, args: Args, episodes: int, device, variant: Optional[
 # Main ---------------------------------------------------------------------------------------------
 def main(args: Args):
     run = start_run(args, Args, SCRIPT, resolve_args, make_agent)
-    args, device, resumed = run.args, run.device, run.resumed
-    if run.loaded is not None:
-        evaluate_all(run.loaded, args, run.open_log(), run.dir, device, 0, evaluate)
-        run.close_logs()
-        return run.loaded
+    args, device = run.args, run.device
+    if run.loaded is not None:  # --load-model: evaluate, do not train
+        return run.evaluate_loaded(evaluate)
 
     envs = make_vec_env(args, run.name, args.seed, args.num_envs)
     obs_dim = envs.single_observation_space.shape[0]
@@ -470,21 +467,12 @@ def main(args: Args):
     final_values = torch.zeros((T, E), device=device)
     values = torch.zeros((T, E), device=device)
 
-    global_step, first_iteration = 0, 1
-    recent_returns = []
+    # What a checkpoint holds of the run, by key; --resume puts it back.
+    state = dict(agent=agent, optimizer=optimizer)
     next_obs_raw, _ = envs.reset(seed=args.seed)
     next_obs_raw = torch.tensor(next_obs_raw, device=device)
-    if resumed is not None:
-        with run.restoring():
-            agent.load_state_dict(resumed["agent"])
-            optimizer.load_state_dict(resumed["optimizer"])
-            restore_env_state(envs, resumed["envs"])
-            next_obs_raw, recent_returns = resumed["next_obs_raw"], resumed["recent_returns"]
-            global_step, first_iteration = resumed["global_step"], resumed["iteration"] + 1
-            restore_rng_state(resumed["rng"])
-        print(f"resumed at step {global_step}, iteration {first_iteration} of {num_iterations}")
-    writer = run.open_log()
-    run.start_clock(global_step)
+    global_step, first_iteration, next_obs_raw, recent_returns = run.begin(state, envs, next_obs_raw)
+    writer = run.writer
     try:
         for iteration in range(first_iteration, num_iterations + 1):
             if args.anneal_lr:
@@ -587,22 +575,7 @@ def main(args: Args):
             writer.add_scalar("losses/clipfrac", np.mean(clipfracs), global_step)
             writer.add_scalar("losses/explained_variance", explained_var, global_step)
             writer.add_scalar("charts/SPS", run.sps(global_step), global_step)
-            run.progress(global_step, iteration == num_iterations, recent_returns)
-            # Everything --resume needs to go on from here bit for bit.
-            run.iteration_done(
-                iteration,
-                num_iterations,
-                dict(
-                    iteration=iteration,
-                    global_step=global_step,
-                    agent=agent.state_dict(),
-                    optimizer=optimizer.state_dict(),
-                    envs=env_state(envs),
-                    next_obs_raw=next_obs_raw,
-                    recent_returns=recent_returns,
-                    rng=rng_state(),
-                ),
-            )
+            run.iteration_done(iteration, state, envs, global_step, next_obs_raw, recent_returns)
     except KeyboardInterrupt as stop:
         run.stopped(stop, agent, global_step, envs)
         raise

@@ -24,7 +24,19 @@ import torch
 import tyro
 from torch.utils.tensorboard import SummaryWriter
 
-from fwvpo_utils.checkpoints import finite, last_good, load_model, read_checkpoint, save_checkpoint, save_model, write_json
+from fwvpo_utils.checkpoints import (
+    env_state,
+    finite,
+    last_good,
+    load_model,
+    read_checkpoint,
+    restore_env_state,
+    restore_rng_state,
+    rng_state,
+    save_checkpoint,
+    save_model,
+    write_json,
+)
 from fwvpo_utils.envs import VARIANTS
 from fwvpo_utils.flags import BASE_DEFAULTS, EVALUATION_FLAGS, env_family, newer_env_version
 
@@ -113,6 +125,11 @@ def given_flags(args, Args) -> dict:
     return {k: v for k, v in asdict(args).items() if v != getattr(defaults, k)}
 
 
+def num_iterations(args) -> int:
+    """The iterations a run's flags make, as a script's main counts them."""
+    return max(1, args.total_timesteps // (args.num_envs * args.num_steps))
+
+
 @dataclass
 class Run:
     """One run's resolved flags, folder, log and device, and what `--resume` or `--load-model` brought."""
@@ -129,8 +146,35 @@ class Run:
     written_step: Optional[int] = None
     writer: Optional[SummaryWriter] = None
 
-    def start_clock(self, global_step: int):
+    @property
+    def num_iterations(self) -> int:
+        return num_iterations(self.args)
+
+    def evaluate_loaded(self, evaluate: Callable):
+        """--load-model: the model evaluated, nothing trained."""
+        evaluate_all(self.loaded, self.args, self.open_log(), self.dir, self.device, 0, evaluate)
+        self.close_logs()
+        return self.loaded
+
+    def begin(self, state: dict, envs, next_obs_raw: torch.Tensor):
+        """Training's start. On --resume, each object of `state` (by its checkpoint key; None where this
+        run has none) loads its `state_dict` from the checkpoint, and the envs and the RNGs theirs; then
+        the log opens and the clock starts. Returns the step, the first iteration, the next observation
+        and the recent returns to go on from: the checkpoint's, or a fresh run's (0, 1, `next_obs_raw`, [])."""
+        global_step, first_iteration, recent_returns, resumed = 0, 1, [], self.resumed
+        if resumed is not None:
+            with self.restoring():
+                for name, obj in state.items():
+                    if obj is not None:
+                        obj.load_state_dict(resumed[name])
+                restore_env_state(envs, resumed["envs"])
+                next_obs_raw, recent_returns = resumed["next_obs_raw"], resumed["recent_returns"]
+                global_step, first_iteration = resumed["global_step"], resumed["iteration"] + 1
+                restore_rng_state(resumed["rng"])
+            print(f"resumed at step {global_step}, iteration {first_iteration} of {self.num_iterations}")
+        self.open_log()
         self.clock = dict(start=time.time(), start_step=global_step, last=time.time(), last_step=global_step)
+        return global_step, first_iteration, next_obs_raw, recent_returns
 
     def sps(self, global_step: int) -> int:
         """Steps per second since this process started training."""
@@ -216,16 +260,21 @@ class Run:
     def save_model(self, agent, global_step: int, finished: bool) -> bool:
         return save_model(self.model_path, self.script, agent, self.args, global_step, finished)
 
-    def iteration_done(self, iteration: int, num_iterations: int, state: dict):
-        """The end of an iteration: its state kept for a stop before the next one, and written as the
-        checkpoint every --checkpoint-every iterations and at the last."""
+    def iteration_done(self, iteration: int, state: dict, envs, global_step: int, next_obs_raw, recent_returns: list):
+        """The end of an iteration: the progress line, and everything --resume needs to go on from here bit
+        for bit (`state`'s objects as `begin` takes them, the envs, the RNGs) kept for a stop before the
+        next one, and written as the checkpoint every --checkpoint-every iterations and at the last."""
+        self.progress(global_step, iteration == self.num_iterations, recent_returns)
         if self.args.checkpoint_every <= 0:
             return
-        self.last_state = copy.deepcopy(dict(state, script=self.script, args=asdict(self.args)))
-        if iteration % self.args.checkpoint_every == 0 or iteration == num_iterations:
+        checkpoint = dict(iteration=iteration, global_step=global_step, envs=env_state(envs), next_obs_raw=next_obs_raw)
+        checkpoint.update({name: None if obj is None else obj.state_dict() for name, obj in state.items()})
+        checkpoint.update(recent_returns=recent_returns, rng=rng_state(), script=self.script, args=asdict(self.args))
+        self.last_state = copy.deepcopy(checkpoint)
+        if iteration % self.args.checkpoint_every == 0 or iteration == self.num_iterations:
             self.writer.flush()  # the log up to the checkpoint is on disk with it
             if save_checkpoint(self.checkpoint_path, self.last_state):
-                self.written_step = state["global_step"]
+                self.written_step = global_step
 
     def stopped(self, stop: KeyboardInterrupt, agent, global_step: int, envs):
         """The run's last words on Ctrl-C or SIGTERM: the checkpoint of its last whole iteration, the model
@@ -285,7 +334,7 @@ def start_run(args, Args, script: str, resolve: Callable, make_agent: Callable) 
             raise SystemExit(f"error: --load-model evaluates the model as it was trained; drop {flag_names(extra)}")
     args = resolve(args)
     if resumed is not None:
-        iterations = max(1, args.total_timesteps // (args.num_envs * args.num_steps))
+        iterations = num_iterations(args)
         if resumed["iteration"] >= iterations:  # not an error: a driver may resume every folder it finds
             print(
                 f"the run in {args.resume} is finished (step {resumed['global_step']}, iteration "
