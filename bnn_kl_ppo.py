@@ -32,7 +32,7 @@ from torch.distributions.normal import Normal
 from fwvpo_utils import flags
 from fwvpo_utils.envs import FiniteObservations, GaussianObsNoise, make_base_env
 from fwvpo_utils.flags import obs_noise_variances
-from fwvpo_utils.runs import check_stop, cli, start_run
+from fwvpo_utils.runs import RunArgs, check_stop, cli, start_run
 
 SCRIPT = "bnn_kl_ppo"
 
@@ -42,7 +42,7 @@ FROM_BASE = tyro.conf.arg(help_behavior_hint="(default: by --base and the env's 
 
 
 @dataclass
-class Args:
+class Args(RunArgs):
     # Environment and budget
     env_id: str = "CartPole-v1"
     """the id of the environment"""
@@ -131,42 +131,11 @@ class Args:
     """continuous actions: a fixed action std, 0.6 lowered by 0.05 every 250k steps to 0.1 (Barhate); off: a learned
     state-independent log-std (paper: on; cleanrl: off)"""
 
-    # Evaluation
-    eval_episodes: int = 10
-    """episodes of evaluation after training (0: none)"""
-    eval_variants: bool = False
-    """if toggled, also evaluate on each of the paper's environment variants (appendix G.3)"""
-
-    # Run: logging, checkpoints, models
+    # Run: the rest of the run's flags (evaluation, logging, checkpoints, models) are RunArgs'
     exp_name: str = SCRIPT
     """the name of this experiment, part of the run folder's name"""
     seed: int = 1
     """seed of the experiment"""
-    torch_deterministic: bool = True
-    """if toggled, `torch.backends.cudnn.deterministic=True`"""
-    cuda: bool = False
-    """if toggled, train on CUDA (an error if none is available)"""
-    num_threads: int = 1
-    """torch CPU threads; one is fastest for these small networks"""
-    capture_video: bool = False
-    """if toggled, record videos of the first env to `videos/<run_name>`"""
-    track: bool = False
-    """if toggled, track the run with Weights and Biases, the tensorboard scalars synced (WANDB_MODE=offline: no network)"""
-    wandb_project_name: str = "fwvpo"
-    """the Weights and Biases project"""
-    wandb_entity: Optional[str] = None
-    """the Weights and Biases entity (team)"""
-    save_model: bool = False
-    """if toggled, save weights, observation statistics and args to `runs/<run_name>/<script>.model`"""
-    load_model: Optional[str] = None
-    """skip training: load this model file and only evaluate it"""
-    checkpoint_every: int = 10
-    """write the whole training state to `runs/<run>/checkpoint.pt` every this many iterations and at the end (0: never)"""
-    resume: Optional[str] = None
-    """go on with the run in this folder from its checkpoint, with the run's own flags, in the same folder and log"""
-
-    family: tyro.conf.Suppress[Optional[str]] = None
-    """set from the env: `classic` (discrete actions) or `mujoco` (continuous actions)"""
 
 
 # Environments -------------------------------------------------------------------------------------

@@ -41,6 +41,44 @@ from fwvpo_utils.envs import VARIANTS
 from fwvpo_utils.flags import BASE_DEFAULTS, EVALUATION_FLAGS, env_family, newer_env_version
 
 
+@dataclass
+class RunArgs:
+    """The flags of a run that are no part of its algorithm: each script's Args extends these."""
+
+    # Evaluation
+    eval_episodes: int = 10
+    """episodes of evaluation after training (0: none)"""
+    eval_variants: bool = False
+    """if toggled, also evaluate on each of the paper's environment variants (appendix G.3)"""
+
+    # Run: logging, checkpoints, models
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    cuda: bool = False
+    """if toggled, train on CUDA (an error if none is available)"""
+    num_threads: int = 1
+    """torch CPU threads; one is fastest for these small networks"""
+    capture_video: bool = False
+    """if toggled, record videos of the first env to `videos/<run_name>`"""
+    track: bool = False
+    """if toggled, track the run with Weights and Biases, the tensorboard scalars synced (WANDB_MODE=offline: no network)"""
+    wandb_project_name: str = "fwvpo"
+    """the Weights and Biases project"""
+    wandb_entity: Optional[str] = None
+    """the Weights and Biases entity (team)"""
+    save_model: bool = False
+    """if toggled, save weights, observation statistics and args to `runs/<run_name>/<script>.model`"""
+    load_model: Optional[str] = None
+    """skip training: load this model file and only evaluate it"""
+    checkpoint_every: int = 10
+    """write the whole training state to `runs/<run>/checkpoint.pt` every this many iterations and at the end (0: never)"""
+    resume: Optional[str] = None
+    """go on with the run in this folder from its checkpoint, with the run's own flags, in the same folder and log"""
+
+    family: tyro.conf.Suppress[Optional[str]] = None
+    """set from the env: `classic` (discrete actions) or `mujoco` (continuous actions)"""
+
+
 def new_run_dir(run_name: str) -> str:
     """A folder of the run's own under runs/: a run never writes into another's, not even into that of
     a run started in the same second (it takes the next free suffix)."""
@@ -402,10 +440,10 @@ def _named_flags(argv) -> set:
     return names
 
 
-def _sections(Args) -> list:
-    """Args' fields by the section comments of its source, each `(title, [(field, docstring)])`: a line
-    `    # Title: more` after a blank line opens a section."""
-    lines = inspect.getsource(Args).splitlines()
+def _class_sections(cls) -> list:
+    """The fields a dataclass defines itself, by the section comments of its source, each `(title,
+    [(field, docstring)])`: a line `    # Title: more` after a blank line opens a section."""
+    lines = inspect.getsource(cls).splitlines()
     tree = ast.parse(textwrap.dedent("\n".join(lines)))
     body = tree.body[0].body
     sections, title = [], "options"
@@ -425,6 +463,21 @@ def _sections(Args) -> list:
                 sections.append((title, []))
             sections[-1][1].append(field_at[number])
     return sections
+
+
+def _sections(Args) -> list:
+    """Args' sections, each `(title, [(field, docstring)])`, with those of the dataclass it extends
+    (RunArgs): the base's sections go in as one block at the first section of Args titled as one of
+    them (or at the end), a section of both titles holding Args' fields and then the base's."""
+    own, base = (
+        _class_sections(Args),
+        [s for c in Args.__mro__[1:] if "__dataclass_fields__" in vars(c) for s in _class_sections(c)],
+    )
+    shared = {title for title, _ in base} & {title for title, _ in own}
+    at = next((i for i, (title, _) in enumerate(own) if title in shared), len(own))
+    mine = dict(own)
+    block = [(title, mine.get(title, []) + members) for title, members in base]
+    return own[:at] + block + [(title, members) for title, members in own[at:] if title not in shared]
 
 
 def _tri_state(annotation) -> bool:
