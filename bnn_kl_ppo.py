@@ -593,19 +593,14 @@ def resolve_args(args: Args) -> Args:
         args.bnn_layers = BNN_LAYERS[args.family]
     if not 1 <= args.bnn_layers <= 3:
         raise SystemExit(f"error: --bnn-layers must be 1, 2 or 3, got {args.bnn_layers}")
-    if not 1 <= args.num_function_samples <= 1000:
-        raise SystemExit(f"error: --num-function-samples must be in [1, 1000], got {args.num_function_samples}")
-    if not 0 < args.sigma_init <= 10:  # a fraction of the prior's scale: past 10 the network is noise
-        raise SystemExit(f"error: --sigma-init must be in (0, 10], got {args.sigma_init}")
-    if not 0 < args.learning_rate_sigma < math.inf:
-        raise SystemExit(f"error: --learning-rate-sigma must be positive and finite, got {args.learning_rate_sigma}")
-    for name in ("sigma_init", "prior_sigma"):
-        if not 0 < getattr(args, name) < math.inf:
-            raise SystemExit(f"error: --{name.replace('_', '-')} must be positive and finite, got {getattr(args, name)}")
+    positive = "positive and finite"
+    # sigma_init is a fraction of the prior's scale: past 10 the network is noise
+    flags.check(
+        args, dict(num_function_samples="[1, 1000]", sigma_init="(0, 10]", learning_rate_sigma=positive, prior_sigma=positive)
+    )
     if args.div_coef is None:  # by divergence, from a CartPole sweep (docs/implementation.md, "Weight-space baselines")
         args.div_coef = {"kl": 0.1, "w2": 1.0}.get(args.divergence, 0.0)
-    if not 0 <= args.div_coef < math.inf:
-        raise SystemExit(f"error: --div-coef must be >= 0 and finite, got {args.div_coef}")
+    flags.check(args, dict(div_coef=">= 0 and finite"))
     return args
 
 
@@ -747,22 +742,12 @@ def main(args: Args):
                 for start in range(0, batch_size, minibatch_size):
                     check_stop()
                     mb = b_inds[start : start + minibatch_size]
-                    loss, terms, stats = ppo_loss(
-                        agent,
-                        b_obs[mb],
-                        b_actions[mb],
-                        b_logprobs[mb],
-                        b_advantages[mb],
-                        b_returns[mb],
-                        b_values[mb],
-                        args,
-                        old_agent,
-                    )
+                    minibatch = [x[mb] for x in (b_obs, b_actions, b_logprobs, b_advantages, b_returns, b_values)]
+                    loss, terms, stats = ppo_loss(agent, *minibatch, args, old_agent)
                     # Once per update, on its last minibatch (q has moved from q_old by then): which term
                     # acts on q, and how hard. With --target-kl any epoch may be the last, so each epoch's is.
-                    if start + minibatch_size >= batch_size and (
-                        epoch == args.update_epochs - 1 or args.target_kl is not None
-                    ):
+                    last_minibatch = start + minibatch_size >= batch_size
+                    if last_minibatch and (epoch == args.update_epochs - 1 or args.target_kl is not None):
                         grad_norms = actor_grad_norms(agent, stats["parts"])
                     bad = next((name for name, value in dict(terms, loss=loss).items() if not torch.isfinite(value)), None)
                     if bad is not None:

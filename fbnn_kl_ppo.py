@@ -697,30 +697,20 @@ def resolve_args(args: Args) -> Args:
         args.bnn_layers = BNN_LAYERS[args.family]
     if not 1 <= args.bnn_layers <= 3:
         raise SystemExit(f"error: --bnn-layers must be 1, 2 or 3, got {args.bnn_layers}")
-    if not 1 <= args.num_function_samples <= 1000:
-        raise SystemExit(f"error: --num-function-samples must be in [1, 1000], got {args.num_function_samples}")
-    if not 0 < args.sigma_init <= 10:  # a fraction of the prior's scale: past 10 the network is noise
-        raise SystemExit(f"error: --sigma-init must be in (0, 10], got {args.sigma_init}")
-    if not 0 < args.learning_rate_sigma < math.inf:
-        raise SystemExit(f"error: --learning-rate-sigma must be positive and finite, got {args.learning_rate_sigma}")
-    for name in ("sigma_init", "gp_lengthscale", "gp_variance", "gp_jitter"):
-        if not 0 < getattr(args, name) < math.inf:
-            raise SystemExit(f"error: --{name.replace('_', '-')} must be positive and finite, got {getattr(args, name)}")
-    if not 0 <= args.kl_coef < math.inf:
-        raise SystemExit(f"error: --kl-coef must be >= 0 and finite, got {args.kl_coef}")
+    positive = "positive and finite"
+    # sigma_init is a fraction of the prior's scale: past 10 the network is noise
+    rules = dict(num_function_samples="[1, 1000]", sigma_init="(0, 10]", learning_rate_sigma=positive)
+    rules.update(dict.fromkeys(("gp_lengthscale", "gp_variance", "gp_jitter"), positive))
+    flags.check(args, dict(rules, kl_coef=">= 0 and finite", measurement_geom_p="(0, 1]", ssge_eig_ratio="(0, 1]"))
     if args.kl_function_samples > 10_000:
         raise SystemExit(f"error: --kl-function-samples must be at most 10000, got {args.kl_function_samples}")
     if args.kl_coef > 0 and args.kl_function_samples < 2:
         raise SystemExit("error: the functional KL's score estimate needs --kl-function-samples >= 2")
-    if not 0 < args.measurement_geom_p <= 1:
-        raise SystemExit(f"error: --measurement-geom-p must be in (0, 1], got {args.measurement_geom_p}")
     if args.ssge_num_eigs is not None and not 1 <= args.ssge_num_eigs <= args.kl_function_samples:
         raise SystemExit(
             f"error: --ssge-num-eigs must be between 1 and --kl-function-samples ({args.kl_function_samples}), "
             f"got {args.ssge_num_eigs}"
         )
-    if not 0 < args.ssge_eig_ratio <= 1:
-        raise SystemExit(f"error: --ssge-eig-ratio must be in (0, 1], got {args.ssge_eig_ratio}")
     batch_size = args.num_envs * args.num_steps
     if not 1 <= args.measurement_min <= args.measurement_max <= batch_size:
         raise SystemExit(
@@ -870,23 +860,12 @@ def main(args: Args):
                     check_stop()
                     mb = b_inds[start : start + minibatch_size]
                     measurement_obs = b_obs[draw_measurement_set(batch_size, args)] if args.kl_coef > 0 else None
-                    loss, terms, stats = ppo_loss(
-                        agent,
-                        b_obs[mb],
-                        b_actions[mb],
-                        b_logprobs[mb],
-                        b_advantages[mb],
-                        b_returns[mb],
-                        b_values[mb],
-                        args,
-                        measurement_obs,
-                        old_agent,
-                    )
+                    minibatch = [x[mb] for x in (b_obs, b_actions, b_logprobs, b_advantages, b_returns, b_values)]
+                    loss, terms, stats = ppo_loss(agent, *minibatch, args, measurement_obs, old_agent)
                     # Once per update, on its last minibatch (q has moved from q_old by then): which term
                     # acts on q, and how hard. With --target-kl any epoch may be the last, so each epoch's is.
-                    if start + minibatch_size >= batch_size and (
-                        epoch == args.update_epochs - 1 or args.target_kl is not None
-                    ):
+                    last_minibatch = start + minibatch_size >= batch_size
+                    if last_minibatch and (epoch == args.update_epochs - 1 or args.target_kl is not None):
                         grad_norms = actor_grad_norms(agent, stats["parts"])
                     # The functional KL's surrogate is in the loss only: its value is not logged as a term.
                     bad = next((name for name, value in dict(terms, loss=loss).items() if not torch.isfinite(value)), None)

@@ -814,26 +814,13 @@ def resolve_args(args: Args) -> Args:
     args = flags.resolve_args(args, SCRIPT, FAMILY, OTHER_SCRIPT)
     if not 1 <= args.bnn_layers <= 3:
         raise SystemExit(f"error: --bnn-layers must be 1, 2 or 3, got {args.bnn_layers}")
-    if not 1 <= args.num_function_samples <= 1000:
-        raise SystemExit(f"error: --num-function-samples must be in [1, 1000], got {args.num_function_samples}")
-    if not 0 < args.sigma_init <= 10:  # a fraction of the prior's scale: past 10 the network is noise
-        raise SystemExit(f"error: --sigma-init must be in (0, 10], got {args.sigma_init}")
-    if not 0 < args.learning_rate_sigma < math.inf:
-        raise SystemExit(f"error: --learning-rate-sigma must be positive and finite, got {args.learning_rate_sigma}")
-    for name in ("alpha_old", "alpha_prior", "alpha_marginal", "entropy_hinge_coef"):
-        if not 0 <= getattr(args, name) < math.inf:
-            raise SystemExit(f"error: --{name.replace('_', '-')} must be >= 0 and finite, got {getattr(args, name)}")
-    for name in ("sigma_init", "entropy_rho", "critic_lr", "gp_variance", "gp_jitter"):
-        if not 0 < getattr(args, name) < math.inf:
-            raise SystemExit(f"error: --{name.replace('_', '-')} must be positive and finite, got {getattr(args, name)}")
-    for name in ("critic_steps", "critic_width", "regularise_every", "measurement_size"):
-        if getattr(args, name) <= 0:
-            raise SystemExit(f"error: --{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
-    for name, most in (("critic_steps", 1000), ("critic_width", 4096), ("measurement_size", 10_000), ("pool_capacity", 10**7)):
-        if getattr(args, name) > most:
-            raise SystemExit(f"error: --{name.replace('_', '-')} {getattr(args, name)} is past any sensible size ({most})")
-    if args.gp_lengthscale is not None and not 0 < args.gp_lengthscale < math.inf:
-        raise SystemExit(f"error: --gp-lengthscale must be positive and finite, got {args.gp_lengthscale}")
+    positive = "positive and finite"
+    # sigma_init is a fraction of the prior's scale: past 10 the network is noise
+    rules = dict(num_function_samples="[1, 1000]", sigma_init="(0, 10]", learning_rate_sigma=positive)
+    rules.update(dict.fromkeys(("alpha_old", "alpha_prior", "alpha_marginal", "entropy_hinge_coef"), ">= 0 and finite"))
+    rules.update(dict.fromkeys(("entropy_rho", "critic_lr", "gp_variance", "gp_jitter", "gp_lengthscale"), positive))
+    rules.update(critic_steps=("positive", 1000), critic_width=("positive", 4096), regularise_every="positive")
+    flags.check(args, dict(rules, measurement_size=("positive", 10_000), pool_capacity=10**7))
     if not args.measurement_size <= args.pool_size <= args.pool_capacity:
         raise SystemExit(
             f"error: need measurement-size <= pool-size <= pool-capacity, got "
@@ -1010,17 +997,8 @@ def main(args: Args):
                 for start in range(0, batch_size, minibatch_size):
                     check_stop()
                     mb = b_inds[start : start + minibatch_size]
-                    loss, terms, stats = ppo_loss(
-                        agent,
-                        b_obs[mb],
-                        b_actions[mb],
-                        b_logprobs[mb],
-                        b_advantages[mb],
-                        b_returns[mb],
-                        b_values[mb],
-                        args,
-                        old_agent,
-                    )
+                    minibatch = [x[mb] for x in (b_obs, b_actions, b_logprobs, b_advantages, b_returns, b_values)]
+                    loss, terms, stats = ppo_loss(agent, *minibatch, args, old_agent)
                     if regularised and ((epoch * batch_size + start) // minibatch_size) % args.regularise_every == 0:
                         reg_loss, reg_terms, reg_parts = functional_regulariser(
                             agent, old_actor, critics, critic_optimizer, ms, args
@@ -1030,9 +1008,8 @@ def main(args: Args):
                         stats["parts"].update(reg_parts)
                     # Once per update, on its last minibatch (q has moved from q_old by then): which term
                     # acts on q, and how hard. With --target-kl any epoch may be the last, so each epoch's is.
-                    if start + minibatch_size >= batch_size and (
-                        epoch == args.update_epochs - 1 or args.target_kl is not None
-                    ):
+                    last_minibatch = start + minibatch_size >= batch_size
+                    if last_minibatch and (epoch == args.update_epochs - 1 or args.target_kl is not None):
                         grad_norms = actor_grad_norms(agent, stats["parts"])
                     bad = next((name for name, value in dict(terms, loss=loss).items() if not torch.isfinite(value)), None)
                     if bad is not None:

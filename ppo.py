@@ -514,9 +514,8 @@ def main(args: Args):
                 for start in range(0, batch_size, minibatch_size):
                     check_stop()
                     mb = b_inds[start : start + minibatch_size]
-                    loss, terms, stats = ppo_loss(
-                        agent, b_obs[mb], b_actions[mb], b_logprobs[mb], b_advantages[mb], b_returns[mb], b_values[mb], args
-                    )
+                    minibatch = [x[mb] for x in (b_obs, b_actions, b_logprobs, b_advantages, b_returns, b_values)]
+                    loss, terms, stats = ppo_loss(agent, *minibatch, args)
                     bad = next((name for name, value in dict(terms, loss=loss).items() if not torch.isfinite(value)), None)
                     if bad is not None:
                         raise SystemExit(f"error: non-finite {bad} at step {global_step}; {run.last_good()}")

@@ -305,3 +305,30 @@ def check_gp_flags(args):
         value = getattr(args, name)
         if value is not None and not low <= value <= high:
             raise SystemExit(f"error: --{name.replace('_', '-')} must be in [{low:g}, {high:g}], got {value}")
+
+
+def check(args, rules: dict):
+    """Each named flag against its rule, in order, the first that fails one line; a None value is a flag left
+    to its default. A rule is "positive", "positive and finite", ">= 0 and finite", an interval such as
+    "(0, 10]", an int n (past it is past any sensible size), or a tuple of these."""
+    for name, rule in rules.items():
+        value, flag = getattr(args, name), "--" + name.replace("_", "-")
+        for r in rule if isinstance(rule, tuple) else (rule,):
+            if value is None:
+                continue
+            if isinstance(r, int):
+                if value > r:
+                    raise SystemExit(f"error: {flag} {value} is past any sensible size ({r})")
+                continue
+            if r == "positive":
+                ok = value > 0
+            elif r == "positive and finite":
+                ok = 0 < value < math.inf
+            elif r == ">= 0 and finite":
+                ok = 0 <= value < math.inf
+            else:  # an interval
+                low, high = (float(x) for x in r[1:-1].split(","))
+                ok = (low <= value if r[0] == "[" else low < value) and (value <= high if r[-1] == "]" else value < high)
+                r = f"in {r}"
+            if not ok:
+                raise SystemExit(f"error: {flag} must be {r}, got {value}")

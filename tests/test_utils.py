@@ -246,3 +246,54 @@ def test_the_command_line_reads_args_by_section_with_flat_names(script, capsys):
     fwvpo = ["Bayesian actor", "FWVPO, eq. (12)", "GP prior and measurement sets"]
     assert titles == ["options", "Environment and budget", *own.get(script, fwvpo), "PPO", "Evaluation", "Run"]
     assert "{None,True,False}" not in out and "--anneal-lr, --no-anneal-lr" in out
+
+
+@pytest.mark.parametrize(
+    "rule, good, bad, message",
+    [
+        ("positive", 1, 0, "--x must be positive, got 0"),
+        ("positive and finite", 1e-3, float("inf"), "--x must be positive and finite, got inf"),
+        ("positive and finite", 1e-3, float("nan"), "--x must be positive and finite, got nan"),
+        (">= 0 and finite", 0.0, -1e-9, "--x must be >= 0 and finite, got -1e-09"),
+        ("(0, 10]", 10.0, 0.0, "--x must be in (0, 10], got 0.0"),
+        ("(0, 10]", 1e-9, 10.5, "--x must be in (0, 10], got 10.5"),
+        ("[1, 1000]", 1, 1001, "--x must be in [1, 1000], got 1001"),
+        (100, 100, 101, "--x 101 is past any sensible size (100)"),
+        (("positive", 100), 100, -1, "--x must be positive, got -1"),
+        (("positive", 100), 1, 101, "--x 101 is past any sensible size (100)"),
+    ],
+)
+def test_a_flag_rule_passes_inside_its_bounds_and_names_the_flag_outside(rule, good, bad, message):
+    from types import SimpleNamespace
+
+    from fwvpo_utils.flags import check
+
+    check(SimpleNamespace(x=good), dict(x=rule))
+    check(SimpleNamespace(x=None), dict(x=rule))  # None: left to its default
+    with pytest.raises(SystemExit) as e:
+        check(SimpleNamespace(x=bad), dict(x=rule))
+    assert str(e.value) == f"error: {message}"
+
+
+@pytest.mark.parametrize(
+    "script, flags, message",
+    [
+        ("bnn_kl_ppo", dict(sigma_init=11.0), "--sigma-init must be in (0, 10], got 11.0"),
+        ("bnn_kl_ppo", dict(div_coef=-0.1), "--div-coef must be >= 0 and finite, got -0.1"),
+        ("bnn_kl_ppo", dict(num_function_samples=0), "--num-function-samples must be in [1, 1000], got 0"),
+        ("fbnn_kl_ppo", dict(measurement_geom_p=0.0), "--measurement-geom-p must be in (0, 1], got 0.0"),
+        ("fbnn_kl_ppo", dict(kl_coef=float("inf")), "--kl-coef must be >= 0 and finite, got inf"),
+        ("fwvpo_ppo", dict(alpha_prior=-1.0), "--alpha-prior must be >= 0 and finite, got -1.0"),
+        ("fwvpo_ppo", dict(critic_steps=1001), "--critic-steps 1001 is past any sensible size (1000)"),
+        ("fwvpo_continuous", dict(regularise_every=0), "--regularise-every must be positive, got 0"),
+        ("fwvpo_continuous", dict(gp_lengthscale=-1.0), "--gp-lengthscale must be positive and finite, got -1.0"),
+        ("fwvpo_continuous", dict(learning_rate_sigma=0.0), "--learning-rate-sigma must be positive and finite"),
+    ],
+)
+def test_each_script_checks_its_own_flags_up_front(script, flags, message):
+    module = __import__(script)
+    env_id = "Hopper-v4" if script == "fwvpo_continuous" else "CartPole-v1"
+    module.resolve_args(module.Args(env_id=env_id))
+    with pytest.raises(SystemExit) as e:
+        module.resolve_args(module.Args(env_id=env_id, **flags))
+    assert message in str(e.value)
