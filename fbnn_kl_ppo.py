@@ -482,11 +482,11 @@ def mixture_log_prob(agent, obs, actions, num_draws):
     return torch.logsumexp(logp, 0) - math.log(num_draws)
 
 
-def draw_measurement_set(num_states: int, args: Args) -> np.ndarray:
+def draw_measurement_set(num_states: int, smallest: int, largest: int, geom_p: float) -> np.ndarray:
     """Indices of a measurement set S as grid functional VI draws one (Ma and Hernandez-Lobato 2021;
-    paper appendix G.1): |S| = measurement_min - 1 + G with G ~ Geometric(measurement_geom_p) on
-    {1, 2, ...}, capped at measurement_max; the points uniform from the rollout, without replacement."""
-    size = min(args.measurement_min - 1 + int(np.random.geometric(args.measurement_geom_p)), args.measurement_max)
+    paper appendix G.1): |S| = smallest - 1 + G with G ~ Geometric(geom_p) on {1, 2, ...}, capped at
+    largest; the points uniform from the rollout's `num_states`, without replacement."""
+    size = min(smallest - 1 + int(np.random.geometric(geom_p)), largest)
     return np.random.choice(num_states, size, replace=False)
 
 
@@ -859,7 +859,8 @@ def main(args: Args):
                 for start in range(0, batch_size, minibatch_size):
                     check_stop()
                     mb = b_inds[start : start + minibatch_size]
-                    measurement_obs = b_obs[draw_measurement_set(batch_size, args)] if args.kl_coef > 0 else None
+                    sizes = (args.measurement_min, args.measurement_max, args.measurement_geom_p)
+                    measurement_obs = b_obs[draw_measurement_set(batch_size, *sizes)] if args.kl_coef > 0 else None
                     minibatch = [x[mb] for x in (b_obs, b_actions, b_logprobs, b_advantages, b_returns, b_values)]
                     loss, terms, stats = ppo_loss(agent, *minibatch, args, measurement_obs, old_agent)
                     # Once per update, on its last minibatch (q has moved from q_old by then): which term

@@ -530,17 +530,18 @@ CRITICS = ("old", "prior", "marginal")
 GRADIENT_PENALTY = 10.0
 
 
-def active_critics(args: Args) -> list[str]:
-    """The critics whose term of eq. (12) is on: an alpha of 0 drops its critic and all of its work."""
-    return [name for name in CRITICS if getattr(args, f"alpha_{name}") > 0]
+def active_critics(alphas: dict) -> list[str]:
+    """The critics whose term of eq. (12) is on, given each one's alpha by name: an alpha of 0 drops its critic
+    and all of its work."""
+    return [name for name in CRITICS if alphas[name] > 0]
 
 
-def make_critics(names: list[str], in_dims: list[int], args: Args, device=None):
-    """The named critics as one batched network, and its optimiser: Adam at `critic_lr` (the paper gives
+def make_critics(names: list[str], in_dims: list[int], width: int, lr: float, device=None):
+    """The named critics as one batched network, and its optimiser: Adam at `lr` (the paper gives
     only the rate) with betas (0.5, 0.9), a short memory of past gradients as WGAN critics commonly
     use, since these chase a q that moves at every actor step."""
-    critics = LipschitzCritics(names, in_dims, args.critic_width).to(device)
-    return critics, optim.Adam(critics.parameters(), lr=args.critic_lr, betas=(0.5, 0.9), fused=True)
+    critics = LipschitzCritics(names, in_dims, width).to(device)
+    return critics, optim.Adam(critics.parameters(), lr=lr, betas=(0.5, 0.9), fused=True)
 
 
 class StatePool:
@@ -624,15 +625,14 @@ def gp_prior_draws(chol: torch.Tensor, num: int) -> torch.Tensor:
     return (chol @ z).T.float()
 
 
-def draw_measurement_set(pool: StatePool, rollout_states: torch.Tensor, agent, args: Args) -> MeasurementSet:
-    """S = `measurement_size` pool states and as many of this rollout's (Algorithm 1, lines 5-6), all
-    raw until normalised here with the current statistics; Y a random half of S; the Cholesky factor
-    of the GP prior's covariance on S."""
-    m = args.measurement_size
+def draw_measurement_set(pool: StatePool, rollout_states: torch.Tensor, agent, m: int, prior: dict) -> MeasurementSet:
+    """S = m pool states and as many of this rollout's (Algorithm 1, lines 5-6), all raw until normalised
+    here with the current statistics; Y a random half of S; the Cholesky factor of the GP prior's
+    covariance on S (`prior`: gp_prior_cholesky's lengthscale, variance and jitter)."""
     rollout = rollout_states[torch.randperm(len(rollout_states), device=rollout_states.device)[:m]]
     states = agent.obs_normalizer(torch.cat([pool.sample(m), rollout]))
     half = torch.randperm(2 * m, device=states.device)[:m]
-    return MeasurementSet(states, half, gp_prior_cholesky(states, args.gp_lengthscale, args.gp_variance, args.gp_jitter))
+    return MeasurementSet(states, half, gp_prior_cholesky(states, **prior))
 
 
 def critic_inputs(f: torch.Tensor, width: int) -> torch.Tensor:
@@ -692,33 +692,36 @@ def entropy_hinge(f: torch.Tensor, prior_variance: float, rho: float) -> torch.T
     return F.relu(h_p + 1 / (2 * rho) - h_q).mean()
 
 
-def functional_regulariser(agent, old_actor, critics, critic_optimizer, ms: MeasurementSet, args: Args):
+def functional_regulariser(
+    agent, old_actor, critics, critic_optimizer, ms: MeasurementSet, alphas, num_draws, critic_steps, hinge
+):
     """The regulariser of eq. (12) on the iteration's measurement set,
-    alpha1 W[q_old || q]^2 + alpha2 W[q || p0]^2 + alpha3 W_Y, and the optional entropy hinge.
-    Each critic first takes `critic_steps` steps on detached draws; each W is then its dual gap on
+    alpha1 W[q_old || q]^2 + alpha2 W[q || p0]^2 + alpha3 W_Y (`alphas` by critic name), with `num_draws`
+    functions of q, and the entropy hinge if `hinge["coef"]` > 0 (`hinge`: entropy_hinge's prior_variance
+    and rho beside it). Each critic first takes `critic_steps` steps on detached draws; each W is then its dual gap on
     fresh draws, q's reparameterised, through which the actor gets its gradient. A squared W's
     estimate below 0 is sampling noise, and squared it would push q away from its target, so it is
     clamped at 0 before squaring. W_Y is not: for a BNN it is zero in expectation, and a clamped
     zero-mean estimate has a gradient that shrinks sigma. `critics` is None when every alpha is 0.
     Returns the regulariser, its logged terms, and each coefficient-weighted part for the gradient norms."""
-    num = args.num_function_samples
+    num = num_draws
     loss, terms, parts = torch.zeros((), device=ms.states.device), {}, {}
     f = agent.actor(ms.states, num)
     if critics is not None:
         width = critics.mask.shape[1]
         with torch.no_grad():
             x, y = critic_samples(agent.actor(ms.states, num), agent, old_actor, ms, critics.names, width)
-        _, penalty = train_critics(critics, critic_optimizer, x, y, args.critic_steps)
+        _, penalty = train_critics(critics, critic_optimizer, x, y, critic_steps)
         w = dual_gap(critics, *critic_samples(f, agent, old_actor, ms, critics.names, width))
         for k, name in enumerate(critics.names):
             # eq. (12) squares the W of q_old and of p0, not W_Y
-            parts[f"w_{name}"] = getattr(args, f"alpha_{name}") * (w[k] if name == "marginal" else w[k].clamp(min=0) ** 2)
+            parts[f"w_{name}"] = alphas[name] * (w[k] if name == "marginal" else w[k].clamp(min=0) ** 2)
             loss = loss + parts[f"w_{name}"]
             terms[f"w_{name}"] = w[k].detach()
             terms[f"gradient_penalty_{name}"] = penalty[k]
-    if args.entropy_hinge_coef > 0:
-        terms["entropy_hinge"] = entropy_hinge(f, args.gp_variance + args.gp_jitter, args.entropy_rho)
-        parts["entropy_hinge"] = args.entropy_hinge_coef * terms["entropy_hinge"]
+    if hinge["coef"] > 0:
+        terms["entropy_hinge"] = entropy_hinge(f, hinge["prior_variance"], hinge["rho"])
+        parts["entropy_hinge"] = hinge["coef"] * terms["entropy_hinge"]
         loss = loss + parts["entropy_hinge"]
     return loss, terms, parts
 
@@ -837,6 +840,17 @@ def resolve_args(args: Args) -> Args:
     return args
 
 
+def gp_prior_flags(args: Args) -> dict:
+    return dict(lengthscale=args.gp_lengthscale, variance=args.gp_variance, jitter=args.gp_jitter)
+
+
+def regulariser_flags(args: Args) -> dict:
+    """functional_regulariser's values from the flags: the hinge's prior variance is the GP's marginal, jitter included."""
+    alphas = dict(old=args.alpha_old, prior=args.alpha_prior, marginal=args.alpha_marginal)
+    hinge = dict(coef=args.entropy_hinge_coef, prior_variance=args.gp_variance + args.gp_jitter, rho=args.entropy_rho)
+    return dict(alphas=alphas, num_draws=args.num_function_samples, critic_steps=args.critic_steps, hinge=hinge)
+
+
 def make_agent(obs_dim: int, action_space, a: dict) -> Agent:
     """The agent a run's (or a model file's) flags make."""
     return Agent(obs_dim, action_space, a["norm_obs"], a["bnn_layers"], a["sigma_init"], **model_head(a))
@@ -884,7 +898,8 @@ def main(args: Args):
     base_lrs = [args.learning_rate_actor, args.learning_rate_critic]
 
     # FWVPO's state across iterations: the pool, the warm-started critics, and a copy for q_old.
-    names = active_critics(args)
+    reg_flags = regulariser_flags(args)
+    names = active_critics(reg_flags["alphas"])
     regularised = bool(names) or args.entropy_hinge_coef > 0
     critics = critic_optimizer = old_actor = pool = None
     if regularised:
@@ -894,7 +909,8 @@ def main(args: Args):
             pool.add(random_policy_states(args, args.pool_size, args.seed + 30_000).to(device))
     if names:
         m = args.measurement_size
-        critics, critic_optimizer = make_critics(names, [m if name == "marginal" else 2 * m for name in names], args, device)
+        in_dims = [m if name == "marginal" else 2 * m for name in names]
+        critics, critic_optimizer = make_critics(names, in_dims, args.critic_width, args.critic_lr, device)
     if "old" in names:
         old_actor = copy.deepcopy(agent.actor).requires_grad_(False)
 
@@ -985,7 +1001,7 @@ def main(args: Args):
             b_values = values.reshape(-1)
             if regularised:
                 b_raw_obs = raw_obs.reshape((-1, obs_dim))
-                ms = draw_measurement_set(pool, b_raw_obs, agent, args)
+                ms = draw_measurement_set(pool, b_raw_obs, agent, args.measurement_size, gp_prior_flags(args))
                 pool.add(b_raw_obs)
             if old_actor is not None:
                 old_actor.load_state_dict(agent.actor.state_dict())
@@ -1001,7 +1017,7 @@ def main(args: Args):
                     loss, terms, stats = ppo_loss(agent, *minibatch, args, old_agent)
                     if regularised and ((epoch * batch_size + start) // minibatch_size) % args.regularise_every == 0:
                         reg_loss, reg_terms, reg_parts = functional_regulariser(
-                            agent, old_actor, critics, critic_optimizer, ms, args
+                            agent, old_actor, critics, critic_optimizer, ms, **reg_flags
                         )
                         loss = loss + reg_loss
                         terms.update(reg_terms)

@@ -160,7 +160,10 @@ def test_gaussian_kl_diagnostic_is_near_zero_for_draws_of_the_prior():
 def test_measurement_sets_follow_the_shifted_capped_geometric():
     args = fbnn_kl_ppo.Args(measurement_geom_p=0.25, measurement_min=3, measurement_max=12)
     np.random.seed(0)
-    sets = [fbnn_kl_ppo.draw_measurement_set(50, args) for _ in range(4000)]
+    sets = [
+        fbnn_kl_ppo.draw_measurement_set(50, args.measurement_min, args.measurement_max, args.measurement_geom_p)
+        for _ in range(4000)
+    ]
     sizes = np.array([len(s) for s in sets])
     assert sizes.min() == 3 and sizes.max() == 12
     assert all(len(np.unique(s)) == len(s) and s.min() >= 0 and s.max() < 50 for s in sets)

@@ -31,7 +31,7 @@ def seeded():
 
 def fit_critic(fw, sample_x, sample_y, rounds, args):
     """A one-critic network warm-started over `rounds` of fresh samples, as the scripts train theirs."""
-    critics, optimizer = fw.make_critics(["prior"], [sample_x(1).shape[-1]], args)
+    critics, optimizer = fw.make_critics(["prior"], [sample_x(1).shape[-1]], args.critic_width, args.critic_lr)
     for _ in range(rounds):
         fw.train_critics(critics, optimizer, sample_x(128)[None], sample_y(128)[None], args.critic_steps)
     with torch.no_grad():
@@ -109,9 +109,9 @@ def measurement_set(fw, num_states=32):
 
 def regulariser_setup(fw, agent, num_states, **alphas):
     args = fw.Args(**{f"alpha_{k}": alphas.get(k, 0.0) for k in ("old", "prior", "marginal")})
-    names = fw.active_critics(args)
+    names = fw.active_critics(fw.regulariser_flags(args)["alphas"])
     in_dims = [num_states // 2 if n == "marginal" else num_states for n in names]
-    critics, optimizer = fw.make_critics(names, in_dims, args) if names else (None, None)
+    critics, optimizer = fw.make_critics(names, in_dims, args.critic_width, args.critic_lr) if names else (None, None)
     old_actor = copy.deepcopy(agent.actor) if "old" in names else None
     return args, critics, optimizer, old_actor
 
@@ -124,7 +124,7 @@ def test_w_marginal_is_zero_when_both_groups_come_from_q():
     args.num_function_samples = 50
     w_prior, w_marginal = [], []
     for _ in range(40):  # q stays as it is: both of W_Y's groups are draws of one q
-        _, terms, _ = fw.functional_regulariser(agent, old_actor, critics, optimizer, ms, args)
+        _, terms, _ = fw.functional_regulariser(agent, old_actor, critics, optimizer, ms, **fw.regulariser_flags(args))
         w_prior.append(terms["w_prior"].item())
         w_marginal.append(terms["w_marginal"].item())
     # the same critics and draws tell q from the prior, but not q on (Y, U) restricted to Y from q on Y
@@ -171,7 +171,9 @@ def test_sigma_zero_and_alphas_zero_give_ppo_loss(fw, bnn_layers, base):
     args = fw.resolve_args(dataclasses.replace(args, env_id=env_id, base=base, ratio="mixture"))
     assert critics is None and old_actor is None
     loss, _, _ = fw.ppo_loss(agent, obs, actions, logprobs, advantages, returns, values, args)
-    reg, terms, _ = fw.functional_regulariser(agent, old_actor, critics, optimizer, measurement_set(fw), args)
+    reg, terms, _ = fw.functional_regulariser(
+        agent, old_actor, critics, optimizer, measurement_set(fw), **fw.regulariser_flags(args)
+    )
     assert terms == {}
     torch.testing.assert_close(loss + reg, expected)
 
@@ -185,7 +187,7 @@ def test_regulariser_sends_gradient_to_every_mu_and_rho(fw, bnn_layers):
             p.add_(0.2 * torch.randn_like(p))
     ms = measurement_set(fw)
     for _ in range(5):
-        reg, terms, _ = fw.functional_regulariser(agent, old_actor, critics, optimizer, ms, args)
+        reg, terms, _ = fw.functional_regulariser(agent, old_actor, critics, optimizer, ms, **fw.regulariser_flags(args))
     assert terms["w_prior"] > 0 and terms["w_old"] > 0
     agent.zero_grad()
     reg.backward()
@@ -217,12 +219,12 @@ def test_the_regulariser_gradient_is_each_alpha_times_its_ws_term_by_term(fw, mo
             p.add_(0.1 * torch.randn_like(p))
     ms = measurement_set(fw)
     for _ in range(10):  # critics trained as in main, then held fixed
-        fw.functional_regulariser(agent, old_actor, critics, optimizer, ms, args)
+        fw.functional_regulariser(agent, old_actor, critics, optimizer, ms, **fw.regulariser_flags(args))
     fixed_critics(fw, monkeypatch)
     num, width = args.num_function_samples, critics.mask.shape[1]
     for seed in range(20):  # the first seed whose W_Y estimate is negative
         torch.manual_seed(seed)
-        reg, terms, parts = fw.functional_regulariser(agent, old_actor, critics, optimizer, ms, args)
+        reg, terms, parts = fw.functional_regulariser(agent, old_actor, critics, optimizer, ms, **fw.regulariser_flags(args))
         torch.manual_seed(seed)
         f = agent.actor(ms.states, num)
         with torch.no_grad():
@@ -284,7 +286,7 @@ def test_w_to_the_gp_prior_alone_moves_the_function_spread_towards_the_priors(gp
     with torch.no_grad():
         start = fw.function_spread(agent, states, 200)
     for _ in range(300):
-        reg, _, _ = fw.functional_regulariser(agent, old_actor, critics, critic_optimizer, ms, args)
+        reg, _, _ = fw.functional_regulariser(agent, old_actor, critics, critic_optimizer, ms, **fw.regulariser_flags(args))
         optimizer.zero_grad()
         reg.backward()
         optimizer.step()
@@ -314,7 +316,7 @@ def test_alpha_zero_removes_its_critic_and_its_work(off):
         ms.prior_chol = None  # a prior draw would fail on it
     actor_forward = agent.actor.forward
     agent.actor.forward = lambda x, n: calls.append(len(x)) or actor_forward(x, n)
-    _, terms, _ = fw.functional_regulariser(agent, old_actor, critics, optimizer, ms, args)
+    _, terms, _ = fw.functional_regulariser(agent, old_actor, critics, optimizer, ms, **fw.regulariser_flags(args))
     assert f"w_{off}" not in terms and f"gradient_penalty_{off}" not in terms
     assert all(f"w_{k}" in terms and f"gradient_penalty_{k}" in terms for k in critics.names)
     # q on Y alone is drawn (for the critics' steps, then for the actor's) only for W_Y
@@ -331,7 +333,7 @@ def test_pool_keeps_raw_states_and_measurement_sets_normalise_them():
     agent.obs_normalizer.update(torch.randn(500, 1) * 3000 + 5000)
     args = fw.Args(measurement_size=16)
     rollout = torch.full((100, 1), 7000.0)
-    ms = fw.draw_measurement_set(pool, rollout, agent, args)
+    ms = fw.draw_measurement_set(pool, rollout, agent, args.measurement_size, fw.gp_prior_flags(args))
     assert ms.states.shape == (32, 1) and ms.half.shape == (16,) and len(set(ms.half.tolist())) == 16
     raw = ms.states * torch.sqrt(agent.obs_normalizer.var + 1e-8).float() + agent.obs_normalizer.mean.float()
     assert torch.isin(raw[:16].round(), pool.states).all()
@@ -379,7 +381,7 @@ def test_regularise_every_spaces_the_regularised_steps_and_all_alphas_zero_skip_
     monkeypatch.chdir(tmp_path)
     calls = []
     regulariser = fwvpo_ppo.functional_regulariser
-    monkeypatch.setattr(fwvpo_ppo, "functional_regulariser", lambda *a: calls.append(1) or regulariser(*a))
+    monkeypatch.setattr(fwvpo_ppo, "functional_regulariser", lambda *a, **k: calls.append(1) or regulariser(*a, **k))
     # 2 iterations of 2 epochs of 2 minibatches: updates 0-3 of each iteration, regularised at 0 and 3
     fwvpo_ppo.main(fwvpo_ppo.Args(env_id="CartPole-v1", total_timesteps=256, regularise_every=3, **SMOKE))
     assert len(calls) == 4

@@ -61,6 +61,8 @@ SHARED = {
             "draw_measurement_set",
             "gp_prior_cholesky",
             "ppo_loss",
+            "gp_prior_flags",
+            "regulariser_flags",
         )
     },
     "make_agent": BNN,
