@@ -8,6 +8,7 @@ import dataclasses
 import io
 import json
 import os
+import re
 import sys
 
 import numpy as np
@@ -158,11 +159,13 @@ def test_the_long_budgets_stored_runs_are_read_without_running_anything(tmp_path
             rc = reproduce.main(
                 ["fig5", "--budget", "long", "--no-run", "--results-dir", str(results), "--report", str(report)]
             )
-        assert rc == 0 and "18 runs, 3 stored, 15 to run" in out.getvalue() and "ran 0 runs" in out.getvalue()
+        # the grid's size depends on the tuning studies finished (each adds its arm's `tuned` variant)
+        grid = re.search(r"fig5 at budget long: (\d+) runs, 3 stored, (\d+) to run", out.getvalue())
+        assert rc == 0 and grid and int(grid[1]) - 3 == int(grid[2]) and "ran 0 runs" in out.getvalue()
         texts.append(report.read_bytes())
     assert texts[0] == texts[1]  # the same results, the same report, byte for byte
     text = texts[0].decode()
-    assert "## fig5: Figure 5, budget `long`, base `paper`" in text and "3 of 18 runs stored" in text
+    assert "## fig5: Figure 5, budget `long`, base `paper`" in text and f"3 of {grid[1]} runs stored" in text
     assert (
         "![fig5, every seed](fig5/long/paper_seeds.png)" in text and (results / "fig5" / "long" / "paper_seeds.png").is_file()
     )
