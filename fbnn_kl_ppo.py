@@ -354,15 +354,15 @@ def draw_normal(mean: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
 class Agent(nn.Module):
     def __init__(
         self,
-        obs_dim: int,
-        action_space: gym.Space,
-        norm_obs: bool,
-        bnn_layers: int,
-        sigma_init: float,
+        obs_dim,
+        action_space,
+        norm_obs,
+        bnn_layers,
+        sigma_init,
         *,
-        orthogonal_init: bool = True,
-        tanh_mean: bool = False,
-        fixed_action_std: bool = False,
+        orthogonal_init=True,
+        tanh_mean=False,
+        fixed_action_std=False,
     ):
         super().__init__()
         self.continuous = isinstance(action_space, gym.spaces.Box)
@@ -838,10 +838,7 @@ def main(args: Args):
                 else:  # ppo_loss takes the advantage against the critic's current value at every epoch
                     returns = compute_mc_returns(r, term, trunc, final_values, args.gamma, args.norm_returns)
                     advantages = returns - values
-            if not torch.isfinite(r).all():
-                raise SystemExit(
-                    f"error: {args.env_id} returned a non-finite reward before step {global_step}; {run.last_good()}"
-                )
+            run.check_rewards(r, global_step)
 
             # Update
             b_obs = obs.reshape((-1, obs_dim))
@@ -869,9 +866,7 @@ def main(args: Args):
                     if last_minibatch and (epoch == args.update_epochs - 1 or args.target_kl is not None):
                         grad_norms = actor_grad_norms(agent, stats["parts"])
                     # The functional KL's surrogate is in the loss only: its value is not logged as a term.
-                    bad = next((name for name, value in dict(terms, loss=loss).items() if not torch.isfinite(value)), None)
-                    if bad is not None:
-                        raise SystemExit(f"error: non-finite {bad} at step {global_step}; {run.last_good()}")
+                    run.check_losses(dict(terms, loss=loss), global_step)
                     clipfracs.append(stats["clipfrac"].item())
                     if args.kl_coef > 0:
                         num_eigs.append(stats["ssge_num_eigs"].item())

@@ -348,16 +348,7 @@ def mlp_forward(layers: list, x: torch.Tensor) -> torch.Tensor:
 
 
 class Agent(nn.Module):
-    def __init__(
-        self,
-        obs_dim: int,
-        action_space: gym.Space,
-        norm_obs: bool,
-        bnn_layers: int,
-        sigma_init: float,
-        *,
-        orthogonal_init: bool = True,
-    ):
+    def __init__(self, obs_dim, action_space, norm_obs, bnn_layers, sigma_init, *, orthogonal_init=True):
         super().__init__()
         act_dim = action_space.n
         self.obs_normalizer = ObsNormalizer(obs_dim, norm_obs)
@@ -985,10 +976,7 @@ def main(args: Args):
                 else:  # ppo_loss takes the advantage against the critic's current value at every epoch
                     returns = compute_mc_returns(r, term, trunc, final_values, args.gamma, args.norm_returns)
                     advantages = returns - values
-            if not torch.isfinite(r).all():
-                raise SystemExit(
-                    f"error: {args.env_id} returned a non-finite reward before step {global_step}; {run.last_good()}"
-                )
+            run.check_rewards(r, global_step)
 
             # Update
             b_obs = obs.reshape((-1, obs_dim))
@@ -1027,9 +1015,7 @@ def main(args: Args):
                     last_minibatch = start + minibatch_size >= batch_size
                     if last_minibatch and (epoch == args.update_epochs - 1 or args.target_kl is not None):
                         grad_norms = actor_grad_norms(agent, stats["parts"])
-                    bad = next((name for name, value in dict(terms, loss=loss).items() if not torch.isfinite(value)), None)
-                    if bad is not None:
-                        raise SystemExit(f"error: non-finite {bad} at step {global_step}; {run.last_good()}")
+                    run.check_losses(dict(terms, loss=loss), global_step)
                     clipfracs.append(stats["clipfrac"].item())
                     optimizer.zero_grad()
                     loss.backward()

@@ -211,16 +211,7 @@ def draw_normal(mean: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
 
 
 class Agent(nn.Module):
-    def __init__(
-        self,
-        obs_dim: int,
-        action_space: gym.Space,
-        norm_obs: bool,
-        *,
-        orthogonal_init: bool = True,
-        tanh_mean: bool = False,
-        fixed_action_std: bool = False,
-    ):
+    def __init__(self, obs_dim, action_space, norm_obs, *, orthogonal_init=True, tanh_mean=False, fixed_action_std=False):
         super().__init__()
         self.continuous = isinstance(action_space, gym.spaces.Box)
         act_dim = action_space.shape[0] if self.continuous else action_space.n
@@ -495,10 +486,7 @@ def main(args: Args):
                 else:  # ppo_loss takes the advantage against the critic's current value at every epoch
                     returns = compute_mc_returns(r, term, trunc, final_values, args.gamma, args.norm_returns)
                     advantages = returns - values
-            if not torch.isfinite(r).all():
-                raise SystemExit(
-                    f"error: {args.env_id} returned a non-finite reward before step {global_step}; {run.last_good()}"
-                )
+            run.check_rewards(r, global_step)
 
             # Update
             b_obs = obs.reshape((-1, obs_dim))
@@ -516,9 +504,7 @@ def main(args: Args):
                     mb = b_inds[start : start + minibatch_size]
                     minibatch = [x[mb] for x in (b_obs, b_actions, b_logprobs, b_advantages, b_returns, b_values)]
                     loss, terms, stats = ppo_loss(agent, *minibatch, args)
-                    bad = next((name for name, value in dict(terms, loss=loss).items() if not torch.isfinite(value)), None)
-                    if bad is not None:
-                        raise SystemExit(f"error: non-finite {bad} at step {global_step}; {run.last_good()}")
+                    run.check_losses(dict(terms, loss=loss), global_step)
                     clipfracs.append(stats["clipfrac"].item())
                     optimizer.zero_grad()
                     loss.backward()

@@ -286,6 +286,19 @@ class Run:
     def last_good(self) -> str:
         return last_good(self.checkpoint_path)
 
+    def check_rewards(self, rewards: torch.Tensor, global_step: int):
+        """A rollout's rewards finite, or one line naming the env and the last good checkpoint."""
+        if not torch.isfinite(rewards).all():
+            raise SystemExit(
+                f"error: {self.args.env_id} returned a non-finite reward before step {global_step}; {self.last_good()}"
+            )
+
+    def check_losses(self, terms: dict, global_step: int):
+        """Every term of a minibatch's loss finite, or one line naming the first that is not."""
+        bad = next((name for name, value in terms.items() if not torch.isfinite(value)), None)
+        if bad is not None:
+            raise SystemExit(f"error: non-finite {bad} at step {global_step}; {self.last_good()}")
+
     def close_logs(self):
         if self.writer is None:
             return
