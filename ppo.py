@@ -10,31 +10,27 @@ script's algorithm and nothing else.
 
 import math
 from dataclasses import asdict, dataclass
-from typing import Annotated, Literal, Optional
+from typing import Annotated, Optional
 
 import gymnasium as gym
 import numpy as np
 import torch
 import torch.nn as nn
 import torch.optim as optim
-import tyro
 from torch.distributions.categorical import Categorical
 from torch.distributions.normal import Normal
 
 from fwvpo_utils import flags
-from fwvpo_utils.envs import FiniteObservations, GaussianObsNoise, make_base_env
-from fwvpo_utils.flags import obs_noise_variances
-from fwvpo_utils.runs import RunArgs, check_stop, cli, start_run
+from fwvpo_utils.envs import FiniteObservations, GaussianObsNoise, ObsNormalizer, make_base_env
+from fwvpo_utils.fastpath import draw_normal, linear_layers, mlp_forward
+from fwvpo_utils.flags import FROM_BASE, ContinuousActionArgs, PPOArgs, obs_noise_variances
+from fwvpo_utils.runs import RunArgs, check_stop, cli, episode_returns, start_run
 
 SCRIPT = "ppo"
 
 
-# --help shows a flag's default as None where --base and the env's family set it: say so instead.
-FROM_BASE = tyro.conf.arg(help_behavior_hint="(default: by --base and the env's family)")
-
-
 @dataclass
-class Args(RunArgs):
+class Args(PPOArgs, ContinuousActionArgs, RunArgs):
     # Environment and budget
     env_id: str = "CartPole-v1"
     """the id of the environment"""
@@ -47,63 +43,8 @@ class Args(RunArgs):
     obs_noise_var: Optional[tuple[float, ...]] = None
     """explicit per-dimension variances of Gaussian observation noise (one value applies to all)"""
 
-    # PPO: each flag whose default is None takes its value from --base and the env's family
-    base: Literal["paper", "cleanrl"] = "paper"
-    """the PPO base: `paper` is Barhate's PPO-PyTorch as the paper used it (appendix G.1), `cleanrl` is CleanRL's PPO"""
-    num_steps: Annotated[Optional[int], FROM_BASE] = None
-    """steps per env per rollout (paper: 2000 classic control, 10240 MuJoCo; cleanrl: 2000, 2048)"""
-    learning_rate_actor: float = 3e-4
-    """the actor's learning rate"""
-    learning_rate_critic: Annotated[Optional[float], FROM_BASE] = None
-    """the critic's learning rate (both bases: 1e-3 classic control, 3e-4 MuJoCo)"""
-    anneal_lr: Annotated[Optional[bool], FROM_BASE] = None
-    """anneal both learning rates linearly to zero (paper: off; cleanrl: on)"""
-    adam_eps: Annotated[Optional[float], FROM_BASE] = None
-    """Adam's epsilon (paper: 1e-8, PyTorch's default; cleanrl: 1e-5)"""
-    gamma: float = 0.99
-    """the discount factor"""
-    advantage: Annotated[Optional[Literal["mc", "gae"]], FROM_BASE] = None
-    """`mc`: the Monte-Carlo return less the critic's current value, at every epoch (Barhate); `gae`: generalised
-    advantage estimation (paper: mc; cleanrl: gae)"""
-    gae_lambda: float = 0.95
-    """the lambda of generalised advantage estimation (with --advantage gae)"""
-    norm_returns: Annotated[Optional[bool], FROM_BASE] = None
-    """normalise the Monte-Carlo returns by the batch's mean and std (paper: on; cleanrl: off; needs --advantage mc)"""
-    bootstrap_truncation: Annotated[Optional[bool], FROM_BASE] = None
-    """bootstrap a time-limit truncation with the value of its final observation; off: it ends the episode like a
-    termination (paper: off; cleanrl: on)"""
-    num_minibatches: Annotated[Optional[int], FROM_BASE] = None
-    """minibatches per epoch (paper: 1, full batch; cleanrl: 4 classic control, 32 MuJoCo)"""
-    update_epochs: Annotated[Optional[int], FROM_BASE] = None
-    """epochs per update (both bases: 80 classic control, 10 MuJoCo)"""
-    norm_adv: Annotated[Optional[bool], FROM_BASE] = None
-    """normalise advantages per minibatch (paper: off; cleanrl: on)"""
-    clip_coef: float = 0.2
-    """the surrogate clipping coefficient"""
-    clip_vloss: Annotated[Optional[bool], FROM_BASE] = None
-    """clip the value loss as the surrogate is clipped (paper: off; cleanrl: on)"""
-    ent_coef: Annotated[Optional[float], FROM_BASE] = None
-    """the entropy coefficient (paper: 0.01; cleanrl: 0.01 classic control, 0.0 MuJoCo)"""
-    vf_coef: Annotated[Optional[float], FROM_BASE] = None
-    """the coefficient of the value loss 0.5 * MSE (paper: 1.0; cleanrl: 0.5)"""
-    max_grad_norm: Annotated[Optional[float], FROM_BASE] = None
-    """the maximum norm for gradient clipping, 0 for none (paper: 0; cleanrl: 0.5)"""
-    target_kl: Optional[float] = None
-    """stop an update's epochs early once the approximate KL exceeds this"""
-    orthogonal_init: Annotated[Optional[bool], FROM_BASE] = None
-    """orthogonal layer initialisation; off: PyTorch's default (paper: off; cleanrl: on)"""
-    norm_obs: Annotated[Optional[bool], FROM_BASE] = None
-    """normalise observations with running statistics (paper: off; cleanrl: off classic control, on MuJoCo)"""
-    norm_reward: Annotated[Optional[bool], FROM_BASE] = None
-    """scale rewards by a running std of the discounted return and clip them to [-10, 10] (paper: off; cleanrl: off
-    classic control, on MuJoCo)"""
-    clip_action: Annotated[Optional[bool], FROM_BASE] = None
-    """continuous actions: clip actions to the action space before the env sees them (paper: off; cleanrl: on)"""
-    tanh_mean: Annotated[Optional[bool], FROM_BASE] = None
-    """continuous actions: squash the action mean with tanh (paper: on; cleanrl: off)"""
-    fixed_action_std: Annotated[Optional[bool], FROM_BASE] = None
-    """continuous actions: a fixed action std, 0.6 lowered by 0.05 every 250k steps to 0.1 (Barhate); off: a learned
-    state-independent log-std (paper: on; cleanrl: off)"""
+    # PPO: its flags are fwvpo_utils.flags.PPOArgs' (--base, --num-steps, --clip-coef, ...), each
+    # whose default is None set by --base and the env's family
 
     # Run: the rest of the run's flags (evaluation, logging, checkpoints, models) are RunArgs'
     exp_name: str = SCRIPT
@@ -148,66 +89,6 @@ def layer_init(layer, std=np.sqrt(2), bias_const=0.0, orthogonal=True):
         torch.nn.init.orthogonal_(layer.weight, std)
         torch.nn.init.constant_(layer.bias, bias_const)
     return layer
-
-
-class ObsNormalizer(nn.Module):
-    """Running mean and variance of observations (as gymnasium's NormalizeObservation), kept in the
-    model so that a saved policy carries its statistics and evaluates with them frozen."""
-
-    def __init__(self, obs_dim: int, enabled: bool, clip: float = 10.0, eps: float = 1e-8):
-        super().__init__()
-        self.enabled, self.clip, self.eps = enabled, clip, eps
-        self.register_buffer("mean", torch.zeros(obs_dim, dtype=torch.float64))
-        self.register_buffer("var", torch.ones(obs_dim, dtype=torch.float64))
-        self.register_buffer("count", torch.tensor(1e-4, dtype=torch.float64))
-
-    def update(self, x: torch.Tensor):
-        """Chan et al.'s parallel update of the running moments with a batch of observations."""
-        if not self.enabled:
-            return
-        x = x.to(torch.float64)
-        count, n = self.count.item(), x.shape[0]
-        total = count + n
-        # One env's batch is one row: its mean is the row and its variance exactly 0, so the two reductions
-        # are skipped for the same numbers
-        delta = (x[0] if n == 1 else x.mean(0)) - self.mean
-        self.mean.add_(delta, alpha=n / total)
-        self.var.mul_(count / total)
-        if n > 1:
-            self.var.add_(x.var(0, unbiased=False), alpha=n / total)
-        self.var.add_(delta.square(), alpha=count * n / total**2)
-        self.count.fill_(total)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if not self.enabled:
-            return x.to(torch.float32)  # MuJoCo's observations are float64
-        x = (x - self.mean) / torch.sqrt(self.var + self.eps)
-        return torch.clamp(x, -self.clip, self.clip).to(torch.float32)
-
-
-@torch.no_grad()
-def linear_layers(net: nn.Sequential) -> list:
-    """The (bias, transposed weight) of each Linear of a Linear-Tanh-Linear-Tanh-Linear Sequential, for
-    `mlp_forward`. A rollout takes them once, as the weights change only at an update: a parameter's
-    transpose taken at every step costs more than the product on one observation."""
-    return [(layer.bias, layer.weight.t()) for layer in net[::2]]
-
-
-def mlp_forward(layers: list, x: torch.Tensor) -> torch.Tensor:
-    """`net(x)` from `linear_layers(net)`, by the products F.linear makes (addmm with the transposed weight):
-    the same numbers without nn.Module's per-call dispatch, which on one observation costs as much as the
-    arithmetic."""
-    (bias1, weight1), (bias2, weight2), (bias3, weight3) = layers
-    x = torch.tanh(torch.addmm(bias1, x, weight1))
-    x = torch.tanh(torch.addmm(bias2, x, weight2))
-    return torch.addmm(bias3, x, weight3)
-
-
-def draw_normal(mean: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
-    """`torch.normal(mean, std)`: the same draw from the same random stream (standard normals, scaled, then
-    shifted, as torch computes it), without its check that std >= 0, which costs a rollout step as much as
-    the draw."""
-    return torch.randn_like(mean).mul_(std).add_(mean)
 
 
 class Agent(nn.Module):
@@ -328,8 +209,12 @@ def compute_gae(rewards, values, terminations, truncations, final_values, next_v
     return advantages, advantages + values
 
 
+# The flags ppo_loss reads, and no other: main gives it only these (fwvpo_utils.flags.only).
+LOSS_FLAGS = "advantage norm_adv clip_coef clip_vloss ent_coef vf_coef".split()
+
+
 def ppo_loss(agent, obs, actions, logprobs, advantages, returns, values, args):
-    """The clipped PPO loss (Schulman et al. 2017, eq. 7) with clipped value loss and entropy bonus,
+    """The clipped PPO loss (Schulman et al. 2017, eq. 7; `args`: LOSS_FLAGS' values) with clipped value loss and entropy bonus,
     on one minibatch of normalised observations. Returns the loss and its logged terms."""
     _, newlogprob, entropy, newvalue = agent.get_action_and_value(obs, actions)
     newvalue = newvalue.view(-1)
@@ -358,11 +243,7 @@ def ppo_loss(agent, obs, actions, logprobs, advantages, returns, values, args):
 # Flags, models, evaluation ------------------------------------------------------------------------
 def model_head(a: dict) -> dict:
     """The Agent's base-dependent construction arguments from a model's (or this run's) args."""
-    return dict(
-        orthogonal_init=bool(a["orthogonal_init"]),
-        tanh_mean=bool(a["tanh_mean"]),
-        fixed_action_std=bool(a["fixed_action_std"]),
-    )
+    return {name: bool(a[name]) for name in ("orthogonal_init", "tanh_mean", "fixed_action_std")}
 
 
 def resolve_args(args: Args) -> Args:
@@ -379,18 +260,9 @@ def make_agent(obs_dim: int, action_space, a: dict) -> Agent:
 
 def evaluate(agent: Agent, args: Args, episodes: int, device, variant: Optional[dict] = None, seed: int = 0):
     """Episodic returns of the policy, acting as in training, with the observation statistics frozen."""
-    envs = make_vec_env(args, "eval", seed, 1, variant, train=False)
-    obs, _ = envs.reset(seed=seed)
-    returns = []
     acting = agent.acting_weights()
-    while len(returns) < episodes:
-        check_stop()
-        action, _, _ = agent.act(agent.obs_normalizer(torch.tensor(obs, device=device)), acting)
-        obs, _, _, _, infos = envs.step(action.cpu().numpy())
-        if "final_info" in infos and "episode" in infos["final_info"]:
-            returns += [float(r) for r in infos["final_info"]["episode"]["r"][infos["final_info"]["_episode"]]]
-    envs.close()
-    return np.array(returns[:episodes])
+    policy = lambda obs: agent.act(agent.obs_normalizer(torch.tensor(obs, device=device)), acting)[0].cpu().numpy()
+    return episode_returns(make_vec_env(args, "eval", seed, 1, variant, train=False), policy, episodes, seed)
 
 
 # Main ---------------------------------------------------------------------------------------------
@@ -413,6 +285,7 @@ def main(args: Args):
     )
     base_lrs = [args.learning_rate_actor, args.learning_rate_critic]
 
+    loss_args = flags.only(args, LOSS_FLAGS)
     batch_size = args.num_envs * args.num_steps
     minibatch_size = batch_size // args.num_minibatches
     num_iterations = max(1, args.total_timesteps // batch_size)
@@ -431,7 +304,7 @@ def main(args: Args):
     state = dict(agent=agent, optimizer=optimizer)
     next_obs_raw, _ = envs.reset(seed=args.seed)
     next_obs_raw = torch.tensor(next_obs_raw, device=device)
-    global_step, first_iteration, next_obs_raw, recent_returns = run.begin(state, envs, next_obs_raw)
+    global_step, first_iteration, next_obs_raw = run.begin(state, envs, next_obs_raw)
     writer = run.writer
     try:
         for iteration in range(first_iteration, num_iterations + 1):
@@ -463,17 +336,8 @@ def main(args: Args):
                     if args.bootstrap_truncation and ended.any():
                         final_obs = torch.tensor(np.stack(infos["final_obs"][ended]), device=device, dtype=torch.float32)
                         with torch.no_grad():
-                            final_values[step, torch.tensor(ended, device=device)] = agent.get_value(
-                                agent.obs_normalizer(final_obs)
-                            ).flatten()
-                    episode = infos["final_info"].get("episode")
-                    if episode is not None:
-                        for r, length in zip(
-                            episode["r"][infos["final_info"]["_episode"]], episode["l"][infos["final_info"]["_episode"]]
-                        ):
-                            writer.add_scalar("charts/episodic_return", r, global_step)
-                            writer.add_scalar("charts/episodic_length", length, global_step)
-                            recent_returns = (recent_returns + [float(r)])[-20:]
+                            final_values[step, ended] = agent.get_value(agent.obs_normalizer(final_obs)).flatten()
+                    run.log_episodes(infos["final_info"], global_step)
                 next_obs_raw = torch.from_numpy(next_obs_np.astype(np.float32)).to(device)
 
             with torch.no_grad():
@@ -503,7 +367,7 @@ def main(args: Args):
                     check_stop()
                     mb = b_inds[start : start + minibatch_size]
                     minibatch = [x[mb] for x in (b_obs, b_actions, b_logprobs, b_advantages, b_returns, b_values)]
-                    loss, terms, stats = ppo_loss(agent, *minibatch, args)
+                    loss, terms, stats = ppo_loss(agent, *minibatch, loss_args)
                     run.check_losses(dict(terms, loss=loss), global_step)
                     clipfracs.append(stats["clipfrac"].item())
                     optimizer.zero_grad()
@@ -529,7 +393,7 @@ def main(args: Args):
             writer.add_scalar("losses/clipfrac", np.mean(clipfracs), global_step)
             writer.add_scalar("losses/explained_variance", explained_var, global_step)
             writer.add_scalar("charts/SPS", run.sps(global_step), global_step)
-            run.iteration_done(iteration, state, envs, global_step, next_obs_raw, recent_returns)
+            run.iteration_done(iteration, state, envs, global_step, next_obs_raw)
     except KeyboardInterrupt as stop:
         run.stopped(stop, agent, global_step, envs)
         raise

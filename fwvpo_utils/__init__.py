@@ -3,11 +3,13 @@
 As CleanRL keeps `cleanrl_utils` beside its single-file algorithms, each script here holds its whole
 algorithm and imports from this package only what acts around it:
 
-- `flags`: the two PPO bases (`--base paper|cleanrl`) and the flag checks that every script shares.
-- `envs`: the paper's observation noise and env variants, and the wrapper that refuses a NaN observation.
+- `flags`: the two PPO bases (`--base paper|cleanrl`), PPO's flags (`PPOArgs`) and the flag checks.
+- `envs`: the paper's observation noise and env variants, the wrapper that refuses a NaN observation,
+  and the observation normaliser a model carries.
 - `checkpoints`: env and RNG state, checkpoints and model files, written whole or not at all.
 - `runs`: a run's folder, log and lock, `--resume` and `--load-model`, signals and the stop line,
-  evaluation at the end, and the command line.
+  episode logging, evaluation at the end, and the command line.
+- `fastpath`: the rollout's written-out torch calls (the same numbers, without per-call dispatch).
 
 It imports nothing from the scripts: a script hands it what it needs (its name, its Args, its agent).
 """

@@ -1,9 +1,12 @@
-"""The paper's observation noise (Section 5.3) and env variants (Section 5.4), and a guard on observations."""
+"""The paper's observation noise (Section 5.3) and env variants (Section 5.4), a guard on observations, and the
+normaliser of observations that a model carries."""
 
 from typing import Optional
 
 import gymnasium as gym
 import numpy as np
+import torch
+import torch.nn as nn
 from gymnasium.envs.classic_control.cartpole import CartPoleEnv
 
 from fwvpo_utils.flags import env_family
@@ -119,3 +122,38 @@ def make_base_env(env_id: str, variant: Optional[dict] = None, render_mode: Opti
         env = CartPoleVariant(render_mode=render_mode, **variant)
         return gym.wrappers.TimeLimit(env, spec.max_episode_steps)
     return gym.make(env_id, render_mode=render_mode, **(variant or {}))
+
+
+class ObsNormalizer(nn.Module):
+    """Running mean and variance of observations (as gymnasium's NormalizeObservation), kept in the
+    model so that a saved policy carries its statistics and evaluates with them frozen."""
+
+    def __init__(self, obs_dim: int, enabled: bool, clip: float = 10.0, eps: float = 1e-8):
+        super().__init__()
+        self.enabled, self.clip, self.eps = enabled, clip, eps
+        self.register_buffer("mean", torch.zeros(obs_dim, dtype=torch.float64))
+        self.register_buffer("var", torch.ones(obs_dim, dtype=torch.float64))
+        self.register_buffer("count", torch.tensor(1e-4, dtype=torch.float64))
+
+    def update(self, x: torch.Tensor):
+        """Chan et al.'s parallel update of the running moments with a batch of observations."""
+        if not self.enabled:
+            return
+        x = x.to(torch.float64)
+        count, n = self.count.item(), x.shape[0]
+        total = count + n
+        # One env's batch is one row: its mean is the row and its variance exactly 0, so the two reductions
+        # are skipped for the same numbers
+        delta = (x[0] if n == 1 else x.mean(0)) - self.mean
+        self.mean.add_(delta, alpha=n / total)
+        self.var.mul_(count / total)
+        if n > 1:
+            self.var.add_(x.var(0, unbiased=False), alpha=n / total)
+        self.var.add_(delta.square(), alpha=count * n / total**2)
+        self.count.fill_(total)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not self.enabled:
+            return x.to(torch.float32)  # MuJoCo's observations are float64
+        x = (x - self.mean) / torch.sqrt(self.var + self.eps)
+        return torch.clamp(x, -self.clip, self.clip).to(torch.float32)

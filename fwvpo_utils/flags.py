@@ -3,11 +3,14 @@
 import math
 import os
 import re
-from typing import Optional
+from dataclasses import dataclass
+from types import SimpleNamespace
+from typing import Annotated, Literal, Optional
 
 import gymnasium as gym
 import numpy as np
 import torch
+import tyro
 
 FAMILY_DEFAULTS = {
     # The paper's Table 2 (classic control).
@@ -111,6 +114,81 @@ BASE_DEFAULTS = {
         ),
     },
 }
+
+
+# --help shows a flag's default as None where --base and the env's family set it: say so instead.
+FROM_BASE = tyro.conf.arg(help_behavior_hint="(default: by --base and the env's family)")
+
+
+@dataclass
+class PPOArgs:
+    """PPO's flags, the same in every script, which each script's Args extends: a default of None is
+    the value of --base for the env's family (BASE_DEFAULTS, FAMILY_DEFAULTS)."""
+
+    # PPO: each flag whose default is None takes its value from --base and the env's family
+    base: Literal["paper", "cleanrl"] = "paper"
+    """the PPO base: `paper` is Barhate's PPO-PyTorch as the paper used it (appendix G.1), `cleanrl` is CleanRL's PPO"""
+    num_steps: Annotated[Optional[int], FROM_BASE] = None
+    """steps per env per rollout (paper: 2000 classic control, 10240 MuJoCo; cleanrl: 2000, 2048)"""
+    learning_rate_actor: float = 3e-4
+    """the actor's learning rate"""
+    learning_rate_critic: Annotated[Optional[float], FROM_BASE] = None
+    """the critic's learning rate (both bases: 1e-3 classic control, 3e-4 MuJoCo)"""
+    anneal_lr: Annotated[Optional[bool], FROM_BASE] = None
+    """anneal both learning rates linearly to zero (paper: off; cleanrl: on)"""
+    adam_eps: Annotated[Optional[float], FROM_BASE] = None
+    """Adam's epsilon (paper: 1e-8, PyTorch's default; cleanrl: 1e-5)"""
+    gamma: float = 0.99
+    """the discount factor"""
+    advantage: Annotated[Optional[Literal["mc", "gae"]], FROM_BASE] = None
+    """`mc`: the Monte-Carlo return less the critic's current value, at every epoch (Barhate); `gae`: generalised
+    advantage estimation (paper: mc; cleanrl: gae)"""
+    gae_lambda: float = 0.95
+    """the lambda of generalised advantage estimation (with --advantage gae)"""
+    norm_returns: Annotated[Optional[bool], FROM_BASE] = None
+    """normalise the Monte-Carlo returns by the batch's mean and std (paper: on; cleanrl: off; needs --advantage mc)"""
+    bootstrap_truncation: Annotated[Optional[bool], FROM_BASE] = None
+    """bootstrap a time-limit truncation with the value of its final observation; off: it ends the episode like a
+    termination (paper: off; cleanrl: on)"""
+    num_minibatches: Annotated[Optional[int], FROM_BASE] = None
+    """minibatches per epoch (paper: 1, full batch; cleanrl: 4 classic control, 32 MuJoCo)"""
+    update_epochs: Annotated[Optional[int], FROM_BASE] = None
+    """epochs per update (both bases: 80 classic control, 10 MuJoCo)"""
+    norm_adv: Annotated[Optional[bool], FROM_BASE] = None
+    """normalise advantages per minibatch (paper: off; cleanrl: on)"""
+    clip_coef: float = 0.2
+    """the surrogate clipping coefficient"""
+    clip_vloss: Annotated[Optional[bool], FROM_BASE] = None
+    """clip the value loss as the surrogate is clipped (paper: off; cleanrl: on)"""
+    ent_coef: Annotated[Optional[float], FROM_BASE] = None
+    """the entropy coefficient (paper: 0.01; cleanrl: 0.01 classic control, 0.0 MuJoCo)"""
+    vf_coef: Annotated[Optional[float], FROM_BASE] = None
+    """the coefficient of the value loss 0.5 * MSE (paper: 1.0; cleanrl: 0.5)"""
+    max_grad_norm: Annotated[Optional[float], FROM_BASE] = None
+    """the maximum norm for gradient clipping, 0 for none (paper: 0; cleanrl: 0.5)"""
+    target_kl: Optional[float] = None
+    """stop an update's epochs early once the approximate KL exceeds this"""
+    orthogonal_init: Annotated[Optional[bool], FROM_BASE] = None
+    """orthogonal layer initialisation; off: PyTorch's default (paper: off; cleanrl: on)"""
+    norm_obs: Annotated[Optional[bool], FROM_BASE] = None
+    """normalise observations with running statistics (paper: off; cleanrl: off classic control, on MuJoCo)"""
+    norm_reward: Annotated[Optional[bool], FROM_BASE] = None
+    """scale rewards by a running std of the discounted return and clip them to [-10, 10] (paper: off; cleanrl: off
+    classic control, on MuJoCo)"""
+
+
+@dataclass
+class ContinuousActionArgs:
+    """PPO's flags for a Gaussian policy, in the Args of a script that trains continuous actions."""
+
+    # PPO
+    clip_action: Annotated[Optional[bool], FROM_BASE] = None
+    """continuous actions: clip actions to the action space before the env sees them (paper: off; cleanrl: on)"""
+    tanh_mean: Annotated[Optional[bool], FROM_BASE] = None
+    """continuous actions: squash the action mean with tanh (paper: on; cleanrl: off)"""
+    fixed_action_std: Annotated[Optional[bool], FROM_BASE] = None
+    """continuous actions: a fixed action std, 0.6 lowered by 0.05 every 250k steps to 0.1 (Barhate); off: a learned
+    state-independent log-std (paper: on; cleanrl: off)"""
 
 
 # Diagonal noise covariances of the paper's appendix G.2, by env family.
@@ -307,6 +385,12 @@ def check_gp_flags(args):
             raise SystemExit(f"error: --{name.replace('_', '-')} must be in [{low:g}, {high:g}], got {value}")
 
 
+def only(args, names) -> SimpleNamespace:
+    """The flags `names` of `args` and no other, for a function that reads those alone (a script's
+    `ppo_loss`): it can then be read, and called, without a whole Args, and reading another flag fails."""
+    return SimpleNamespace(**{name: getattr(args, name) for name in names})
+
+
 def check(args, rules: dict):
     """Each named flag against its rule, in order, the first that fails one line; a None value is a flag left
     to its default. A rule is "positive", "positive and finite", ">= 0 and finite", an interval such as
@@ -332,3 +416,31 @@ def check(args, rules: dict):
                 r = f"in {r}"
             if not ok:
                 raise SystemExit(f"error: {flag} must be {r}, got {value}")
+
+
+def check_fwvpo_flags(args):
+    """FWVPO's own flags (fwvpo_ppo.py, fwvpo_continuous.py) after resolve_args: each within its domain, the
+    measurement sets within the pool and the rollout, and the GP prior's (check_gp_flags)."""
+    if not 1 <= args.bnn_layers <= 3:
+        raise SystemExit(f"error: --bnn-layers must be 1, 2 or 3, got {args.bnn_layers}")
+    positive = "positive and finite"
+    # sigma_init is a fraction of the prior's scale: past 10 the network is noise
+    rules = dict(num_function_samples="[1, 1000]", sigma_init="(0, 10]", learning_rate_sigma=positive)
+    rules.update(dict.fromkeys(("alpha_old", "alpha_prior", "alpha_marginal", "entropy_hinge_coef"), ">= 0 and finite"))
+    rules.update(dict.fromkeys(("entropy_rho", "critic_lr", "gp_variance", "gp_jitter", "gp_lengthscale"), positive))
+    rules.update(critic_steps=("positive", 1000), critic_width=("positive", 4096), regularise_every="positive")
+    check(args, dict(rules, measurement_size=("positive", 10_000), pool_capacity=10**7))
+    if not args.measurement_size <= args.pool_size <= args.pool_capacity:
+        raise SystemExit(
+            f"error: need measurement-size <= pool-size <= pool-capacity, got "
+            f"{args.measurement_size}, {args.pool_size}, {args.pool_capacity}"
+        )
+    if args.num_envs * args.num_steps < args.measurement_size:
+        raise SystemExit(
+            f"error: a rollout of {args.num_envs * args.num_steps} steps cannot give the {args.measurement_size} "
+            "rollout states of a measurement set; lower --measurement-size"
+        )
+    if args.entropy_hinge_coef > 0 and args.num_function_samples < 2:
+        raise SystemExit("error: the entropy hinge needs --num-function-samples >= 2 (a spread across draws)")
+    check_gp_flags(args)
+    return args

@@ -183,6 +183,8 @@ class Run:
     last_state: Optional[dict] = None
     written_step: Optional[int] = None
     writer: Optional[SummaryWriter] = None
+    # The last 20 episodes' returns, for the progress line.
+    recent_returns: list = field(default_factory=list)
 
     @property
     def num_iterations(self) -> int:
@@ -197,28 +199,40 @@ class Run:
     def begin(self, state: dict, envs, next_obs_raw: torch.Tensor):
         """Training's start. On --resume, each object of `state` (by its checkpoint key; None where this
         run has none) loads its `state_dict` from the checkpoint, and the envs and the RNGs theirs; then
-        the log opens and the clock starts. Returns the step, the first iteration, the next observation
-        and the recent returns to go on from: the checkpoint's, or a fresh run's (0, 1, `next_obs_raw`, [])."""
-        global_step, first_iteration, recent_returns, resumed = 0, 1, [], self.resumed
+        the log opens and the clock starts. Returns the step, the first iteration and the next observation
+        to go on from: the checkpoint's, or a fresh run's (0, 1, `next_obs_raw`)."""
+        global_step, first_iteration, resumed = 0, 1, self.resumed
         if resumed is not None:
             with self.restoring():
                 for name, obj in state.items():
                     if obj is not None:
                         obj.load_state_dict(resumed[name])
                 restore_env_state(envs, resumed["envs"])
-                next_obs_raw, recent_returns = resumed["next_obs_raw"], resumed["recent_returns"]
+                next_obs_raw, self.recent_returns = resumed["next_obs_raw"], resumed["recent_returns"]
                 global_step, first_iteration = resumed["global_step"], resumed["iteration"] + 1
                 restore_rng_state(resumed["rng"])
             print(f"resumed at step {global_step}, iteration {first_iteration} of {self.num_iterations}")
         self.open_log()
         self.clock = dict(start=time.time(), start_step=global_step, last=time.time(), last_step=global_step)
-        return global_step, first_iteration, next_obs_raw, recent_returns
+        return global_step, first_iteration, next_obs_raw
+
+    def log_episodes(self, final_info: dict, global_step: int):
+        """The episodes a step of the vector env ended (its `final_info`): each one's return and length
+        logged, the last 20 returns kept for the progress line."""
+        episode = final_info.get("episode")
+        if episode is None:
+            return
+        ended = final_info["_episode"]
+        for r, length in zip(episode["r"][ended], episode["l"][ended]):
+            self.writer.add_scalar("charts/episodic_return", r, global_step)
+            self.writer.add_scalar("charts/episodic_length", length, global_step)
+            self.recent_returns = (self.recent_returns + [float(r)])[-20:]
 
     def sps(self, global_step: int) -> int:
         """Steps per second since this process started training."""
         return int((global_step - self.clock["start_step"]) / (time.time() - self.clock["start"]))
 
-    def progress(self, global_step: int, last_iteration: bool, recent_returns: list):
+    def progress(self, global_step: int, last_iteration: bool):
         """A progress line every 10 s and at the end, with the ETA from the speed since the previous line,
         which tracks a change in the machine's load."""
         now, clock, total = time.time(), self.clock, self.args.total_timesteps
@@ -227,7 +241,7 @@ class Run:
         recent_sps = (global_step - clock["last_step"]) / max(now - clock["last"], 1e-9)
         clock["last"], clock["last_step"] = now, global_step
         eta = (total - global_step) / max(recent_sps, 1)
-        recent = f"{np.mean(recent_returns):.1f}" if recent_returns else "n/a"
+        recent = f"{np.mean(self.recent_returns):.1f}" if self.recent_returns else "n/a"
         print(
             f"step {global_step}/{total} ({100 * global_step / total:.0f}%) "
             f"| SPS {recent_sps:.0f} | return (last 20) {recent} | ETA {eta / 60:.1f} min",
@@ -311,16 +325,16 @@ class Run:
     def save_model(self, agent, global_step: int, finished: bool) -> bool:
         return save_model(self.model_path, self.script, agent, self.args, global_step, finished)
 
-    def iteration_done(self, iteration: int, state: dict, envs, global_step: int, next_obs_raw, recent_returns: list):
+    def iteration_done(self, iteration: int, state: dict, envs, global_step: int, next_obs_raw):
         """The end of an iteration: the progress line, and everything --resume needs to go on from here bit
         for bit (`state`'s objects as `begin` takes them, the envs, the RNGs) kept for a stop before the
         next one, and written as the checkpoint every --checkpoint-every iterations and at the last."""
-        self.progress(global_step, iteration == self.num_iterations, recent_returns)
+        self.progress(global_step, iteration == self.num_iterations)
         if self.args.checkpoint_every <= 0:
             return
         checkpoint = dict(iteration=iteration, global_step=global_step, envs=env_state(envs), next_obs_raw=next_obs_raw)
         checkpoint.update({name: None if obj is None else obj.state_dict() for name, obj in state.items()})
-        checkpoint.update(recent_returns=recent_returns, rng=rng_state(), script=self.script, args=asdict(self.args))
+        checkpoint.update(recent_returns=self.recent_returns, rng=rng_state(), script=self.script, args=asdict(self.args))
         self.last_state = copy.deepcopy(checkpoint)
         if iteration % self.args.checkpoint_every == 0 or iteration == self.num_iterations:
             self.writer.flush()  # the log up to the checkpoint is on disk with it
@@ -418,6 +432,20 @@ def start_run(args, Args, script: str, resolve: Callable, make_agent: Callable) 
     return Run(script, args, run_dir, run_name, device, resumed, loaded)
 
 
+def episode_returns(envs, policy: Callable, episodes: int, seed: int) -> np.ndarray:
+    """The returns of the first `episodes` episodes that `policy` (a batch of observations to a batch of
+    actions, numpy) plays in the vector env `envs` from its reset with `seed`; `envs` is closed after."""
+    obs, _ = envs.reset(seed=seed)
+    returns = []
+    while len(returns) < episodes:
+        check_stop()
+        obs, _, _, _, infos = envs.step(policy(obs))
+        if "final_info" in infos and "episode" in infos["final_info"]:
+            returns += [float(r) for r in infos["final_info"]["episode"]["r"][infos["final_info"]["_episode"]]]
+    envs.close()
+    return np.array(returns[:episodes])
+
+
 def evaluate_all(agent, args, writer: SummaryWriter, run_dir: str, device, global_step: int, evaluate: Callable):
     """Evaluation on the env, then on each paper variant if asked; to tensorboard and eval.json.
     `evaluate(agent, args, episodes, device, variant, seed)` is the script's: it acts as the script acts."""
@@ -479,13 +507,15 @@ def _class_sections(cls) -> list:
 
 
 def _sections(Args) -> list:
-    """Args' sections, each `(title, [(field, docstring)])`, with those of the dataclass it extends
-    (RunArgs): the base's sections go in as one block at the first section of Args titled as one of
-    them (or at the end), a section of both titles holding Args' fields and then the base's."""
-    own, base = (
-        _class_sections(Args),
-        [s for c in Args.__mro__[1:] if "__dataclass_fields__" in vars(c) for s in _class_sections(c)],
-    )
+    """Args' sections, each `(title, [(field, docstring)])`, with those of the dataclasses it extends
+    (PPOArgs, RunArgs, ...; sections of one title joined, in the order of the bases): the bases' sections
+    go in as one block at the first section of Args titled as one of them (or at the end), a section of
+    both titles holding Args' fields and then the bases'."""
+    own, joined = _class_sections(Args), {}
+    for c in Args.__mro__[1:]:
+        for title, members in _class_sections(c) if "__dataclass_fields__" in vars(c) else []:
+            joined.setdefault(title, []).extend(members)
+    base = list(joined.items())
     shared = {title for title, _ in base} & {title for title, _ in own}
     at = next((i for i, (title, _) in enumerate(own) if title in shared), len(own))
     mine = dict(own)

@@ -212,30 +212,6 @@ def test_act_gives_the_action_log_probability_and_value_the_distribution_and_cri
     assert torch.equal(value, expected_value)
 
 
-@pytest.mark.parametrize("shape", [(1, 3), (4, 17)])
-def test_draw_normal_is_torch_normal_from_the_same_random_stream(shape):
-    mean, std = torch.randn(shape), torch.rand(shape[-1]).expand(shape)
-    torch.manual_seed(2)
-    expected = torch.normal(mean, std)
-    torch.manual_seed(2)
-    assert torch.equal(ppo.draw_normal(mean, std), expected)
-
-
-@pytest.mark.parametrize("rows", [1, 4])
-def test_observation_statistics_follow_gymnasiums_running_mean_std(rows):
-    from gymnasium.wrappers.utils import RunningMeanStd
-
-    torch.manual_seed(0)
-    normalizer, reference = ppo.ObsNormalizer(3, enabled=True), RunningMeanStd(shape=(3,))
-    for _ in range(50):
-        x = torch.randn(rows, 3) * torch.tensor([1.0, 10.0, 0.1]) + torch.tensor([0.0, 5.0, -2.0])
-        normalizer.update(x)
-        reference.update(x.double().numpy())
-    assert normalizer.count.item() == pytest.approx(reference.count, rel=1e-12)
-    np.testing.assert_allclose(normalizer.mean.numpy(), reference.mean, rtol=1e-12, atol=1e-14)
-    np.testing.assert_allclose(normalizer.var.numpy(), reference.var, rtol=1e-12)
-
-
 # ------------------------------------------------------------------------------------------------
 # GAE
 # ------------------------------------------------------------------------------------------------

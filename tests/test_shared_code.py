@@ -21,9 +21,6 @@ SHARED = {
         name: TRAINING
         for name in (
             "layer_init",
-            "linear_layers",
-            "mlp_forward",
-            "ObsNormalizer",
             "compute_gae",
             "compute_mc_returns",
         )
@@ -61,6 +58,7 @@ SHARED = {
             "draw_measurement_set",
             "gp_prior_cholesky",
             "ppo_loss",
+            "LOSS_FLAGS",
             "gp_prior_flags",
             "regulariser_flags",
         )
@@ -70,7 +68,6 @@ SHARED = {
     # Family code: a FWVPO script holds the copy of its own family only.
     **{name: [*BOTH, CONTINUOUS] for name in ("action_std_at", "make_env", "make_vec_env", "model_head")},
     "mixture_log_prob": BNN,
-    "draw_normal": [*BOTH, CONTINUOUS],
 }
 
 
@@ -106,11 +103,12 @@ def test_no_script_holds_a_copy_of_the_run_machinery():
     """What fwvpo_utils holds lives there once: a script that defines one of its names again has forked it."""
     import fwvpo_utils.checkpoints
     import fwvpo_utils.envs
+    import fwvpo_utils.fastpath
     import fwvpo_utils.flags
     import fwvpo_utils.runs
 
     machinery = set()
-    for module in (fwvpo_utils.checkpoints, fwvpo_utils.envs, fwvpo_utils.flags, fwvpo_utils.runs):
+    for module in (fwvpo_utils.checkpoints, fwvpo_utils.envs, fwvpo_utils.fastpath, fwvpo_utils.flags, fwvpo_utils.runs):
         machinery |= set(top_level_definitions(str(Path(module.__file__).relative_to(ROOT))))
     machinery -= {"resolve_args"}  # each script's own resolve_args calls the shared one, then checks its flags
     copies = {script: sorted(machinery & set(DEFINITIONS[script])) for script in TRAINING}

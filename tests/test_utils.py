@@ -6,6 +6,8 @@ import subprocess
 import sys
 import textwrap
 
+import gymnasium as gym
+import numpy as np
 import pytest
 import torch
 
@@ -297,3 +299,94 @@ def test_each_script_checks_its_own_flags_up_front(script, flags, message):
     with pytest.raises(SystemExit) as e:
         module.resolve_args(module.Args(env_id=env_id, **flags))
     assert message in str(e.value)
+
+
+@pytest.mark.parametrize("shape", [(1, 3), (4, 17)])
+def test_draw_normal_is_torch_normal_from_the_same_random_stream(shape):
+    from fwvpo_utils.fastpath import draw_normal
+
+    mean, std = torch.randn(shape), torch.rand(shape[-1]).expand(shape)
+    torch.manual_seed(2)
+    expected = torch.normal(mean, std)
+    torch.manual_seed(2)
+    assert torch.equal(draw_normal(mean, std), expected)
+
+
+@pytest.mark.parametrize("rows", [1, 4])
+def test_observation_statistics_follow_gymnasiums_running_mean_std(rows):
+    from gymnasium.wrappers.utils import RunningMeanStd
+
+    from fwvpo_utils.envs import ObsNormalizer
+
+    torch.manual_seed(0)
+    normalizer, reference = ObsNormalizer(3, enabled=True), RunningMeanStd(shape=(3,))
+    for _ in range(50):
+        x = torch.randn(rows, 3) * torch.tensor([1.0, 10.0, 0.1]) + torch.tensor([0.0, 5.0, -2.0])
+        normalizer.update(x)
+        reference.update(x.double().numpy())
+    assert normalizer.count.item() == pytest.approx(reference.count, rel=1e-12)
+    np.testing.assert_allclose(normalizer.mean.numpy(), reference.mean, rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(normalizer.var.numpy(), reference.var, rtol=1e-12)
+
+
+def test_mlp_forward_of_linear_layers_is_the_sequentials_own_output():
+    from fwvpo_utils.fastpath import linear_layers, mlp_forward
+
+    torch.manual_seed(0)
+    net = torch.nn.Sequential(
+        torch.nn.Linear(5, 7), torch.nn.Tanh(), torch.nn.Linear(7, 7), torch.nn.Tanh(), torch.nn.Linear(7, 3)
+    )
+    for rows in (1, 6):
+        x = torch.randn(rows, 5)
+        with torch.no_grad():
+            assert torch.equal(mlp_forward(linear_layers(net), x), net(x))
+
+
+def test_episode_returns_are_the_first_episodes_a_policy_plays_from_the_seeded_reset():
+    from fwvpo_utils.runs import episode_returns
+
+    def envs():
+        return gym.vector.SyncVectorEnv(
+            [lambda: gym.wrappers.RecordEpisodeStatistics(gym.make("CartPole-v1"))],
+            autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
+        )
+
+    push_left = lambda obs: np.zeros(len(obs), dtype=np.int64)
+    # by hand: always pushing left, each episode lasts until the pole falls
+    expected = []
+    env = gym.make("CartPole-v1")
+    env.reset(seed=4)
+    for _ in range(3):
+        steps, done = 0, False
+        while not done:
+            _, _, terminated, truncated, _ = env.step(0)
+            steps, done = steps + 1, terminated or truncated
+        expected.append(float(steps))
+        env.reset()
+    assert episode_returns(envs(), push_left, 3, seed=4).tolist() == expected
+    assert len(episode_returns(envs(), push_left, 2, seed=4)) == 2
+
+
+def test_the_run_logs_each_ended_episode_and_keeps_the_last_20_returns():
+    from fwvpo_utils.runs import Run
+
+    logged = []
+    writer = type("Writer", (), {"add_scalar": lambda self, tag, value, step: logged.append((tag, float(value), step))})()
+    run = Run("ppo", None, "dir", "name", torch.device("cpu"), None, None, writer=writer)
+    for k in range(25):
+        ended = np.array([True, k % 2 == 0])
+        episode = dict(r=np.array([float(k), 100.0 + k]), l=np.array([k + 1, 7]))
+        run.log_episodes(dict(episode=episode, _episode=ended), global_step=10 * k)
+    run.log_episodes({}, global_step=999)  # no episode ended: nothing logged
+    returns = [value for tag, value, _ in logged if tag == "charts/episodic_return"]
+    assert len(returns) == 25 + 13 and ("charts/episodic_length", 7.0, 0) in logged
+    assert run.recent_returns == returns[-20:]
+
+
+def test_only_gives_the_named_flags_and_refuses_any_other():
+    from fwvpo_utils.flags import only
+
+    picked = only(ppo.Args(clip_coef=0.3), ppo.LOSS_FLAGS)
+    assert picked.clip_coef == 0.3 and sorted(vars(picked)) == sorted(ppo.LOSS_FLAGS)
+    with pytest.raises(AttributeError):
+        picked.learning_rate_actor
