@@ -6,7 +6,9 @@
 Each case of tests/test_same_numbers.py (a few tiny iterations of one script on one env under one base,
 with the flags that test gives) is trained once with each checkout's scripts, in a process of its own,
 and every final weight tensor, every logged scalar series (SPS and the wall-clock-dependent ones left
-out) and the files each run writes are compared exactly. A refactor must leave all of them identical.
+out), the files each run writes, the contents of its JSON files and what its model file holds beside
+the weights (the args it was trained with) are compared exactly. A refactor must leave all of them
+identical.
 tests/test_same_numbers.py compares against recorded values to a tolerance, since another CPU rounds
 in another order; here both sides run on one machine, so nothing short of equality passes.
 """
@@ -43,16 +45,20 @@ def fingerprint(root: str, case: str) -> dict:
         module.main(module.Args(env_id=env_id, base=base, exp_name="same", **flags))
         (model,) = glob.glob(f"runs/*/{script}.model")
         run_dir = os.path.dirname(model)
-        weights = torch.load(model, weights_only=True)["model"]
+        saved = torch.load(model, weights_only=True)
+        weights = saved["model"]
         acc = EventAccumulator(run_dir, size_guidance={"scalars": 0})
         acc.Reload()
         scalars = {
             tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"] if tag not in CLOCK_TAGS
         }
         files = sorted(os.path.relpath(p, run_dir) for p in glob.glob(os.path.join(run_dir, "**"), recursive=True))
+        # what a run writes as JSON (its args, its evaluation), read back: the same values, in any key order
+        written = {name: json.load(open(os.path.join(run_dir, name))) for name in files if name.endswith(".json")}
+        written["model file"] = {k: v for k, v in saved.items() if k != "model"}  # its args, steps, script
     files = [f for f in files if not f.startswith("events.out")]
     digest = {name: hashlib.sha256(w.cpu().contiguous().numpy().tobytes()).hexdigest() for name, w in weights.items()}
-    return dict(weights=digest, scalars=scalars, files=files)
+    return dict(weights=digest, scalars=scalars, files=files, json=written)
 
 
 def run_case(root: str, case: str) -> dict:
@@ -85,7 +91,7 @@ def main():
     differing = []
     for case in cases:
         before, after = run_case(os.path.abspath(opts.before), case), run_case(ROOT, case)
-        what = [k for k in ("weights", "scalars", "files") if before[k] != after[k]]
+        what = [k for k in ("weights", "scalars", "files", "json") if before[k] != after[k]]
         print(f"{case:40s} {'identical' if not what else 'DIFFERENT: ' + ', '.join(what)}", flush=True)
         if what:
             differing.append(case)
