@@ -13,7 +13,6 @@ from typing import Dict, List, Sequence, Tuple
 import numpy as np
 import scipy.stats
 from rliable import library as rly
-from rliable import metrics
 
 MARGIN = 0.25  # `similar`: P(X > Y) within [0.25, 0.75]; `not_less`: P(X > Y) not below 0.25
 
@@ -55,11 +54,26 @@ def _estimates(score_dict, func, reps, seed):
         np.random.set_state(saved)
 
 
+def interquartile_mean(s: np.ndarray, axis=None):
+    """The IQM of Agarwal et al. (2021), scipy.stats.trim_mean(s, 0.25, axis) (rliable's
+    `aggregate_iqm` with axis None) written out with the same partition and mean, so the same
+    floats, without scipy's per-call argument handling, which costs more than the mean itself
+    inside a 10,000-fold bootstrap. Input holding NaN is left to scipy."""
+    if np.isnan(s).any():
+        return scipy.stats.trim_mean(s, 0.25, axis=axis)
+    if axis is None:
+        s, axis = s.ravel(), 0
+    n = s.shape[axis]
+    low = int(0.25 * n)
+    kept = np.partition(s, (low, n - low - 1), axis=axis)
+    return np.take(kept, np.arange(low, n - low), axis=axis).mean(axis=axis)
+
+
 def iqm_mean(scores: np.ndarray, reps: int, seed: int = 0) -> Dict[str, Tuple[float, float, float]]:
     """IQM and mean over runs (rows) and tasks (columns) of one arm, each (point, low, high) with a
     95 % stratified bootstrap interval (runs resampled within each task)."""
     scores = np.asarray(scores, dtype=float).reshape(len(scores), -1)
-    func = lambda s: np.array([metrics.aggregate_iqm(s), metrics.aggregate_mean(s)])  # noqa: E731
+    func = lambda s: np.array([interquartile_mean(s), s.mean()])  # noqa: E731
     point, ci = _estimates({"a": scores}, func, reps, seed)
     return {name: (float(point["a"][i]), float(ci["a"][0, i]), float(ci["a"][1, i])) for i, name in enumerate(("iqm", "mean"))}
 
@@ -74,7 +88,7 @@ def iqm_mean_over_steps(matrix: np.ndarray, reps: int, seed: int = 0) -> Dict[st
     if not cols.any():
         return out
     n = int(cols.sum())
-    func = lambda s: np.concatenate([scipy.stats.trim_mean(s, 0.25, axis=0), s.mean(axis=0)])  # noqa: E731
+    func = lambda s: np.concatenate([interquartile_mean(s, axis=0), s.mean(axis=0)])  # noqa: E731
     point, ci = _estimates({"a": matrix[:, cols]}, func, reps, seed)
     for i, name in enumerate(("iqm", "mean")):
         out[name][0, cols] = point["a"][i * n : (i + 1) * n]
@@ -82,12 +96,30 @@ def iqm_mean_over_steps(matrix: np.ndarray, reps: int, seed: int = 0) -> Dict[st
     return out
 
 
+def pairwise_improvement(x: np.ndarray, y: np.ndarray) -> float:
+    """rliable's `metrics.probability_of_improvement` (Agarwal et al., 2021): per task, the
+    Mann-Whitney U of X over Y divided by |X| |Y|, 0.5 where the two columns are equal, averaged
+    over tasks. U is counted pair by pair ([x > y] + [x = y] / 2) rather than by scipy's ranks: the
+    same half-integer, so the same float, at a fraction of the cost inside a 10,000-fold bootstrap.
+    A NaN gives NaN, as scipy's does."""
+    per_task = []
+    for a, b in zip(x.T, y.T):
+        if np.array_equal(a, b):
+            per_task.append(0.5)
+        elif np.isnan(a).any() or np.isnan(b).any():
+            per_task.append(np.nan)
+        else:
+            u = (a[:, None] > b[None, :]).sum() + 0.5 * (a[:, None] == b[None, :]).sum()
+            per_task.append(float(u) / (len(a) * len(b)))
+    return np.mean(per_task)
+
+
 def probability_of_improvement(x: np.ndarray, y: np.ndarray, reps: int, seed: int = 0) -> Tuple[float, float, float]:
     """P(X > Y) (ties count a half; averaged over tasks, the columns) and its 95 % stratified
     bootstrap interval, X's and Y's runs resampled independently within each task."""
     x = np.asarray(x, dtype=float).reshape(len(x), -1)
     y = np.asarray(y, dtype=float).reshape(len(y), -1)
-    func = lambda a, b: np.array([metrics.probability_of_improvement(a, b)])  # noqa: E731
+    func = lambda a, b: np.array([pairwise_improvement(a, b)])  # noqa: E731
     point, ci = _estimates({"xy": [x, y]}, func, reps, seed)
     return float(point["xy"][0]), float(ci["xy"][0, 0]), float(ci["xy"][1, 0])
 

@@ -213,6 +213,40 @@ def test_smoke_ray_runs_what_is_missing(local_run, tmp_path):
     assert _stored(results) == stored
 
 
+def test_pairwise_improvement_is_rliables_to_the_bit():
+    # The bootstrap's statistic counted pair by pair must be rliable's Mann-Whitney one, float for
+    # float: ties, equal columns, several tasks, unequal seed counts and NaN.
+    from rliable import metrics
+
+    rng = np.random.default_rng(0)
+    for n_x, n_y, tasks in [(3, 3, 1), (5, 4, 2), (10, 7, 3), (2, 6, 1)]:
+        for _ in range(20):
+            x = rng.integers(0, 6, (n_x, tasks)).astype(float) / 3
+            y = rng.integers(0, 6, (n_y, tasks)).astype(float) / 3
+            assert stats.pairwise_improvement(x, y) == metrics.probability_of_improvement(x, y)
+    same = rng.normal(size=(4, 2))
+    assert stats.pairwise_improvement(same, same.copy()) == metrics.probability_of_improvement(same, same.copy()) == 0.5
+    x, y = rng.normal(size=(4, 1)), rng.normal(size=(4, 1))
+    x[1, 0] = np.nan
+    assert np.isnan(stats.pairwise_improvement(x, y)) and np.isnan(metrics.probability_of_improvement(x, y))
+
+
+def test_interquartile_mean_is_scipys_to_the_bit():
+    # The IQM written out must give scipy's trim_mean (and rliable's aggregate_iqm) float for float,
+    # over every axis the bootstrap uses, seed counts 1-40, and with NaN.
+    import scipy.stats
+    from rliable import metrics
+
+    rng = np.random.default_rng(1)
+    for n in range(1, 41):
+        for cols in (1, 3, 20):
+            s = rng.normal(size=(n, cols)) * rng.uniform(1, 500)
+            assert np.array_equal(stats.interquartile_mean(s, axis=0), scipy.stats.trim_mean(s, 0.25, axis=0))
+            assert stats.interquartile_mean(s) == metrics.aggregate_iqm(s)
+    s[2, 1] = np.nan
+    assert np.array_equal(stats.interquartile_mean(s, axis=0), scipy.stats.trim_mean(s, 0.25, axis=0), equal_nan=True)
+
+
 def test_iqm_and_probability_of_improvement_by_hand():
     # IQM of 1..8: the middle half 3, 4, 5, 6, mean 4.5; of 1..4 and 100: a quarter of 5 runs cut from
     # each end, scipy's trim_mean cuts int(1.25) = 1 run: (2 + 3 + 4) / 3 = 3.
