@@ -26,6 +26,7 @@ import os
 import signal
 import sys
 import time
+import zlib
 
 import numpy as np
 
@@ -100,6 +101,12 @@ def stat_values(stat, curves, total, budget):
     return np.array(rows, dtype=float)
 
 
+def bootstrap_seed(*key) -> int:
+    """The seed of one interval's bootstrap, from what it measures alone: an interval does not move
+    when arms or comparisons are added beside it."""
+    return zlib.crc32(repr(key).encode()) % 2**31
+
+
 def _paired(x, y):
     """A side with one value per seed set against each value of the other."""
     if x.shape[1] == 1 and y.shape[1] > 1:
@@ -153,7 +160,6 @@ def analyse(claim, budget, base, results_dir, figure_path):
     by = {}
     for r, res in have:
         by.setdefault((r.env_id, r.arm), []).append(res)
-    seed = 0
     title = f"{claim.figure} ({claim.name}), budget {budget.name}" + ("" if base == "none" else f", base {base}")
 
     if claim.kind == "toy":
@@ -216,9 +222,9 @@ def analyse(claim, budget, base, results_dir, figure_path):
                 env_seeds[arm.label] = curves
                 m = stats.curve_scores(curves, grid, budget.window)
                 final = m[:, -1]
+                seed = bootstrap_seed(claim.name, env, arm.label)
                 env_curves[arm.label] = (grid, stats.iqm_mean_over_steps(m, budget.reps, seed)["iqm"])
-                seed += 1
-                est = stats.iqm_mean(final[:, None], budget.reps, seed)
+                est = stats.iqm_mean(final[:, None], budget.reps, seed + 1)
                 out["cells"][(env, arm.label)] = final
                 out["rows"].append(
                     dict(
@@ -244,8 +250,7 @@ def analyse(claim, budget, base, results_dir, figure_path):
                 matrix = np.array([[e[n]["mean"] for n in names] for e in evals])
                 s["variants"] = (names, matrix)
                 out["cells"][(env, arm.label)] = matrix[:, 1:].mean(1)  # each seed's mean over the paper's variants
-                est = stats.iqm_mean_over_steps(matrix, budget.reps, seed)
-                seed += 1
+                est = stats.iqm_mean_over_steps(matrix, budget.reps, bootstrap_seed(claim.name, env, arm.label))
                 env_curves[arm.label] = est["mean"]
                 for j, name in enumerate(names):
                     out["rows"].append(
@@ -314,7 +319,7 @@ def analyse(claim, budget, base, results_dir, figure_path):
                     out["tests"].append(row)
                     continue
                 x, y = _paired(x, y)
-                seed += 1
+                seed = bootstrap_seed(claim.name, where, test.x, test.y, test.kind, test.x_stat, test.y_stat)
                 p = stats.probability_of_improvement(x, y, budget.reps, seed)
                 v = stats.verdict(test.kind, p[1], p[2])
                 if min(len(x), len(y)) < MIN_SEEDS:

@@ -247,6 +247,34 @@ def test_interquartile_mean_is_scipys_to_the_bit():
     assert np.array_equal(stats.interquartile_mean(s, axis=0), scipy.stats.trim_mean(s, 0.25, axis=0), equal_nan=True)
 
 
+def test_an_interval_does_not_move_when_arms_are_added_beside_it(tmp_path):
+    # Each bootstrap is seeded by what it measures: fig8 without its "no old posterior" arms gives
+    # the other arms' intervals and the other comparisons' exactly as the whole claim does.
+    from dataclasses import replace
+
+    import runner
+
+    claim, budget = reproduce.CLAIMS["fig8"], replace(reproduce.BUDGETS["local"], reps=300)
+    rng = np.random.default_rng(0)
+    for r in reproduce.runs_of(claim, budget, ["paper"]):
+        steps = np.arange(1, 201) * 500
+        curve = [[int(t), float(v)] for t, v in zip(steps, np.cumsum(rng.normal(1.0, 8.0, steps.size)))]
+        runner.store(dict(spec=r.spec(), command="python fwvpo_ppo.py ...", curve=curve, eval={}), r, str(tmp_path))
+    dropped = "no old posterior (alpha-old 0)"
+    smaller = replace(
+        claim,
+        arms=tuple(a for a in claim.arms if not a.label.startswith(dropped)),
+        tests=tuple(t for t in claim.tests if not (t.x.startswith(dropped) or t.y.startswith(dropped))),
+        panels=tuple(replace(p, arms=tuple(a for a in p.arms if not a.startswith(dropped))) for p in claim.panels),
+    )
+    whole = reproduce.analyse(claim, budget, "paper", str(tmp_path), str(tmp_path / "whole.png"))
+    part = reproduce.analyse(smaller, budget, "paper", str(tmp_path), str(tmp_path / "part.png"))
+    kept = [row for row in whole["rows"] if not row["arm"].startswith(dropped)]
+    assert part["rows"] == kept and len(kept) >= 4
+    tests = {row["text"] for row in whole["tests"]}
+    assert part["tests"] and all(row["text"] in tests for row in part["tests"])  # each holds its P(X > Y) [interval]
+
+
 def test_iqm_and_probability_of_improvement_by_hand():
     # IQM of 1..8: the middle half 3, 4, 5, 6, mean 4.5; of 1..4 and 100: a quarter of 5 runs cut from
     # each end, scipy's trim_mean cuts int(1.25) = 1 run: (2 + 3 + 4) / 3 = 3.
