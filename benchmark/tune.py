@@ -325,7 +325,11 @@ INTERRUPTED = "interrupted: run again with the same values"
 
 
 def _interrupted(t) -> bool:
-    return t.user_attrs.get("error") == INTERRUPTED
+    """Stopped rather than failed: marked so, or failed with no error of its own (Optuna records a
+    trial that a Ctrl-C stopped as failed; a training that fails always leaves its error)."""
+    from optuna.trial import TrialState
+
+    return t.user_attrs.get("error") == INTERRUPTED or (t.state == TrialState.FAIL and "error" not in t.user_attrs)
 
 
 def _spec(arm: TuneArm, env_id: str, budget: TuneBudget, base: str, seed: int, flags: Sequence[str]) -> dict:
@@ -462,7 +466,11 @@ def tune(
     for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):  # left by a stopped invocation
         storage.set_trial_user_attr(t._trial_id, "error", INTERRUPTED)
         storage.set_trial_state_values(t._trial_id, TrialState.FAIL)
-        study.enqueue_trial(t.params)
+    trials = study.get_trials(deepcopy=False)
+    for t in trials:  # a stopped trial runs again with its values, once: unless a later trial holds them
+        values = lambda u: u.params or u.system_attrs.get("fixed_params")  # noqa: E731 (a waiting trial's)
+        if _interrupted(t) and values(t) and not any(u.number > t.number and values(u) == values(t) for u in trials):
+            study.enqueue_trial(values(t))
     stored = [t for t in study.get_trials(deepcopy=False) if t.state.is_finished() and not _interrupted(t)]
     left = budget.trials - len(stored)
     summary = lambda: summarise(study, arm, env_id, budget, base, budget.trials)  # noqa: E731
@@ -513,6 +521,9 @@ def tune(
                 if all(h.done for h in handles):
                     break
                 time.sleep(budget.poll_s)
+        except KeyboardInterrupt:
+            trial.set_user_attr("error", INTERRUPTED)
+            raise
         finally:
             for h in handles:
                 h.stop()

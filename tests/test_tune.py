@@ -143,6 +143,15 @@ def test_an_interrupted_trial_runs_again_with_its_values(fake):
     assert states[1] == ("fail", None) and summary["trials"][1]["error"] == tune.INTERRUPTED
     assert states[2][0] in ("complete", "pruned") and states[2][1] == ["--coef", coef]
     assert len(_calls(fake)) == before + 1 and summary["trials_stored"] == 2 and summary["complete"]
+    # A Ctrl-C inside a trial leaves it failed with no error (Optuna's record): it runs again too, once.
+    stopped = study.ask({"coef": optuna.distributions.FloatDistribution(1e-3, 10.0, log=True)})
+    study.tell(stopped, state=optuna.trial.TrialState.FAIL)
+    summary = tune.tune(ARM, ENV, tune.TuneBudget(**{**budget.__dict__, "trials": 3}), verbose=False, **fake)
+    again = [r for r in summary["trials"] if r["flags"] == ["--coef", tune._fmt(stopped.params["coef"])]]
+    assert len(again) == 1 and again[0]["state"] in ("complete", "pruned") and len(_calls(fake)) == before + 2
+    assert summary["trials_stored"] == 3
+    tune.tune(ARM, ENV, tune.TuneBudget(**{**budget.__dict__, "trials": 3}), verbose=False, **fake)
+    assert len(_calls(fake)) == before + 2  # nothing new, and the stopped trial not queued again
 
 
 def test_tuning_and_evaluation_seeds_are_disjoint():
