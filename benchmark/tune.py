@@ -332,6 +332,11 @@ def _interrupted(t) -> bool:
     return t.user_attrs.get("error") == INTERRUPTED or (t.state == TrialState.FAIL and "error" not in t.user_attrs)
 
 
+def _values(t) -> dict:
+    """A trial's values: its parameters, or a waiting trial's queued ones."""
+    return t.params or t.system_attrs.get("fixed_params")
+
+
 def _spec(arm: TuneArm, env_id: str, budget: TuneBudget, base: str, seed: int, flags: Sequence[str]) -> dict:
     args = (
         "--env-id",
@@ -468,9 +473,8 @@ def tune(
         storage.set_trial_state_values(t._trial_id, TrialState.FAIL)
     trials = study.get_trials(deepcopy=False)
     for t in trials:  # a stopped trial runs again with its values, once: unless a later trial holds them
-        values = lambda u: u.params or u.system_attrs.get("fixed_params")  # noqa: E731 (a waiting trial's)
-        if _interrupted(t) and values(t) and not any(u.number > t.number and values(u) == values(t) for u in trials):
-            study.enqueue_trial(values(t))
+        if _interrupted(t) and _values(t) and not any(u.number > t.number and _values(u) == _values(t) for u in trials):
+            study.enqueue_trial(_values(t))
     stored = [t for t in study.get_trials(deepcopy=False) if t.state.is_finished() and not _interrupted(t)]
     left = budget.trials - len(stored)
     summary = lambda: summarise(study, arm, env_id, budget, base, budget.trials)  # noqa: E731
