@@ -939,20 +939,13 @@ def main(argv=None):
         log_dir = os.path.join(ROOT, "runs", "reproduce_logs")
         begin = time.time()
         locks = runner.lock_claims({(r.claim, r.budget) for r in todo}, results_dir)
-        # A SIGTERM stops the driver as Ctrl-C does (its runs are stopped, what finished is stored), and
-        # it exits as the training scripts do, 128 + the signal's number.
-        stopped_by = [signal.SIGINT]
-
-        def stop(signum, frame):
-            stopped_by[0] = signum
-            raise KeyboardInterrupt
-
-        previous = signal.signal(signal.SIGTERM, stop)
+        # exits as the training scripts do on a signal, 128 + its number
         try:
-            if opts.ray:
-                stored, failures = runner.run_ray(todo, results_dir, opts.ray, opts.progress_every, opts.jobs)
-            else:
-                stored, failures = runner.run_local(todo, results_dir, opts.jobs, log_dir, opts.progress_every)
+            with runner.sigterm_as_ctrl_c() as stopped_by:
+                if opts.ray:
+                    stored, failures = runner.run_ray(todo, results_dir, opts.ray, opts.progress_every, opts.jobs)
+                else:
+                    stored, failures = runner.run_local(todo, results_dir, opts.jobs, log_dir, opts.progress_every)
         except KeyboardInterrupt:
             print(
                 f"stopped by {signal.Signals(stopped_by[0]).name}: the runs that finished are stored; "
@@ -961,7 +954,6 @@ def main(argv=None):
             )
             return 128 + stopped_by[0]
         finally:
-            signal.signal(signal.SIGTERM, previous)
             for f in locks:
                 f.close()
         print(f"ran {stored} runs in {time.time() - begin:.0f} s", flush=True)

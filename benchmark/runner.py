@@ -11,6 +11,7 @@ local run leaves no result but its checkpoint: the next invocation goes on from 
 from its start).
 """
 
+import contextlib
 import fcntl
 import glob
 import hashlib
@@ -352,6 +353,24 @@ def die_with_parent() -> Optional[Callable]:
             os.kill(os.getpid(), signal.SIGTERM)
 
     return preexec
+
+
+@contextlib.contextmanager
+def sigterm_as_ctrl_c():
+    """Within it a SIGTERM stops the driver as Ctrl-C does (KeyboardInterrupt in the main thread), so
+    that `kill` stops a driver started in the background, where SIGINT is ignored, as cleanly. Yields a
+    one-item list: the signal that stopped it (SIGINT unless a SIGTERM came)."""
+    stopped_by = [signal.SIGINT]
+
+    def stop(signum, frame):
+        stopped_by[0] = signum
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, stop)
+    try:
+        yield stopped_by
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def _stop(proc):

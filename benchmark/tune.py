@@ -22,7 +22,8 @@ there. The chosen values are those of the best trial that ran to its end.
 
 Resumable: each study is an Optuna journal (JSON lines) under benchmark/results/tune/<budget>/;
 trials stored there (finished, stopped by the pruner, or failed) are not run again, and a trial
-left running by a stopped invocation runs again from its start with the same values. Beside each
+left running by a stopped invocation (Ctrl-C, or a SIGTERM, which stops it the same way: its trainings
+stopped, exit status 143) runs again from its start with the same values. Beside each
 journal a summary (`<base>__<env>__<arm>.json`) holds the search space, the objective and every
 trial's flags, score, seeds' scores and steps; `tuned_flags(arm, env_id)` reads the choice from it.
 One invocation per study at a time.
@@ -35,6 +36,7 @@ import json
 import math
 import os
 import shutil
+import signal
 import sys
 import tempfile
 import threading
@@ -628,11 +630,22 @@ def main(argv=None):
     if not labels or unknown:
         parser.error(f"name arms among {', '.join(SPACES)} (or all); unknown: {unknown}")
     results_dir = opts.results_dir or (os.path.join(runner.ROOT, "runs", "tune_smoke") if opts.budget == "smoke" else TUNE_DIR)
-    for label in labels:
-        arm = tune_arm(label, opts.env_id)
-        budget = tune_budget(opts.budget, opts.env_id, arm, opts.trials)
-        summary = tune(arm, opts.env_id, budget, opts.base, os.path.abspath(results_dir), ray_address=opts.ray, jobs=opts.jobs)
-        print(_table(summary), flush=True)
+    try:
+        with runner.sigterm_as_ctrl_c() as stopped_by:
+            for label in labels:
+                arm = tune_arm(label, opts.env_id)
+                budget = tune_budget(opts.budget, opts.env_id, arm, opts.trials)
+                summary = tune(
+                    arm, opts.env_id, budget, opts.base, os.path.abspath(results_dir), ray_address=opts.ray, jobs=opts.jobs
+                )
+                print(_table(summary), flush=True)
+    except KeyboardInterrupt:
+        print(
+            f"stopped by {signal.Signals(stopped_by[0]).name}: the trials that ended are stored; "
+            "the one running runs again from its start next time",
+            flush=True,
+        )
+        return 128 + stopped_by[0]
     return 0
 
 

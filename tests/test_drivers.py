@@ -1,7 +1,7 @@
-"""The benchmark drivers (benchmark/learning.py, benchmark/reproduce.py) on what goes wrong around
-them: a tag reused with other flags, a run that ends no episode, a signal or SIGKILL to the driver,
-two drivers on one claim, an address where no Ray cluster answers, a results file cut short, and
-the same stored results reported twice."""
+"""The benchmark drivers (benchmark/learning.py, benchmark/reproduce.py, benchmark/tune.py) on what goes
+wrong around them: a tag reused with other flags, a run that ends no episode, a signal or SIGKILL to the
+driver, two drivers on one claim, an address where no Ray cluster answers, a results file cut short,
+and the same stored results reported twice."""
 
 import contextlib
 import dataclasses
@@ -25,6 +25,7 @@ sys.path.insert(0, os.path.join(ROOT, "benchmark"))
 
 import reproduce  # noqa: E402
 import runner  # noqa: E402
+import tune  # noqa: E402
 
 TRAIN = ["--num-steps", "128", "--update-epochs", "2", "--eval-episodes", "0", "--checkpoint-every", "1"]
 ENV = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
@@ -262,6 +263,36 @@ def test_reproduce_stopped_by_sigterm_exits_143_with_its_stop_line(smoke_results
         _stop(proc)
     assert proc.returncode == 143, out
     assert "stopped by SIGTERM: the runs that finished are stored" in out
+
+
+def test_tune_stopped_by_sigterm_exits_143_and_its_trial_runs_again(tmp_path):
+    import optuna
+    from optuna.storages.journal import JournalFileBackend, JournalStorage
+
+    results = tmp_path / "tune"
+    journal = tune.study_paths(str(results), "smoke", "paper", "CartPole-v1", "bnn-ppo")[0]
+    tag = hashlib.sha1(os.path.abspath(journal).encode()).hexdigest()[:6]
+    cmd = [sys.executable, "benchmark/tune.py", "BNN-PPO", "--budget", "smoke", "--results-dir", str(results)]
+    proc, child = _start(cmd), None
+    try:
+        child = _first_child(proc)
+        _log_of(child)
+        proc.send_signal(signal.SIGTERM)
+        out, _ = proc.communicate(timeout=90)
+        assert _wait_gone(child, 30), "the trial's training outlived its tuner"
+    finally:
+        _stop(proc, child)
+        for path in glob.glob(os.path.join(ROOT, "runs", f"*__tune_bnn-ppo_{tag}_*")):
+            shutil.rmtree(path, ignore_errors=True)
+        for path in glob.glob(os.path.join(ROOT, "runs", "tune_logs", f"tune_bnn-ppo_{tag}_*")):
+            os.remove(path)
+    assert proc.returncode == 143, out
+    assert "stopped by SIGTERM: the trials that ended are stored" in out
+    (trial,) = optuna.load_study(
+        study_name="paper__CartPole-v1__bnn-ppo__smoke", storage=JournalStorage(JournalFileBackend(journal))
+    ).trials
+    # marked as Ctrl-C marks it: the next invocation queues it again with its values
+    assert trial.state == optuna.trial.TrialState.FAIL and trial.user_attrs["error"] == tune.INTERRUPTED
 
 
 def test_reproduce_killed_hard_takes_its_runs_with_it(smoke_results):
