@@ -48,6 +48,9 @@ class Arm:
     flags: Tuple[str, ...] = ()
     base_flag: bool = True  # whether the script takes --base
     tunes: Optional[str] = None
+    # (family, flags): where a script's defaults are already its tuned values, the values before
+    # tuning, which this `default` variant passes before its own flags (a `tuned` arm has none)
+    untuned: Tuple[Tuple[str, Tuple[str, ...]], ...] = ()
 
     @property
     def slug(self) -> str:
@@ -55,6 +58,9 @@ class Arm:
 
     def script_for(self, env_id: str) -> str:
         return self.script[family(env_id)]
+
+    def flags_for(self, env_id: str) -> Tuple[str, ...]:
+        return (*dict(self.untuned).get(family(env_id), ()), *self.flags)
 
 
 def _arm(label, script, *flags, tunes=None):
@@ -67,10 +73,13 @@ BNN_KL = _arm("BNN-KL-PPO", "bnn_kl_ppo.py", "--divergence", "kl", tunes="BNN-KL
 BNN_W = _arm("BNN-W-PPO", "bnn_kl_ppo.py", "--divergence", "w2", tunes="BNN-W-PPO")
 FBNN_KL = _arm("fBNN-KL-PPO", "fbnn_kl_ppo.py", tunes="fBNN-KL-PPO")
 FWVPO_SCRIPTS = {"classic": "fwvpo_ppo.py", "mujoco": "fwvpo_continuous.py"}
+# fwvpo_continuous.py's defaults are Hopper-v4's tuned values; these were its defaults before (and
+# are still fwvpo_ppo.py's), the runs of MuJoCo's `default` FWVPO were made with them.
+FWVPO_UNTUNED = ("--alpha-old", "0.1", "--alpha-prior", "0.01", "--alpha-marginal", "0.1", "--learning-rate-sigma", "0.003")
 
 
 def fwvpo(label="FWVPO", *flags, tunes=None):
-    return Arm(label, FWVPO_SCRIPTS, tuple(flags), tunes=tunes)
+    return Arm(label, FWVPO_SCRIPTS, tuple(flags), tunes=tunes, untuned=(("mujoco", FWVPO_UNTUNED),))
 
 
 FWVPO = fwvpo(tunes="FWVPO")

@@ -100,7 +100,7 @@ def runs_of(claim, budget, bases) -> List[Run]:
                             "--total-timesteps",
                             str(budget.steps_for(owner.name, env_id)),
                             *(("--base", base) if arm.base_flag else ()),
-                            *arm.flags,
+                            *arm.flags_for(env_id),
                             *owner.flags,
                             *budget.flags,
                             *budget.script_flags.get(script, ()),

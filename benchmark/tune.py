@@ -60,7 +60,8 @@ OBJECTIVE = (
 
 @dataclass(frozen=True)
 class Param:
-    """One flag searched log-uniformly in [low, high]; `default` is the script's value today."""
+    """One flag searched log-uniformly in [low, high]; `default` is its value in claims.py's `default` variant
+    (the scripts' default before any tuning)."""
 
     flag: str
     low: float

@@ -40,7 +40,18 @@ RECORD = Path(__file__).resolve().parent / "same_numbers.json"
 TINY = dict(total_timesteps=256, num_steps=128, update_epochs=2, eval_episodes=0, checkpoint_every=0, save_model=True)
 BNN_TINY = dict(num_function_samples=3)
 FBNN_TINY = dict(num_function_samples=3, measurement_max=64)
-FWVPO_TINY = dict(num_function_samples=3, measurement_size=8, pool_size=64, critic_steps=2)
+# Every term of eq. (12) at a weight where dropping it moves the numbers far past the tolerances:
+# fwvpo_continuous.py's tuned defaults make two of them hundreds of times smaller (fwvpo_ppo.py's are these).
+FWVPO_TINY = dict(
+    num_function_samples=3,
+    measurement_size=8,
+    pool_size=64,
+    critic_steps=2,
+    alpha_old=0.1,
+    alpha_prior=0.01,
+    alpha_marginal=0.1,
+    learning_rate_sigma=3e-3,
+)
 CLEANRL_TINY = dict(num_minibatches=4)
 # Measured spread (the --spread of the configurations in the docstring) and the tolerances taken.
 WEIGHT_TOL = 1e-4

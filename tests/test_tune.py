@@ -190,17 +190,57 @@ def test_every_arm_searches_its_scripts_flags_on_the_same_budget():
     import dataclasses
     import importlib
 
+    from claims import ALL_SIX
+
     budgets = set()
     for label, space in tune.SPACES.items():
         for env_id in (ENV, "Hopper-v4"):
             arm = tune.tune_arm(label, env_id)
             fields = {f.name: f.default for f in dataclasses.fields(importlib.import_module(arm.script[:-3]).Args)}
+            # trial 0 is the claims' `default` variant: the script's defaults, or the values before tuning
+            # that the variant passes where the script's defaults are already tuned ones
+            passed = _pairs(next(a for a in ALL_SIX if a.label == label).flags_for(env_id))
             assert "--learning-rate-sigma" in [p.flag for p in space]
             for p in space:
                 name = p.flag[2:].replace("-", "_")
                 assert name in fields, (arm.script, p.flag)
-                assert fields[name] in (None, p.default), (arm.script, p.flag)
+                assert (float(passed[p.flag]) if p.flag in passed else fields[name]) in (None, p.default), (arm.script, p.flag)
                 assert p.low <= p.default / 1000 and p.high >= p.default * 10
             b = tune.tune_budget("local", env_id, arm)
             budgets.add((env_id, b.steps, b.seeds, b.trials, b.window, b.grid))
     assert budgets == {(ENV, 100_000, (101, 102, 103), 12, 20, 20), ("Hopper-v4", 300_000, (101, 102, 103), 12, 20, 20)}
+
+
+def _pairs(flags):
+    return dict(zip(flags[::2], flags[1::2]))
+
+
+def test_fwvpo_continuous_defaults_are_hoppers_tuned_values_and_its_default_arm_keeps_the_values_before():
+    import dataclasses
+
+    import runner
+    from claims import BUDGETS, CLAIMS, FWVPO_UNTUNED
+
+    import fwvpo_continuous
+    import fwvpo_ppo
+
+    def defaults(script, flags):
+        args = dataclasses.asdict(script.Args())
+        return {f: args[f[2:].replace("-", "_")] for f in flags}
+
+    chosen = {f: float(v) for f, v in _pairs(tune.tuned_flags("FWVPO", "Hopper-v4")).items()}
+    assert set(chosen) == {p.flag for p in tune.SPACES["FWVPO"]}
+    assert defaults(fwvpo_continuous, chosen) == chosen
+    # The values before tuning: the study's trial 0, fwvpo_ppo.py's defaults (CartPole-v1's study is
+    # not adopted as defaults), and what MuJoCo's `default` FWVPO passes.
+    before = {f: float(v) for f, v in _pairs(FWVPO_UNTUNED).items()}
+    assert before == {p.flag: p.default for p in tune.SPACES["FWVPO"]} == defaults(fwvpo_ppo, before)
+    assert before != chosen
+    runs = {r.arm: r.args for r in runner.runs_of(CLAIMS["fig2"], BUDGETS["local"], ["paper"]) if r.seed == 1}
+    assert {f: float(v) for f, v in _pairs(runs["FWVPO"]).items() if f in before} == before
+    # the tuned arm passes the study's choice alone, so it is the script run as a user runs it
+    assert [a for a in runs["FWVPO (tuned)"] if a in before] == list(chosen)
+    tuned = _pairs(runs["FWVPO (tuned)"])
+    assert {f: float(tuned[f]) for f in chosen} == chosen
+    classic = [r.args for r in runner.runs_of(CLAIMS["fig5"], BUDGETS["local"], ["paper"]) if r.arm == "FWVPO"]
+    assert classic and not any(f in args for args in classic for f in before)
