@@ -638,9 +638,15 @@ def windows_table(a):
 def tuning_lines(tune_dir=None):
     """Each tuning study the claims read: finished (its choice) or not (the command that makes it)."""
     import tune
-    from claims import TUNED_ARMS, TUNING_ENV, UNTUNED, claims_tuned_by, tune_command
+    from claims import ALL_SIX, TUNED_ARMS, TUNING_ENV, UNTUNED, claims_tuned_by, tune_command
 
     tune_dir = tune_dir or tune.TUNE_DIR
+    adopted = "".join(
+        f" `{a.script[fam]}`'s defaults are its {TUNING_ENV[fam]} study's choice; its `default` variant passes the "
+        f"values before tuning, `{' '.join(flags)}`."
+        for a in ALL_SIX
+        for fam, flags in a.untuned
+    )
     lines = [
         "## Tuned and default values",
         "",
@@ -648,7 +654,7 @@ def tuning_lines(tune_dir=None):
         "(`benchmark/tune.py`: the mean return over the whole run on seeds 101–103, which no verdict uses), once the "
         "study holds all its trials: the CartPole-v1 study for the classic-control claims, the Hopper-v4 one for the "
         "MuJoCo claims; fig8's ablations are the tuned FWVPO's, "
-        f"{', '.join(UNTUNED)} stays on `default`. Under base cleanrl the same values are used.",
+        f"{', '.join(UNTUNED)} stays on `default`. Under base cleanrl the same values are used.{adopted}",
         "",
         "| arm | study | claims | state | tuned values | command |",
         "|---|---|---|---|---|---|",

@@ -218,6 +218,7 @@ def _pairs(flags):
 def test_fwvpo_continuous_defaults_are_hoppers_tuned_values_and_its_default_arm_keeps_the_values_before():
     import dataclasses
 
+    import reproduce
     import runner
     from claims import BUDGETS, CLAIMS, FWVPO_UNTUNED
 
@@ -244,3 +245,7 @@ def test_fwvpo_continuous_defaults_are_hoppers_tuned_values_and_its_default_arm_
     assert {f: float(tuned[f]) for f in chosen} == chosen
     classic = [r.args for r in runner.runs_of(CLAIMS["fig5"], BUDGETS["local"], ["paper"]) if r.arm == "FWVPO"]
     assert classic and not any(f in args for args in classic for f in before)
+    # and the report says so
+    assert f"its `default` variant passes the values before tuning, `{' '.join(FWVPO_UNTUNED)}`" in "\n".join(
+        reproduce.tuning_lines()
+    )
