@@ -672,7 +672,7 @@ def tuning_lines(tune_dir=None):
                 was = f"{default['score']:.1f}" if default.get("score") is not None else default.get("state", "–")
                 state = (
                     f"tuned: trial {best['number']} of {summary['trials_stored']}, score {best['score']:.1f} "
-                    f"(`default`'s trial: {was})"
+                    f"(`default`'s trial {default.get('number', '–')}: {was})"
                 )
                 values = f"`{' '.join(flags)}`"
             else:

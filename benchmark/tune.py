@@ -371,11 +371,12 @@ def _spec(arm: TuneArm, env_id: str, budget: TuneBudget, base: str, seed: int, f
 def summarise(study, arm: TuneArm, env_id: str, budget: TuneBudget, base: str, trials: int) -> dict:
     from optuna.trial import TrialState
 
-    rows, interrupted = [], 0
+    rows, stopped = [], set()
     for t in study.get_trials(deepcopy=False):
         if t.state in (TrialState.RUNNING, TrialState.WAITING):
             continue
-        interrupted += _interrupted(t)
+        if _interrupted(t):
+            stopped.add(t.number)
         rows.append(
             dict(
                 number=t.number,
@@ -392,6 +393,9 @@ def summarise(study, arm: TuneArm, env_id: str, budget: TuneBudget, base: str, t
         )
     done = [r for r in rows if r["state"] == "complete"]
     best = max(done, key=lambda r: r["score"]) if done else None
+    # the `default` values' trial: trial 0, or the trial that ran its values again once it was stopped
+    first = next((r for r in rows if r["number"] == 0), None)
+    default = first and next((r for r in rows if r["values"] == first["values"] and r["number"] not in stopped), first)
     return dict(
         arm=arm.label,
         env_id=env_id,
@@ -409,10 +413,10 @@ def summarise(study, arm: TuneArm, env_id: str, budget: TuneBudget, base: str, t
         sampler=study.user_attrs.get("sampler"),
         pruner=study.user_attrs.get("pruner"),
         trials_target=trials,
-        trials_stored=len(rows) - interrupted,
-        complete=len(rows) - interrupted >= trials and best is not None,
+        trials_stored=len(rows) - len(stopped),
+        complete=len(rows) - len(stopped) >= trials and best is not None,
         best=None if best is None else dict(number=best["number"], score=best["score"], flags=best["flags"]),
-        default=next((dict(number=r["number"], state=r["state"], score=r["score"]) for r in rows if r["number"] == 0), None),
+        default=default and dict(number=default["number"], state=default["state"], score=default["score"]),
         trials=rows,
     )
 

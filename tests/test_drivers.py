@@ -280,19 +280,26 @@ def test_tune_stopped_by_sigterm_exits_143_and_its_trial_runs_again(tmp_path):
         proc.send_signal(signal.SIGTERM)
         out, _ = proc.communicate(timeout=90)
         assert _wait_gone(child, 30), "the trial's training outlived its tuner"
+        assert proc.returncode == 143, out
+        assert "stopped by SIGTERM: the trials that ended are stored" in out
+        storage = JournalStorage(JournalFileBackend(journal))
+        (trial,) = optuna.load_study(study_name="paper__CartPole-v1__bnn-ppo__smoke", storage=storage).trials
+        # marked as Ctrl-C marks it: the next invocation runs its values (the `default` ones) again
+        assert trial.state == optuna.trial.TrialState.FAIL and trial.user_attrs["error"] == tune.INTERRUPTED
+        again = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, env=ENV, timeout=300)
+        assert again.returncode == 0, again.stdout + again.stderr
     finally:
         _stop(proc, child)
         for path in glob.glob(os.path.join(ROOT, "runs", f"*__tune_bnn-ppo_{tag}_*")):
             shutil.rmtree(path, ignore_errors=True)
         for path in glob.glob(os.path.join(ROOT, "runs", "tune_logs", f"tune_bnn-ppo_{tag}_*")):
             os.remove(path)
-    assert proc.returncode == 143, out
-    assert "stopped by SIGTERM: the trials that ended are stored" in out
-    (trial,) = optuna.load_study(
-        study_name="paper__CartPole-v1__bnn-ppo__smoke", storage=JournalStorage(JournalFileBackend(journal))
-    ).trials
-    # marked as Ctrl-C marks it: the next invocation queues it again with its values
-    assert trial.state == optuna.trial.TrialState.FAIL and trial.user_attrs["error"] == tune.INTERRUPTED
+    with open(tune.study_paths(str(results), "smoke", "paper", "CartPole-v1", "bnn-ppo")[1]) as f:
+        summary = json.load(f)
+    rerun = next(r for r in summary["trials"] if r["number"] == 1)
+    assert rerun["flags"] == trial.user_attrs["flags"] and rerun["state"] in ("complete", "pruned")
+    assert summary["default"] == dict(number=1, state=rerun["state"], score=rerun["score"])
+    assert summary["trials_stored"] == 2 and summary["complete"]
 
 
 def test_reproduce_killed_hard_takes_its_runs_with_it(smoke_results):
