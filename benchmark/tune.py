@@ -15,7 +15,7 @@ over the grid), averaged over the tuning seeds 101-103, which no verdict uses (c
 evaluation seeds are 1-5, 1-10 at the paper budget), at the claim's budget (local: CartPole-v1 and
 Acrobot-v1 100k steps, Hopper-v4 300k; smoke: 512 steps, seed 101, for the tests). Higher is
 better. Every arm gets the same trials and the same steps per trial; its first trial is its
-current values (claims.py's `default` variant), the others TPE's. While a trial runs, its running
+values before tuning (claims.py's `default` variant), the others TPE's. While a trial runs, its running
 score after each grid step (the same average over the grid steps reached) goes to the pruner; a
 trial below the best third of those that reached a rung (20 % and 60 % of the run) is stopped
 there. The chosen values are those of the best trial that ran to its end.
@@ -627,7 +627,8 @@ def main(argv=None):
     if opts.list:
         for label, space in SPACES.items():
             print(
-                f"{label}: " + ", ".join(f"{p.flag} log-uniform [{p.low:g}, {p.high:g}] (today {p.default:g})" for p in space)
+                f"{label}: "
+                + ", ".join(f"{p.flag} log-uniform [{p.low:g}, {p.high:g}] (default variant {p.default:g})" for p in space)
             )
         return 0
     labels = list(SPACES) if opts.arms == ["all"] else opts.arms
