@@ -465,7 +465,7 @@ def model_head(a: dict) -> dict:
     return {name: bool(a[name]) for name in ("orthogonal_init", "tanh_mean", "fixed_action_std")}
 
 
-# Bayesian layers of the actor by env family, as the paper's Tables 2 and 3 give them.
+# Bayesian layers of the actor by env family, as the paper gives them (appendices H and G.1).
 BNN_LAYERS = {"classic": 3, "mujoco": 2}
 
 

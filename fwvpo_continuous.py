@@ -45,7 +45,7 @@ class Args(PPOArgs, ContinuousActionArgs, RunArgs):
     env_id: str = "Hopper-v4"
     """the id of the environment"""
     total_timesteps: int = 1_000_000
-    """total timesteps of training (the paper's Table 3)"""
+    """total timesteps of training (the paper gives none; CleanRL's MuJoCo total)"""
     num_envs: int = 1
     """the number of parallel environments"""
     paper_obs_noise: bool = False
@@ -55,7 +55,7 @@ class Args(PPOArgs, ContinuousActionArgs, RunArgs):
 
     # Bayesian actor
     bnn_layers: int = 2
-    """how many of the actor's last linear layers are Bayesian, 1 to 3 (the paper's Table 3)"""
+    """how many of the actor's last linear layers are Bayesian, 1 to 3 (two: the paper's appendix G.1)"""
     num_function_samples: int = 10
     """weight draws per minibatch for the surrogate and for log pi_old"""
     sigma_init: float = 0.5

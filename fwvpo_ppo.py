@@ -45,7 +45,7 @@ class Args(PPOArgs, RunArgs):
     env_id: str = "CartPole-v1"
     """the id of the environment"""
     total_timesteps: int = 500_000
-    """total timesteps of training (the paper's Table 2)"""
+    """total timesteps of training (the paper gives none; its curves run to millions)"""
     num_envs: int = 1
     """the number of parallel environments"""
     paper_obs_noise: bool = False
@@ -55,7 +55,7 @@ class Args(PPOArgs, RunArgs):
 
     # Bayesian actor
     bnn_layers: int = 3
-    """how many of the actor's last linear layers are Bayesian, 1 to 3 (the paper's Table 2)"""
+    """how many of the actor's last linear layers are Bayesian, 1 to 3 (three: the paper's appendix H)"""
     num_function_samples: int = 10
     """weight draws per minibatch for the surrogate and for log pi_old"""
     sigma_init: float = 0.5

@@ -12,15 +12,15 @@ import numpy as np
 import torch
 import tyro
 
+# Critic lr and epochs from the paper's Tables 2 (classic control) and 3 (MuJoCo). Neither gives a total:
+# 500k and 1M (CleanRL's MuJoCo total) are this project's; the claims' budgets set their own.
 FAMILY_DEFAULTS = {
-    # The paper's Table 2 (classic control).
     "classic": dict(
         total_timesteps=500_000,
         learning_rate_critic=1e-3,
         update_epochs=80,
         norm_obs=False,
     ),
-    # The paper's Table 3 (MuJoCo).
     "mujoco": dict(
         total_timesteps=1_000_000,
         learning_rate_critic=3e-4,
