@@ -11,6 +11,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from claims import TUNED  # noqa: E402
 
 
 def _grid(n):
@@ -18,14 +19,28 @@ def _grid(n):
     return math.ceil(n / cols), cols
 
 
+def _styles(arms):
+    """A colour per arm, shared by its `default` and `tuned` variants (beyond ten arms the default cycle
+    repeats colours); where both are drawn, the `default` one dashed, since the verdicts rest on `tuned`."""
+    bases = list(dict.fromkeys(a.removesuffix(TUNED) for a in arms))
+    return {
+        a: dict(
+            color=f"C{bases.index(a.removesuffix(TUNED))}",
+            linestyle="--" if not a.endswith(TUNED) and a + TUNED in arms else "-",
+        )
+        for a in arms
+    }
+
+
 def curves(path, title, panels):
     """panels: [(panel title, {arm: (grid, est(3, steps))})]."""
     rows, cols = _grid(len(panels))
     fig, axes = plt.subplots(rows, cols, figsize=(4.6 * cols, 3.6 * rows), squeeze=False)
     for ax, (ptitle, arms) in zip(axes.flat, panels):
+        styles = _styles(arms)
         for arm, (grid, est) in arms.items():
-            (line,) = ax.plot(grid, est[0], label=arm)
-            ax.fill_between(grid, est[1], est[2], color=line.get_color(), alpha=0.2, linewidth=0)
+            ax.plot(grid, est[0], label=arm, **styles[arm])
+            ax.fill_between(grid, est[1], est[2], color=styles[arm]["color"], alpha=0.2, linewidth=0)
         if not arms:
             ax.text(0.5, 0.5, "no results stored", ha="center", va="center", transform=ax.transAxes)
         ax.set_title(ptitle)
@@ -50,10 +65,11 @@ def seeds(path, title, panels, episodes):
     rows, cols = _grid(len(panels))
     fig, axes = plt.subplots(rows, cols, figsize=(8 * cols, 4 * rows), squeeze=False)
     for ax, (ptitle, arms) in zip(axes.flat, panels):
-        for k, (arm, curves) in enumerate(arms.items()):
+        styles = _styles(arms)
+        for arm, curves in arms.items():
             for i, curve in enumerate(curves):
                 ends, means = running_means(curve, episodes)
-                ax.plot(ends, means, color=f"C{k}", linewidth=0.7, label=arm if i == 0 else None)
+                ax.plot(ends, means, linewidth=0.7, label=arm if i == 0 else None, **styles[arm])
         ax.set_title(ptitle)
         ax.set_xlabel("time steps")
         ax.set_ylabel(f"mean return of {episodes} episodes")
@@ -74,9 +90,10 @@ def variants(path, title, panels):
     fig, axes = plt.subplots(rows, cols, figsize=(4.6 * cols, 3.6 * rows), squeeze=False)
     for ax, (env, names, arms) in zip(axes.flat, panels):
         x = np.arange(len(names))
+        styles = _styles(arms)
         for arm, est in arms.items():
-            (line,) = ax.plot(x, est[0], marker="o", label=arm)
-            ax.fill_between(x, est[1], est[2], color=line.get_color(), alpha=0.2, linewidth=0)
+            ax.plot(x, est[0], marker="o", label=arm, **styles[arm])
+            ax.fill_between(x, est[1], est[2], color=styles[arm]["color"], alpha=0.2, linewidth=0)
         ax.set_xticks(x)
         ax.set_xticklabels(["orig."] + [str(i) for i in range(1, len(names))] if names else [])
         if not arms:

@@ -329,3 +329,16 @@ def test_a_claims_run_that_is_another_claims_training_is_copied_not_run_again(tm
     assert runner.shared(fig8["no prior (alpha-prior 0)"], str(tmp_path)) is None
     os.remove(source.path(str(tmp_path)))
     assert runner.shared(source, str(tmp_path)) is None
+
+
+def test_a_tuned_arm_is_drawn_in_its_defaults_colour_and_the_default_dashed_beside_it():
+    import plots
+
+    arms = ["PPO", "BNN-PPO", "BNN-PPO (tuned)", "BNN-KL-PPO", "FWVPO", "FWVPO (tuned)"] + [f"A{i}" for i in range(5)]
+    styles = plots._styles(arms)
+    assert styles["BNN-PPO"]["color"] == styles["BNN-PPO (tuned)"]["color"]
+    assert (styles["BNN-PPO"]["linestyle"], styles["BNN-PPO (tuned)"]["linestyle"]) == ("--", "-")
+    assert styles["BNN-KL-PPO"]["linestyle"] == "-"  # no tuned variant drawn beside it
+    # Eleven labels, nine arms: no two arms share a colour, which matplotlib's cycle of ten gave fig5.
+    colours = {a.removesuffix(" (tuned)"): s["color"] for a, s in styles.items()}
+    assert len(set(colours.values())) == len(colours) == 9
