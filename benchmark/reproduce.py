@@ -530,21 +530,33 @@ def comparisons_table(chosen):
 
 
 def left_table(budget, results_dir):
-    """Per claim at a budget (base paper): what is stored, where it came from, what is left, its cost
-    and its commands."""
+    """Per claim at a budget (base paper): what is stored, where it came from and what it cost, what is
+    left, its cost and its commands."""
     from claims import core_hours
 
     b = BUDGETS[budget]
     lines = [
         f"### Budget `{budget}`: stored and left (base paper)",
         "",
-        "| claim | stored | left to run | core-hours left (estimate) | commands |",
-        "|---|---|---|---|---|",
+        "| claim | stored | core-hours stored (estimate) | left to run | core-hours left (estimate) | commands |",
+        "|---|---|---|---|---|---|",
     ]
-    total_left = 0.0
+    total_left = total_stored = 0.0
+    counted = set()
+
+    def cost(r, shown_only):
+        """A run's core-hours; 0 for a training counted under an earlier claim (fig8's FWVPO is fig5's,
+        made once), unless the row only shows another claim's runs (`runs_from`)."""
+        training = (r.script, *runner._training_args(r.args))
+        if not shown_only:
+            if training in counted:
+                return 0.0
+            counted.add(training)
+        return core_hours(r.script, r.env_id, b.steps_for(r.claim, r.env_id))
+
     for c in CLAIMS.values():
         runs = runs_of(c, b, _bases(c, ["paper"]))
-        stored, left = {}, {}
+        stored, left, stored_hours = {}, {}, 0.0
         for r in runs:
             res = load(r, results_dir)
             if res is None:
@@ -556,18 +568,20 @@ def left_table(budget, results_dir):
                 origin = f"{res['shared_from']}'s"
             else:
                 origin = "run here"
+            stored_hours += cost(r, bool(c.runs_from))
             if c.runs_from and not (res.get("eval") and len(res["eval"]) > 1):
                 origin += ", no variants' evaluation"
             stored.setdefault((r.arm, origin), []).append(r.seed)
-        hours = sum(core_hours(r.script, r.env_id, b.steps_for(r.claim, r.env_id)) for rs in left.values() for r in rs)
+        hours = sum(cost(r, bool(c.runs_from)) for rs in left.values() for r in rs)
         owner = f" ({c.runs_from}'s runs)" if c.runs_from else ""
         if not c.runs_from:
             total_left += hours
+            total_stored += stored_hours
         envs = sorted({r.env_id for rs in left.values() for r in rs})
         lines.append(
             f"| {c.name}{owner} | "
             + ("; ".join(f"{arm} seeds {', '.join(map(str, s))} ({o})" for (arm, o), s in stored.items()) or "nothing")
-            + " | "
+            + f" | {stored_hours:.1f}{' (counted under ' + c.runs_from + ')' if c.runs_from and stored_hours else ''} | "
             + (
                 "; ".join(f"{arm} {len(rs)} runs" for arm, rs in left.items()) + (f" ({', '.join(envs)})" if envs else "")
                 or "nothing"
@@ -583,8 +597,9 @@ def left_table(budget, results_dir):
         )
     lines += [
         "",
-        f"About {total_left:.0f} core-hours left at `{budget}` under base paper (one torch thread a run, a quiet "
-        "machine; a loaded one up to twice that; `benchmark/claims.py` CORE_HOURS_PER_MILLION). `--jobs 2` runs two "
+        f"About {total_stored:.0f} core-hours stored and {total_left:.0f} left at `{budget}` under base paper (one torch thread a run, a quiet "
+        "machine; a loaded one up to twice that; `benchmark/claims.py` CORE_HOURS_PER_MILLION; a training that two "
+        "claims hold, stored or left, is counted under the first, and 0 under the other). `--jobs 2` runs two "
         "at a time here; `--ray auto` one CPU a run on a cluster. Each runs only what is not stored, and a stopped run "
         "goes on from its checkpoint.",
     ]

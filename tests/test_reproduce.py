@@ -342,3 +342,34 @@ def test_a_tuned_arm_is_drawn_in_its_defaults_colour_and_the_default_dashed_besi
     # Eleven labels, nine arms: no two arms share a colour, which matplotlib's cycle of ten gave fig5.
     colours = {a.removesuffix(" (tuned)"): s["color"] for a, s in styles.items()}
     assert len(set(colours.values())) == len(colours) == 9
+
+
+def test_what_is_stored_is_counted_once_in_core_hours_where_another_claim_shares_it(tmp_path):
+    import runner
+    from claims import core_hours
+
+    local = reproduce.BUDGETS["local"]
+    fig5 = next(r for r in reproduce.runs_of(reproduce.CLAIMS["fig5"], local, ["paper"]) if r.arm == "FWVPO")
+    fig8 = next(
+        r for r in reproduce.runs_of(reproduce.CLAIMS["fig8"], local, ["paper"]) if r.arm == "FWVPO" and r.seed == fig5.seed
+    )
+    runner.store(dict(spec=fig5.spec(), command="python fwvpo_ppo.py ...", curve=[[128, 9.0]], eval={}), fig5, str(tmp_path))
+    runner.store(runner.shared(fig8, str(tmp_path)), fig8, str(tmp_path))
+    rows = {
+        line.split(" | ")[0].removeprefix("| "): line.split(" | ") for line in reproduce.left_table("local", str(tmp_path))
+    }
+    hours = core_hours(fig5.script, fig5.env_id, local.steps_for(fig5.claim, fig5.env_id))
+    assert hours > 0.05
+    assert rows["fig5"][2] == f"{hours:.1f}" and rows["fig8"][2] == "0.0"  # fig8's copy is fig5's training
+    # Nothing stored: what is left is counted once too, fig8's FWVPO arms under fig5.
+    fig5_trainings = [
+        (r.script, *runner._training_args(r.args)) for r in reproduce.runs_of(reproduce.CLAIMS["fig5"], local, ["paper"])
+    ]
+    own = [
+        r
+        for r in reproduce.runs_of(reproduce.CLAIMS["fig8"], local, ["paper"])
+        if (r.script, *runner._training_args(r.args)) not in fig5_trainings
+    ]
+    assert 0 < len(own) < len(reproduce.runs_of(reproduce.CLAIMS["fig8"], local, ["paper"]))
+    empty = [line.split(" | ") for line in reproduce.left_table("local", str(tmp_path / "empty"))]
+    assert next(row for row in empty if row[0] == "| fig8")[4] == f"{len(own) * hours:.1f}"
