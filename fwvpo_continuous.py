@@ -803,7 +803,7 @@ def main(args: Args):
     loss_args = flags.only(args, LOSS_FLAGS)
     batch_size = args.num_envs * args.num_steps
     minibatch_size = batch_size // args.num_minibatches
-    num_iterations = max(1, args.total_timesteps // batch_size)
+    num_iterations = args.total_timesteps // batch_size
     T, E = args.num_steps, args.num_envs
     obs = torch.zeros((T, E, obs_dim), device=device)
     raw_obs = torch.zeros((T, E, obs_dim), device=device)

@@ -312,6 +312,11 @@ def resolve_args(args, script: str, family_only: Optional[str] = None, other_scr
         raise SystemExit(
             f"error: a rollout of {batch_size} steps (num-envs x num-steps) is past any sensible size ({MAX_BATCH})"
         )
+    if args.total_timesteps < batch_size:
+        raise SystemExit(
+            f"error: --total-timesteps {args.total_timesteps} is less than one rollout of {batch_size} steps "
+            "(num-envs x num-steps)"
+        )
     if batch_size % args.num_minibatches != 0:
         raise SystemExit(
             f"error: a batch of {batch_size} steps (num-envs x num-steps) does not split into "

@@ -165,7 +165,7 @@ def given_flags(args, Args) -> dict:
 
 def num_iterations(args) -> int:
     """The iterations a run's flags make, as a script's main counts them."""
-    return max(1, args.total_timesteps // (args.num_envs * args.num_steps))
+    return args.total_timesteps // (args.num_envs * args.num_steps)
 
 
 @dataclass

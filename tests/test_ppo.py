@@ -384,6 +384,7 @@ def test_mujoco_variants_set_the_documented_weights(env_id, attrs):
         (dict(vf_coef=-1.0), "--vf-coef must be >= 0 and finite"),
         (dict(checkpoint_every=-1), "--checkpoint-every must be >= 0"),
         (dict(total_timesteps=10**11), "--total-timesteps 100000000000 is past any sensible size"),
+        (dict(total_timesteps=1999), "--total-timesteps 1999 is less than one rollout of 2000 steps"),
     ],
 )
 def test_bad_input_gets_a_one_line_error(kwargs, message):
