@@ -218,6 +218,7 @@ class Budget:
 VARIANTS_FLAGS = ("--save-model", "--eval-variants")
 NOISE = ("--paper-obs-noise",)
 
+LATE_PRIOR = "(reported) FWVPO against no prior after 2e6 steps"
 UNSTABLE = "the PPO quickly converged [...] but became unstable along the training after 2e6 steps"
 LATE_TESTS = (
     Test("PPO", "PPO", score=EARLY_WINDOWS, y_score=LATE_WINDOWS, says=UNSTABLE),
@@ -407,6 +408,11 @@ DEFAULT_CLAIMS: Dict[str, Claim] = {
                     says="the old posterior slightly more important than the marginal",
                 ),
                 Test("no prior (alpha-prior 0)", "FWVPO", says="removing the prior slightly improved the performance"),
+                # Whether FWVPO's level after 2e6 steps, where PPO declines (fig5), comes from its prior term.
+                *(
+                    Test("FWVPO", "no prior (alpha-prior 0)", score=s, decides=False, says=LATE_PRIOR)
+                    for s in (LATE_WINDOWS, LATE_LOWEST)
+                ),
             ),
             compares_ppo=False,
         ),
