@@ -326,9 +326,12 @@ def _free_port():
         return s.getsockname()[1]
 
 
-@pytest.mark.parametrize("address", [f"127.0.0.1:{_free_port()}", "no-such-host.invalid:6379"])
+# The free port is taken when the test runs, so that the collected names are the same in every
+# pytest-xdist worker.
+@pytest.mark.parametrize("address", ["127.0.0.1:<free port>", "no-such-host.invalid:6379"])
 def test_reproduce_on_a_ray_address_where_nothing_answers_says_so_in_one_line(smoke_results, address):
     pytest.importorskip("ray")
+    address = address.replace("<free port>", str(_free_port()))
     begin = time.time()
     try:
         out = subprocess.run(
