@@ -130,8 +130,8 @@ def adopt(path, budget, results_dir, summary_base=None, claim=None, arm=None):
             wall_s=None,
             finished=None,
             host=None,
-            versions={},
-            commit=None,
+            versions=run.get("versions") or {},
+            commit=run.get("commit"),
             run_dir=run["run_dir"],
             curve=run["curve"],
         )

@@ -7,7 +7,8 @@
 Seeds run as separate processes, `--jobs` at a time. Flags after `--` go to the training script.
 Each run keeps its tensorboard folder under runs/; the summary is printed and written as JSON to
 benchmark/results/<script>_<env>_<tag>.json, with each run's learning curve (the step and return of every
-training episode) and its evaluation (eval.json) where it has one.
+training episode), its evaluation (eval.json) where it has one, and the commit and package versions
+that finished it (which benchmark/adopt.py stores with the run).
 
 A tag names one experiment, and a stopped one goes on: the summary is written after every seed
 (`..._incomplete.json` until all are in), the same command again skips the seeds it holds and resumes
@@ -28,7 +29,7 @@ import numpy as np
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from runner import die_with_parent  # noqa: E402
+from runner import die_with_parent, git_commit, package_versions  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -123,6 +124,10 @@ def main():
                     episodes=len(r),
                     last=float(r[-opts.last :].mean()) if len(r) else None,
                     curve=[[int(step), float(ret)] for step, ret in curve],
+                    # the code and packages that finished the seed (a resumed seed's earlier parts are not
+                    # recorded: resume a tag's runs in one frozen checkout)
+                    commit=git_commit(ROOT),
+                    versions=package_versions(),
                 )
                 eval_path = os.path.join(run_dir, "eval.json")
                 if os.path.isfile(eval_path):

@@ -205,7 +205,8 @@ def store(result: dict, run: Run, results_dir: str) -> str:
 # ----------------------------------------------------------------------------- executing one run
 
 
-def _versions() -> dict:
+def package_versions() -> dict:
+    """The versions of python and of the packages a run's numbers depend on."""
     from importlib import metadata
 
     out = {"python": platform.python_version()}
@@ -309,7 +310,7 @@ def execute(
         wall_s=round(time.time() - begin, 1),
         finished=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         host=platform.node(),
-        versions=_versions(),
+        versions=package_versions(),
         commit=git_commit(code_root),
     )
     if spec["script"] == "gmm_toy.py":

@@ -104,7 +104,7 @@ def test_runs_only_below_the_horizon_read_not_tested(tmp_path):
 
 def summary(tmp_path, script, total, extra, level, name):
     seeds = {
-        str(s): dict(run_dir=f"runs/x__{s}", episodes=total // EVERY, last=0.0, curve=curve(total, level, s))
+        str(s): dict(run_dir=f"runs/x__{s}", episodes=total // EVERY, last=0.0, curve=curve(total, level, s), commit=f"c{s}")
         for s in (1, 2, 3)
     }
     path = tmp_path / name
@@ -132,6 +132,7 @@ def test_a_summary_is_stored_only_as_the_run_its_arm_would_make(tmp_path):
     assert len(written) == 3 and {(r.claim, r.arm) for r in found} == {("fig5", "PPO")}
     res = runner.load(found[0], str(results))
     assert res["missing_outputs"] == ["--eval-variants"] and res["source"].endswith("ppo_CartPole-v1_a.json")
+    assert res["commit"] == f"c{found[0].seed}" and res["versions"] == {}  # as the summary recorded them
     noprior = summary(
         tmp_path, "fwvpo_ppo.py", 3_000_000, ["--alpha-prior", "0"], lambda s: 480, "fwvpo_ppo_CartPole-v1_c.json"
     )

@@ -8,6 +8,8 @@ import shutil
 import subprocess
 import sys
 
+import torch
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TRAIN = ["--num-steps", "128", "--update-epochs", "2", "--eval-episodes", "0", "--checkpoint-every", "1"]
 
@@ -52,6 +54,9 @@ def test_learning_skips_stored_seeds_and_resumes_a_stopped_one():
         assert summary["complete"] and sorted(summary["seeds"]) == ["1", "2"]
         assert summary["seeds"]["1"] == first  # kept, not run again
         assert summary["seeds"]["2"]["run_dir"] == os.path.relpath(run_dir, ROOT)
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
+        assert summary["seeds"]["2"]["commit"].split("+")[0] == head  # what adopt.py stores with the run
+        assert summary["seeds"]["2"]["versions"]["torch"] == torch.__version__
         assert not os.path.exists(result + "_incomplete.json")
     finally:
         for path in glob.glob(os.path.join(ROOT, "runs", f"*__{exp}__*")):
