@@ -219,6 +219,7 @@ VARIANTS_FLAGS = ("--save-model", "--eval-variants")
 NOISE = ("--paper-obs-noise",)
 
 LATE_PRIOR = "(reported) FWVPO against no prior after 2e6 steps"
+LATE_BNN = "(reported) BNN-PPO against PPO after 2e6 steps"
 UNSTABLE = "the PPO quickly converged [...] but became unstable along the training after 2e6 steps"
 LATE_TESTS = (
     Test("PPO", "PPO", score=EARLY_WINDOWS, y_score=LATE_WINDOWS, says=UNSTABLE),
@@ -233,6 +234,8 @@ LATE_TESTS = (
         says="(reported) FWVPO after 2e6 steps against its own first 1M",
     ),
     Test("FWVPO", "PPO", score=LATE_WINDOWS, decides=False, says="(reported) FWVPO against PPO after 2e6 steps"),
+    # does a Bayesian actor alone, with no regulariser, keep PPO from declining?
+    *(Test("BNN-PPO", "PPO", score=s, decides=False, says=LATE_BNN) for s in (LATE_WINDOWS, LATE_LOWEST)),
 )
 LEARNING_TESTS_CLASSIC = (
     Test("PPO", "BNN-PPO", score="auc", says="BNN-PPO had a slow convergence rate compared with PPO"),
