@@ -38,7 +38,6 @@ Results: one small JSON per env and noise under benchmark/results/direct_search/
 import argparse
 import json
 import os
-import platform
 import sys
 import time
 from types import SimpleNamespace
@@ -47,6 +46,8 @@ import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
+
+from runner import package_versions  # noqa: E402
 
 from fwvpo_utils.envs import FiniteObservations, GaussianObsNoise, make_base_env  # noqa: E402
 from fwvpo_utils.flags import obs_noise_variances  # noqa: E402
@@ -248,19 +249,6 @@ def search(
     return out
 
 
-def versions() -> dict:
-    import gymnasium
-
-    v = dict(python=platform.python_version(), gymnasium=gymnasium.__version__, numpy=np.__version__)
-    try:
-        import mujoco
-
-        v["mujoco"] = mujoco.__version__
-    except ImportError:
-        pass
-    return v
-
-
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("env_id")
@@ -287,7 +275,7 @@ def main(argv=None):
         seed=opts.seed,
     )
     result["command"] = "python benchmark/direct_search.py " + " ".join(argv if argv is not None else sys.argv[1:])
-    result["versions"] = versions()
+    result["versions"] = package_versions()
     path = opts.out or result_path(opts.env_id, noise)
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     with open(path + ".tmp", "w") as f:
