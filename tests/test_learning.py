@@ -11,6 +11,9 @@ import sys
 import torch
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.join(ROOT, "benchmark"))
+import runner  # noqa: E402
+
 TRAIN = ["--num-steps", "128", "--update-epochs", "2", "--eval-episodes", "0", "--checkpoint-every", "1"]
 
 
@@ -54,8 +57,7 @@ def test_learning_skips_stored_seeds_and_resumes_a_stopped_one():
         assert summary["complete"] and sorted(summary["seeds"]) == ["1", "2"]
         assert summary["seeds"]["1"] == first  # kept, not run again
         assert summary["seeds"]["2"]["run_dir"] == os.path.relpath(run_dir, ROOT)
-        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
-        assert summary["seeds"]["2"]["commit"].split("+")[0] == head  # what adopt.py stores with the run
+        assert summary["seeds"]["2"]["commit"] == runner.git_commit(ROOT)  # what adopt.py stores with the run
         assert summary["seeds"]["2"]["versions"]["torch"] == torch.__version__
         assert not os.path.exists(result + "_incomplete.json")
     finally:
