@@ -19,7 +19,6 @@ the script go after `--`.
 
 import argparse
 import collections
-import importlib.util
 import os
 import sys
 import tempfile
@@ -27,6 +26,9 @@ import time
 import warnings
 
 import torch
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from runner import load_script, split_at_dashes  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 MATMULS = ("aten::mm", "aten::bmm", "aten::addmm", "aten::baddbmm")
@@ -54,19 +56,11 @@ def replay_seconds(name, shapes, repeats):
     return (time.thread_time() - t) / repeats
 
 
-def load(script):
-    spec = importlib.util.spec_from_file_location(script[:-3], os.path.join(ROOT, script))
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def main():
     # gymnasium warns at every make of an older env version; the scripts say it once, plainly
     warnings.filterwarnings("ignore", message=".*is out of date.*", category=DeprecationWarning)
     argv = sys.argv[1:]
-    extra = argv[argv.index("--") + 1 :] if "--" in argv else []
-    argv = argv[: argv.index("--")] if "--" in argv else argv
+    argv, extra = split_at_dashes(argv)
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--script", default="bnn_kl_ppo.py")
     parser.add_argument("--env-id", default="CartPole-v1")
@@ -81,7 +75,7 @@ def main():
     os.chdir(tempfile.mkdtemp())  # the runs' logs go to a scratch folder
     import tyro
 
-    module = load(opts.script)
+    module = load_script(os.path.join(ROOT, opts.script))
     flags = ["--env-id", opts.env_id, "--eval-episodes", "0", "--checkpoint-every", "0", *extra]
     args = module.resolve_args(tyro.cli(module.Args, args=flags))
     batch = args.num_steps * args.num_envs
@@ -132,7 +126,7 @@ def main():
     update = sum(seconds.values()) / opts.iterations
 
     # 2. The products one update runs: those on the batch's rows (acting runs one row at a time).
-    module = load(opts.script)
+    module = load_script(os.path.join(ROOT, opts.script))
     with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU], record_shapes=True) as prof:
         module.main(tyro.cli(module.Args, args=[*flags, "--total-timesteps", str(batch)]))
     calls, others = collections.Counter(), collections.Counter()

@@ -29,7 +29,6 @@ prints where each script's time goes (benchmark/phases.py).
 
 import argparse
 import glob
-import importlib.util
 import os
 import shlex
 import statistics
@@ -39,14 +38,10 @@ import tempfile
 import time
 import warnings
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from runner import load_script, split_at_dashes  # noqa: E402
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
-
-def load_script(path):
-    spec = importlib.util.spec_from_file_location(os.path.basename(path)[:-3], path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def random_action_sps(script_path, env_id, steps, seed, extra):
@@ -124,8 +119,7 @@ def main():
     # gymnasium warns at every make of an older env version; the scripts say it once, plainly
     warnings.filterwarnings("ignore", message=".*is out of date.*", category=DeprecationWarning)
     argv = sys.argv[1:]
-    extra = argv[argv.index("--") + 1 :] if "--" in argv else []
-    argv = argv[: argv.index("--")] if "--" in argv else argv
+    argv, extra = split_at_dashes(argv)
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env-id", default="Hopper-v4")
     parser.add_argument(

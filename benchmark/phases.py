@@ -18,7 +18,6 @@ are the remainder. Training flags for the script go after `--`.
 
 import argparse
 import collections
-import importlib.util
 import os
 import sys
 import tempfile
@@ -26,6 +25,9 @@ import time
 import warnings
 
 import torch
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from runner import load_script, split_at_dashes  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # Each script's phases in the order main() reaches them, (depth, name): a module-level function of
@@ -77,8 +79,7 @@ def main():
     # gymnasium warns at every make of an older env version; the scripts say it once, plainly
     warnings.filterwarnings("ignore", message=".*is out of date.*", category=DeprecationWarning)
     argv = sys.argv[1:]
-    extra = argv[argv.index("--") + 1 :] if "--" in argv else []
-    argv = argv[: argv.index("--")] if "--" in argv else argv
+    argv, extra = split_at_dashes(argv)
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--script", default="fwvpo_ppo.py", choices=sorted(PHASES))
     parser.add_argument("--env-id", default="CartPole-v1")
@@ -86,9 +87,7 @@ def main():
     opts = parser.parse_args(argv)
     if opts.steps <= 0:
         raise SystemExit("error: --steps must be positive")
-    spec = importlib.util.spec_from_file_location(opts.script[:-3], os.path.join(ROOT, opts.script))
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = load_script(os.path.join(ROOT, opts.script))
 
     seconds = collections.defaultdict(float)
     running = 0  # timed phases now running: a backward inside one is already counted there

@@ -13,7 +13,6 @@ Training flags for both go after `--`.
 
 import argparse
 import contextlib
-import importlib.util
 import io
 import os
 import statistics
@@ -24,23 +23,17 @@ import warnings
 
 import torch
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from runner import load_script, split_at_dashes  # noqa: E402
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
-
-def load(root: str, script: str, name: str):
-    spec = importlib.util.spec_from_file_location(name, os.path.join(root, script))
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module  # tyro reads Args' docstrings through it
-    spec.loader.exec_module(module)
-    return module
 
 
 def main():
     # gymnasium warns at every make of an older env version; the scripts say it once, plainly
     warnings.filterwarnings("ignore", message=".*is out of date.*", category=DeprecationWarning)
     argv = sys.argv[1:]
-    extra = argv[argv.index("--") + 1 :] if "--" in argv else []
-    argv = argv[: argv.index("--")] if "--" in argv else argv
+    argv, extra = split_at_dashes(argv)
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--before", required=True, help="the other checkout's folder")
     parser.add_argument("--script", default="ppo.py")
@@ -57,8 +50,8 @@ def main():
 
     torch.set_num_threads(1)
     modules = {
-        "before": load(os.path.abspath(opts.before), opts.script, "before_" + opts.script[:-3]),
-        "after": load(ROOT, opts.script, "after_" + opts.script[:-3]),
+        "before": load_script(os.path.join(os.path.abspath(opts.before), opts.script), "before_" + opts.script[:-3]),
+        "after": load_script(os.path.join(ROOT, opts.script), "after_" + opts.script[:-3]),
     }
     # the optimiser's first construction imports torch._dynamo, seconds of start-up that are not training
     torch.optim.Adam([torch.zeros(1, requires_grad=True)])

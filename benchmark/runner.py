@@ -202,6 +202,38 @@ def store(result: dict, run: Run, results_dir: str) -> str:
     return path
 
 
+# ----------------------------------------------------------------------------- the drivers' command lines
+
+
+def split_at_dashes(argv: List[str]) -> Tuple[List[str], List[str]]:
+    """A driver's command line: its own flags, and those after `--` that it passes to the scripts as they are."""
+    if "--" not in argv:
+        return list(argv), []
+    i = argv.index("--")
+    return argv[:i], argv[i + 1 :]
+
+
+def load_script(path: str, name: Optional[str] = None):
+    """A training script imported as a module, with the `fwvpo_utils` of its own checkout (revisions.py
+    loads two checkouts' scripts in one process), kept in sys.modules under `name` (its file's name by
+    default) because tyro reads Args' docstrings through it."""
+    import importlib.util
+
+    name = name or os.path.basename(path)[:-3]
+    checkout = os.path.dirname(os.path.abspath(path))
+    for mod in [m for m in sys.modules if m == "fwvpo_utils" or m.startswith("fwvpo_utils.")]:
+        del sys.modules[mod]  # the script's own imports bind it to its checkout's package
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    sys.path.insert(0, checkout)
+    try:
+        spec.loader.exec_module(module)
+    finally:
+        sys.path.remove(checkout)
+    return module
+
+
 # ----------------------------------------------------------------------------- executing one run
 
 

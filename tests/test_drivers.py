@@ -1,7 +1,8 @@
 """The benchmark drivers (benchmark/learning.py, benchmark/reproduce.py, benchmark/tune.py) on what goes
 wrong around them: a tag reused with other flags, a run that ends no episode, a signal or SIGKILL to the
 driver, two drivers on one claim, an address where no Ray cluster answers, a results file cut short,
-and the same stored results reported twice."""
+and the same stored results reported twice; and how the timing drivers (benchmark.py, phases.py,
+arithmetic.py, revisions.py) load a script."""
 
 import contextlib
 import dataclasses
@@ -421,3 +422,31 @@ def test_the_same_stored_results_give_the_same_report_byte_for_byte(fake_results
         _no_run(results, tmp_path / name)
         reports.append((tmp_path / name).read_bytes())
     assert b"[" in reports[0] and reports[0] == reports[1]
+
+
+def test_a_script_loaded_by_the_timing_drivers_imports_the_package_of_its_own_checkout(tmp_path):
+    # revisions.py times two checkouts' scripts in one process: each must run on its own fwvpo_utils
+    other = tmp_path / "other"
+    shutil.copytree(os.path.join(ROOT, "fwvpo_utils"), other / "fwvpo_utils")
+    shutil.copy(os.path.join(ROOT, "ppo.py"), other / "ppo.py")
+    # the other tests of this worker keep the package they imported
+    kept = {k: m for k, m in sys.modules.items() if k == "fwvpo_utils" or k.startswith("fwvpo_utils.")}
+    try:
+        before = runner.load_script(str(other / "ppo.py"), "before_ppo")
+        after = runner.load_script(os.path.join(ROOT, "ppo.py"), "after_ppo")
+        assert os.path.dirname(before.flags.__file__) == str(other / "fwvpo_utils")
+        assert os.path.dirname(after.flags.__file__) == os.path.join(ROOT, "fwvpo_utils")
+        assert sys.modules["after_ppo"] is after  # tyro reads Args' docstrings through it
+        assert str(other) not in sys.path
+    finally:
+        for k in [k for k in sys.modules if k in ("before_ppo", "after_ppo") or k.startswith("fwvpo_utils")]:
+            del sys.modules[k]
+        sys.modules.update(kept)
+
+
+def test_a_drivers_command_line_splits_at_its_first_double_dash():
+    assert runner.split_at_dashes(["--seeds", "1", "--", "--base", "paper", "--", "x"]) == (
+        ["--seeds", "1"],
+        ["--base", "paper", "--", "x"],
+    )
+    assert runner.split_at_dashes(["--seeds", "1"]) == (["--seeds", "1"], [])
