@@ -12,6 +12,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from claims import TUNED  # noqa: E402
+from stats import running_means  # noqa: E402
 
 
 def _grid(n):
@@ -60,8 +61,6 @@ def curves(path, title, panels):
 def seeds(path, title, panels, episodes):
     """panels: [(panel title, {arm: [curve of each seed]})], a curve [(step, return)] per episode: every
     seed's running mean of `episodes` episodes, a colour per arm."""
-    from windows import running_means
-
     rows, cols = _grid(len(panels))
     fig, axes = plt.subplots(rows, cols, figsize=(8 * cols, 4 * rows), squeeze=False)
     for ax, (ptitle, arms) in zip(axes.flat, panels):

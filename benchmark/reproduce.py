@@ -84,7 +84,6 @@ def stat_values(stat, curves, total, budget):
     """(seeds x values) of a statistic of each seed's curve, over the steps a run of `total` steps has
     of its span; None where a seed has no value (no episode in a window, a span past its end)."""
     import stats
-    import windows
 
     if stat.kind in ("final", "auc"):
         end = total if stat.end is None else min(stat.end, total)
@@ -93,9 +92,9 @@ def stat_values(stat, curves, total, budget):
         return np.nanmean(stats.curve_scores(curves, stats.step_grid(end, budget.grid), budget.window), axis=1)[:, None]
     end = min(stat.end or total, total)
     if stat.kind == "windows":
-        rows = [windows.window_means(c, stat.start, end - stat.window + 1, stat.window) for c in curves]
+        rows = [stats.window_means(c, stat.start, end - stat.window + 1, stat.window) for c in curves]
     else:
-        rows = [[windows.lowest_run(c, stat.episodes, stat.start, end)] for c in curves]
+        rows = [[stats.lowest_run(c, stat.episodes, stat.start, end)] for c in curves]
     if not rows or not rows[0] or any(v is None for row in rows for v in row) or len({len(r) for r in rows}) > 1:
         return None
     return np.array(rows, dtype=float)
@@ -360,12 +359,12 @@ def analyse(claim, budget, base, results_dir, figure_path):
 def windows_of(curve, total, window=500_000):
     """A long run's course: the mean of each window from `window` on, the lowest running mean of
     RUNNING_EPISODES episodes in the first 1M (from `window` on) and after 2M."""
-    import windows
+    import stats
 
     return dict(
-        means=windows.window_means(curve, window, total - window + 1, window),
-        early_lowest=windows.lowest_run(curve, RUNNING_EPISODES, window, 1_000_000),
-        late_lowest=windows.lowest_run(curve, RUNNING_EPISODES, 2_000_000) if total > 2_000_000 else None,
+        means=stats.window_means(curve, window, total - window + 1, window),
+        early_lowest=stats.lowest_run(curve, RUNNING_EPISODES, window, 1_000_000),
+        late_lowest=stats.lowest_run(curve, RUNNING_EPISODES, 2_000_000) if total > 2_000_000 else None,
     )
 
 

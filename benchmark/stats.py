@@ -4,7 +4,8 @@ and the verdict a comparison gives. Every std shown is a sample std (ddof = 1).
 
 Scores: a run's score at step t is the mean return of its last `window` training episodes that
 finished at or before t (NaN before its first episode); `final` is the score at the run's last
-step, `auc` the mean of its scores over the step grid.
+step, `auc` the mean of its scores over the step grid. A long run's course: the mean return of the
+episodes ending in each window of steps, and the lowest running mean of consecutive episodes in a span.
 """
 
 import warnings
@@ -145,3 +146,30 @@ def combine(verdicts: List[str]) -> str:
     if "does not hold" in verdicts:
         return "does not hold"
     return "holds" if all(v == "holds" for v in verdicts) else "inconclusive"
+
+
+def window_means(curve, start: int, end: int, window: int):
+    """Mean return of the episodes ending in each [a, a + window) for a = start, start + window, ... below
+    end; None where no episode ends in one."""
+    steps, returns = np.asarray(curve, dtype=float).reshape(-1, 2).T
+    means = []
+    for a in range(start, end, window):
+        inside = returns[(steps >= a) & (steps < a + window)]
+        means.append(float(inside.mean()) if len(inside) else None)
+    return means
+
+
+def running_means(curve, episodes: int):
+    """(the step each mean's last episode ended at, the mean of `episodes` consecutive episodes)."""
+    steps, returns = np.asarray(curve, dtype=float).reshape(-1, 2).T
+    if len(returns) < episodes:
+        return steps[:0], returns[:0]
+    return steps[episodes - 1 :], np.convolve(returns, np.ones(episodes) / episodes, mode="valid")
+
+
+def lowest_run(curve, episodes: int, after: int, before=None):
+    """The lowest mean of `episodes` consecutive episodes among those whose last ends at or after step
+    `after` (and before step `before`, if given)."""
+    ends, means = running_means(curve, episodes)
+    late = means[(ends >= after) & (ends < (np.inf if before is None else before))]
+    return float(late.min()) if len(late) else None

@@ -12,40 +12,13 @@ which shows a dip that a window's mean smooths over.
 import argparse
 import json
 
-import numpy as np
+from stats import lowest_run, window_means
 
 
 def windows(curve, window: int, total: int):
     """Mean return of the episodes ending in [k * window, (k + 1) * window) for k = 1, 2, ...; None where
     no episode ends in a window."""
     return window_means(curve, window, total, window)
-
-
-def window_means(curve, start: int, end: int, window: int):
-    """Mean return of the episodes ending in each [a, a + window) for a = start, start + window, ... below
-    end; None where no episode ends in one."""
-    steps, returns = np.asarray(curve, dtype=float).reshape(-1, 2).T
-    means = []
-    for a in range(start, end, window):
-        inside = returns[(steps >= a) & (steps < a + window)]
-        means.append(float(inside.mean()) if len(inside) else None)
-    return means
-
-
-def running_means(curve, episodes: int):
-    """(the step each mean's last episode ended at, the mean of `episodes` consecutive episodes)."""
-    steps, returns = np.asarray(curve, dtype=float).reshape(-1, 2).T
-    if len(returns) < episodes:
-        return steps[:0], returns[:0]
-    return steps[episodes - 1 :], np.convolve(returns, np.ones(episodes) / episodes, mode="valid")
-
-
-def lowest_run(curve, episodes: int, after: int, before=None):
-    """The lowest mean of `episodes` consecutive episodes among those whose last ends at or after step
-    `after` (and before step `before`, if given)."""
-    ends, means = running_means(curve, episodes)
-    late = means[(ends >= after) & (ends < (np.inf if before is None else before))]
-    return float(late.min()) if len(late) else None
 
 
 def plot(summaries, episodes: int, path: str):

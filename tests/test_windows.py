@@ -1,9 +1,10 @@
-"""benchmark/windows.py's figures on a curve whose answer is known by hand."""
+"""A long run's course (benchmark/stats.py, and benchmark/windows.py's windows) on a curve whose answer is known by hand."""
 
 import os
 import sys
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmark"))
+import stats  # noqa: E402
 import windows  # noqa: E402
 
 # (step at which an episode ended, its return)
@@ -17,6 +18,6 @@ def test_window_means_leave_out_the_first_window_and_mark_an_empty_one():
 
 def test_lowest_running_mean_counts_only_the_means_ending_after_the_step():
     # means of two episodes, by the step of their second: 15 (150), 30 (160), 35 (250), 17.5 (420)
-    assert windows.lowest_run(CURVE, 2, 150) == 15.0
-    assert windows.lowest_run(CURVE, 2, 151) == 17.5
-    assert windows.lowest_run(CURVE, 2, 421) is None
+    assert stats.lowest_run(CURVE, 2, 150) == 15.0
+    assert stats.lowest_run(CURVE, 2, 151) == 17.5
+    assert stats.lowest_run(CURVE, 2, 421) is None
