@@ -135,7 +135,10 @@ def test_an_interrupted_trial_runs_again_with_its_values(fake):
     budget = tune.TuneBudget("test", steps=400, seeds=(101,), trials=2, window=5, grid=4, poll_s=0.02)
     tune.tune(ARM, ENV, tune.TuneBudget(**{**budget.__dict__, "trials": 1}), verbose=False, **fake)
     study = optuna.load_study(study_name="paper__CartPole-v1__fake__test", storage=JournalStorage(JournalFileBackend(journal)))
-    left = study.ask({"coef": optuna.distributions.FloatDistribution(1e-3, 10.0, log=True)})  # a stopped invocation's
+    dist = {"coef": optuna.distributions.FloatDistribution(1e-3, 10.0, log=True)}
+    # values of their own, which no sampled trial shares: a draw that formats as the default's "1" would count twice
+    study.enqueue_trial({"coef": 0.0271})
+    left = study.ask(dist)  # a stopped invocation's
     before = len(_calls(fake))
     summary = tune.tune(ARM, ENV, budget, verbose=False, **fake)
     states = [(r["state"], r["flags"]) for r in summary["trials"]]
@@ -144,7 +147,8 @@ def test_an_interrupted_trial_runs_again_with_its_values(fake):
     assert states[2][0] in ("complete", "pruned") and states[2][1] == ["--coef", coef]
     assert len(_calls(fake)) == before + 1 and summary["trials_stored"] == 2 and summary["complete"]
     # A Ctrl-C inside a trial leaves it failed with no error (Optuna's record): it runs again too, once.
-    stopped = study.ask({"coef": optuna.distributions.FloatDistribution(1e-3, 10.0, log=True)})
+    study.enqueue_trial({"coef": 0.0314})
+    stopped = study.ask(dist)
     study.tell(stopped, state=optuna.trial.TrialState.FAIL)
     summary = tune.tune(ARM, ENV, tune.TuneBudget(**{**budget.__dict__, "trials": 3}), verbose=False, **fake)
     again = [r for r in summary["trials"] if r["flags"] == ["--coef", tune._fmt(stopped.params["coef"])]]
