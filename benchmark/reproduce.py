@@ -33,7 +33,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import runner  # noqa: E402
-from claims import BUDGETS, CLAIMS, NOISE, TUNED, envs_of  # noqa: E402
+from claims import BUDGETS, CLAIMS, NOISE, TUNED, core_hours, envs_of  # noqa: E402
 from runner import RESULTS, ROOT, load, runs_of  # noqa: E402
 
 MIN_SEEDS = 3  # seeds each arm needs before a comparison can hold or fail
@@ -146,6 +146,7 @@ def analyse(claim, budget, base, results_dir, figure_path):
         rows=[],
         tests=[],
         windows=[],  # per seed of runs of a million steps or more: its 500k windows and lowest running means
+        no_variants=[],  # (env, arm, runs, sources) stored without the variants' evaluation
         cells={},  # (env, arm) -> one score per seed, for the results grid
         shared=sorted({f"{r.arm}'s from {res['shared_from']}" for r, res in have if res.get("shared_from")}),
         adopted=sorted({res["source"] for _, res in have if res.get("source")}),
@@ -244,6 +245,9 @@ def analyse(claim, budget, base, results_dir, figure_path):
                 # Only an evaluation on the variants counts; a run made without --eval-variants has the original alone.
                 evals = [e for e in (res.get("eval") for res in results) if e and len(e) > 1]
                 if not evals:
+                    sources = sorted({res["source"] for res in results if res.get("source")})
+                    cost = len(results) * core_hours(arm.script_for(env), env, budget.steps_for(owner.name, env))
+                    out["no_variants"].append((env, arm.label, len(results), sources, cost))
                     continue
                 names = list(evals[0].keys())
                 matrix = np.array([[e[n]["mean"] for n in names] for e in evals])
@@ -279,13 +283,35 @@ def analyse(claim, budget, base, results_dir, figure_path):
             if test.envs is not None and env not in test.envs:
                 continue
             sx, sy = scores.get((env, test.x)), scores.get((env, test.y))
-            if not sx or not sy:
+            if sx is None or sy is None:
                 continue
             total = budget.steps_for(owner.name, env)
             horizon = test.horizon(owner.name, env)
             at_horizon = total >= horizon
             if test.x_stat.kind == "variants":
-                if "variants" not in sx or "variants" not in sy:
+                lacking = [a for a, sa in ((test.x, sx), (test.y, sy)) if "variants" not in sa]
+                if lacking:
+                    # One row per variant the other arm was evaluated on, so that a budget with the evaluations
+                    # decides them (decided() ranks rows of no seeds last).
+                    names = (sx.get("variants") or sy.get("variants") or ([None, None],))[0]
+                    owners = " and ".join(a + "'s" for a in lacking)
+                    for j, name in enumerate(names[1:]):
+                        out["tests"].append(
+                            dict(
+                                says=test.says,
+                                env=env if name is None else f"{env}, {name}",
+                                decides=test.decides,
+                                key=(i, e, j),
+                                budget=budget.name,
+                                steps=total,
+                                horizon=horizon,
+                                at_horizon=at_horizon,
+                                text=f"P({test.x} > {test.y}) not computed: {owners} runs of {_steps(total)} steps "
+                                "were trained without --eval-variants",
+                                verdict="inconclusive" if at_horizon else NOT_TESTED,
+                                seeds=0,
+                            )
+                        )
                     continue
                 (names, mx), (_, my) = sx["variants"], sy["variants"]
                 pairs = [(n, mx[:, j : j + 1], my[:, j : j + 1]) for j, n in enumerate(names) if j > 0]
@@ -531,7 +557,6 @@ def comparisons_table(chosen):
 def left_table(budget, results_dir):
     """Per claim at a budget (base paper): what is stored, where it came from and what it cost, what is
     left, its cost and its commands."""
-    from claims import core_hours
 
     b = BUDGETS[budget]
     lines = [
@@ -840,6 +865,17 @@ def report(path, analyses, results_dir):
             ]
             if not a["rows"]:
                 lines.append("| no run stored with the variants' evaluation | | | | | | |")
+            if a["no_variants"]:
+                lines += [
+                    "",
+                    "Stored without the variants' evaluation (trained without `--eval-variants`), so not compared: "
+                    + "; ".join(
+                        f"{arm} on {env} ({n} runs" + (f", from {', '.join(f'`{p}`' for p in src)}" if src else "") + ")"
+                        for env, arm, n, src, _ in a["no_variants"]
+                    )
+                    + ". Their comparisons need those trainings rerun with `--save-model --eval-variants`, about "
+                    + f"{sum(c for *_, c in a['no_variants']):.1f} core-hours.",
+                ]
         lines += ["", "| the paper says | where | statistic | verdict |", "|---|---|---|---|"]
         lines += [
             f"| {t['says']} | {t['env']} | {t['text']} | {t['verdict']}{_horizon_note(t)}"

@@ -20,7 +20,7 @@ sys.path.insert(0, os.path.join(ROOT, "benchmark"))
 import adopt  # noqa: E402
 import reproduce  # noqa: E402
 import runner  # noqa: E402
-from claims import BUDGETS, CLAIMS, UNSTABLE  # noqa: E402
+from claims import BUDGETS, CLAIMS, UNSTABLE, core_hours  # noqa: E402
 
 FIG5 = CLAIMS["fig5"]
 EVERY = 500  # steps between the episodes of a hand-made curve
@@ -172,3 +172,36 @@ def test_the_long_budgets_stored_runs_are_read_without_running_anything(tmp_path
     )
     assert f"| {UNSTABLE} | CartPole-v1 | `long` (3M steps) | P(PPO on each 500k window's mean, 500k–1M > " in text
     assert "`python benchmark/reproduce.py fig5 --budget long --ray auto`" in text
+
+
+def test_a_variants_comparison_on_runs_without_the_evaluations_says_so_and_is_decided_where_they_are(tmp_path):
+    fig7 = CLAIMS["fig7"]
+    names = ["original", "v1", "v2", "v3", "v4", "v5"]
+    for budget in ("long", "local"):
+        for r in runner.runs_of(fig7, BUDGETS[budget], ["paper"]):
+            ev = {n: dict(mean=400.0 - 10 * j + r.seed) for j, n in enumerate(names)}
+            if budget == "long" and r.arm == "PPO":
+                ev = {"original": ev["original"]}  # trained without --eval-variants
+            runner.store(
+                dict(spec=r.spec(), command="python ...", curve=curve(1000, lambda s: 400, r.seed), eval=ev), r, str(tmp_path)
+            )
+    a = {}
+    for budget in ("long", "local"):
+        fig = tmp_path / "fig7" / budget / "paper.png"
+        fig.parent.mkdir(parents=True, exist_ok=True)
+        a[budget] = reproduce.analyse(fig7, BUDGETS[budget], "paper", str(tmp_path), str(fig))
+    three = 3 * core_hours("ppo.py", "CartPole-v1", 3_000_000)  # the cost of training them again
+    assert a["long"]["no_variants"] == [("CartPole-v1", "PPO", 3, [], three)] and three > 0
+    rows = [t for t in a["long"]["tests"] if t["decides"]]
+    assert [t["env"] for t in rows] == [f"CartPole-v1, {n}" for n in names[1:]]
+    for t in rows:
+        assert "not computed: PPO's runs of 3M steps" in t["text"] and t["seeds"] == 0 and t["verdict"] == "inconclusive"
+    chosen = reproduce.decided([a["long"], a["local"]])[("fig7", "paper")]
+    assert {t["budget"] for t in chosen} == {"local"} and all(t["seeds"] >= reproduce.MIN_SEEDS for t in chosen)
+    report = tmp_path / "R.md"
+    reproduce.report(str(report), [a["long"], a["local"]], str(tmp_path))
+    assert (
+        "Stored without the variants' evaluation (trained without `--eval-variants`), so not compared: PPO on CartPole-v1 "
+        f"(3 runs). Their comparisons need those trainings rerun with `--save-model --eval-variants`, about {three:.1f} "
+        "core-hours." in report.read_text()
+    )
