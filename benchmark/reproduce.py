@@ -119,6 +119,20 @@ def _steps(n):
     return f"{n / 1e6:g}M" if n >= 1_000_000 else f"{n / 1e3:g}k"
 
 
+def _row(test, where, key, budget_name, total, horizon):
+    """A comparison's row of the report, before its text and verdict."""
+    return dict(
+        says=test.says,
+        env=where,
+        decides=test.decides,
+        key=key,
+        budget=budget_name,
+        steps=total,
+        horizon=horizon,
+        at_horizon=total >= horizon,
+    )
+
+
 def analyse(claim, budget, base, results_dir, figure_path):
     """Statistics, verdict and figure of one claim at one budget and base, from stored results;
     None when nothing is stored."""
@@ -296,22 +310,14 @@ def analyse(claim, budget, base, results_dir, figure_path):
                     names = (sx.get("variants") or sy.get("variants") or ([None, None],))[0]
                     owners = " and ".join(a + "'s" for a in lacking)
                     for j, name in enumerate(names[1:]):
-                        out["tests"].append(
-                            dict(
-                                says=test.says,
-                                env=env if name is None else f"{env}, {name}",
-                                decides=test.decides,
-                                key=(i, e, j),
-                                budget=budget.name,
-                                steps=total,
-                                horizon=horizon,
-                                at_horizon=at_horizon,
-                                text=f"P({test.x} > {test.y}) not computed: {owners} runs of {_steps(total)} steps "
-                                "were trained without --eval-variants",
-                                verdict="inconclusive" if at_horizon else NOT_TESTED,
-                                seeds=0,
-                            )
+                        row = _row(test, env if name is None else f"{env}, {name}", (i, e, j), budget.name, total, horizon)
+                        row.update(
+                            text=f"P({test.x} > {test.y}) not computed: {owners} runs of {_steps(total)} steps "
+                            "were trained without --eval-variants",
+                            verdict="inconclusive" if at_horizon else NOT_TESTED,
+                            seeds=0,
                         )
+                        out["tests"].append(row)
                     continue
                 (names, mx), (_, my) = sx["variants"], sy["variants"]
                 pairs = [(n, mx[:, j : j + 1], my[:, j : j + 1]) for j, n in enumerate(names) if j > 0]
@@ -325,16 +331,7 @@ def analyse(claim, budget, base, results_dir, figure_path):
                 ]
             for j, (variant, x, y) in enumerate(pairs):
                 where = env if variant is None else f"{env}, {variant}"
-                row = dict(
-                    says=test.says,
-                    env=where,
-                    decides=test.decides,
-                    key=(i, e, j),
-                    budget=budget.name,
-                    steps=total,
-                    horizon=horizon,
-                    at_horizon=at_horizon,
-                )
+                row = _row(test, where, (i, e, j), budget.name, total, horizon)
                 if x is None or y is None:
                     row.update(
                         text=f"{test.describe()}: no value in runs of {_steps(total)} steps",
