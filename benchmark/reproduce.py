@@ -160,7 +160,7 @@ def analyse(claim, budget, base, results_dir, figure_path):
         rows=[],
         tests=[],
         windows=[],  # per seed of runs of a million steps or more: its 500k windows and lowest running means
-        no_variants=[],  # (env, arm, runs, sources) stored without the variants' evaluation
+        no_variants=[],  # (env, arm, runs, sources, core-hours to retrain) stored without the variants' evaluation
         cells={},  # (env, arm) -> one score per seed, for the results grid
         shared=sorted({f"{r.arm}'s from {res['shared_from']}" for r, res in have if res.get("shared_from")}),
         adopted=sorted({res["source"] for _, res in have if res.get("source")}),
@@ -301,7 +301,6 @@ def analyse(claim, budget, base, results_dir, figure_path):
                 continue
             total = budget.steps_for(owner.name, env)
             horizon = test.horizon(owner.name, env)
-            at_horizon = total >= horizon
             if test.x_stat.kind == "variants":
                 lacking = [a for a, sa in ((test.x, sx), (test.y, sy)) if "variants" not in sa]
                 if lacking:
@@ -314,7 +313,7 @@ def analyse(claim, budget, base, results_dir, figure_path):
                         row.update(
                             text=f"P({test.x} > {test.y}) not computed: {owners} runs of {_steps(total)} steps "
                             "were trained without --eval-variants",
-                            verdict="inconclusive" if at_horizon else NOT_TESTED,
+                            verdict="inconclusive" if row["at_horizon"] else NOT_TESTED,
                             seeds=0,
                         )
                         out["tests"].append(row)
@@ -335,7 +334,7 @@ def analyse(claim, budget, base, results_dir, figure_path):
                 if x is None or y is None:
                     row.update(
                         text=f"{test.describe()}: no value in runs of {_steps(total)} steps",
-                        verdict=NOT_TESTED if not at_horizon else "inconclusive",
+                        verdict="inconclusive" if row["at_horizon"] else NOT_TESTED,
                         seeds=0,
                     )
                     out["tests"].append(row)
@@ -355,7 +354,7 @@ def analyse(claim, budget, base, results_dir, figure_path):
                 row.update(
                     text=f"{on} = {_fmt(p, 2)} ({test.kind}); {int((x.mean(1) > np.mean(y)).sum())} of "
                     f"{len(x)} seeds of {test.x} above {test.y}'s mean",
-                    verdict=v if at_horizon else NOT_TESTED,
+                    verdict=v if row["at_horizon"] else NOT_TESTED,
                     seeds=min(len(x), len(y)),
                 )
                 out["tests"].append(row)
@@ -554,7 +553,6 @@ def comparisons_table(chosen):
 def left_table(budget, results_dir):
     """Per claim at a budget (base paper): what is stored, where it came from and what it cost, what is
     left, its cost and its commands."""
-
     b = BUDGETS[budget]
     lines = [
         f"### Budget `{budget}`: stored and left (base paper)",
