@@ -61,7 +61,7 @@ class Args(PPOArgs, ContinuousActionArgs, RunArgs):
     sigma_init: float = 0.5
     """initial standard deviation of each Bayesian weight as a fraction of its layer's prior scale: sigma_init / sqrt(fan-in)"""
     learning_rate_sigma: float = 8.68e-6
-    """the learning rate of every rho (sigma = softplus(rho)), in its own Adam group with eps 1e-8 (not annealed); tuned on Hopper-v4, 3e-3 before"""
+    """the learning rate of every rho (sigma = softplus(rho)), in its own Adam group with eps 1e-8 (not annealed; 0 freezes sigma at its initial value); tuned on Hopper-v4, 3e-3 before"""
     ratio: Literal["mixture", "paired"] = "paired"
     """the surrogate's ratio: varpi(a|s; theta_i) / pi_old(a|s) (mixture) or / varpi(a|s; theta_old,i), theta_i and theta_old,i from one eps_i (paired)"""
 

@@ -430,7 +430,8 @@ def check_fwvpo_flags(args):
         raise SystemExit(f"error: --bnn-layers must be 1, 2 or 3, got {args.bnn_layers}")
     positive = "positive and finite"
     # sigma_init is a fraction of the prior's scale: past 10 the network is noise
-    rules = dict(num_function_samples="[1, 1000]", sigma_init="(0, 10]", learning_rate_sigma=positive)
+    # a sigma learning rate of 0 freezes sigma at sigma_init (Adam's step is then exactly 0): PPO with fixed weight noise
+    rules = dict(num_function_samples="[1, 1000]", sigma_init="(0, 10]", learning_rate_sigma=">= 0 and finite")
     rules.update(dict.fromkeys(("alpha_old", "alpha_prior", "alpha_marginal", "entropy_hinge_coef"), ">= 0 and finite"))
     rules.update(dict.fromkeys(("entropy_rho", "critic_lr", "gp_variance", "gp_jitter", "gp_lengthscale"), positive))
     rules.update(critic_steps=("positive", 1000), critic_width=("positive", 4096), regularise_every="positive")

@@ -289,7 +289,7 @@ def test_a_flag_rule_passes_inside_its_bounds_and_names_the_flag_outside(rule, g
         ("fwvpo_ppo", dict(critic_steps=1001), "--critic-steps 1001 is past any sensible size (1000)"),
         ("fwvpo_continuous", dict(regularise_every=0), "--regularise-every must be positive, got 0"),
         ("fwvpo_continuous", dict(gp_lengthscale=-1.0), "--gp-lengthscale must be positive and finite, got -1.0"),
-        ("fwvpo_continuous", dict(learning_rate_sigma=0.0), "--learning-rate-sigma must be positive and finite"),
+        ("fwvpo_continuous", dict(learning_rate_sigma=-1e-3), "--learning-rate-sigma must be >= 0 and finite"),
     ],
 )
 def test_each_script_checks_its_own_flags_up_front(script, flags, message):
