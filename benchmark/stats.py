@@ -6,8 +6,13 @@ Scores: a run's score at step t is the mean return of its last `window` training
 finished at or before t (NaN before its first episode); `final` is the score at the run's last
 step, `auc` the mean of its scores over the step grid. A long run's course: the mean return of the
 episodes ending in each window of steps, and the lowest running mean of consecutive episodes in a span.
+
+A verdict reads two things of a comparison: rliable's interval of P(X > Y), and the exact permutation
+test of the same statistic (`permutation_test`), whose p is what the seeds can say: with 3 seeds against
+3 no relabelling test goes below p = 1/20 = 0.05.
 """
 
+import itertools
 import warnings
 from typing import Dict, List, Sequence, Tuple
 
@@ -16,6 +21,7 @@ import scipy.stats
 from rliable import library as rly
 
 MARGIN = 0.25  # `similar`: P(X > Y) within [0.25, 0.75]; `not_less`: P(X > Y) not below 0.25
+ALPHA = 0.05  # a one-sided permutation p at or below it is evidence of a difference; the least 3 seeds against 3 give
 
 
 def score_at(curve: Sequence[Sequence[float]], step: float, window: int) -> float:
@@ -125,17 +131,47 @@ def probability_of_improvement(x: np.ndarray, y: np.ndarray, reps: int, seed: in
     return float(point["xy"][0]), float(ci["xy"][0, 0]), float(ci["xy"][1, 0])
 
 
-def verdict(kind: str, low: float, high: float) -> str:
-    """What an interval of P(X > Y) says of `X better than Y` (greater), `X and Y alike`
-    (similar) or `X not worse than Y` (not_less)."""
+def permutation_test(x: np.ndarray, y: np.ndarray) -> Tuple[float, float, int]:
+    """The exact one-sided permutation test of P(X > Y): its statistic is `pairwise_improvement`'s
+    (per column, the Mann-Whitney U of X over Y over |X| |Y|, a tie counting a half; averaged over
+    columns), computed for every one of the C(n + m, n) ways to label n of the n + m seeds (rows) X.
+    Returns (the share of labellings whose statistic is at least the observed one: p for X above Y;
+    the share at most it: p for X below Y; the number of labellings). Complete separation of 3 seeds
+    against 3 gives 1/20 = 0.05, the least p those seeds can give; identical scores give 1 both ways.
+    A side with one value per seed and several columns (an arm against itself over two spans) is
+    relabelled as if its seeds were independent of the other side's."""
+    x = np.asarray(x, dtype=float).reshape(len(x), -1)
+    y = np.asarray(y, dtype=float).reshape(len(y), -1)
+    z = np.concatenate([x, y])
+    n, total = len(x), len(x) + len(y)
+    # wins[i, j]: row i's share over row j, averaged over columns, so a labelling's statistic is the
+    # sum of wins over its X rows against its Y rows
+    wins = ((z[:, None, :] > z[None, :, :]) + 0.5 * (z[:, None, :] == z[None, :, :])).mean(axis=2)
+    splits = np.array(list(itertools.combinations(range(total), n)))
+    inside = np.zeros((len(splits), total), dtype=bool)
+    inside[np.arange(len(splits))[:, None], splits] = True
+    u = np.einsum("ki,ij,kj->k", inside.astype(float), wins, (~inside).astype(float)) / (n * (total - n))
+    observed = u[0]  # combinations() starts with rows 0..n-1: the labelling as it is
+    tol = 1e-9  # the same statistic summed in another order
+    return float((u >= observed - tol).mean()), float((u <= observed + tol).mean()), len(splits)
+
+
+def verdict(kind: str, low: float, high: float, p_above: float, p_below: float) -> str:
+    """What an interval [low, high] of P(X > Y) and the permutation test's one-sided p's (X above Y,
+    X below Y) say of `X better than Y` (greater), `X and Y alike` (similar) or `X not worse than Y`
+    (not_less). A difference is found when the interval lies on its side of 0.5 and its p is at most
+    ALPHA; `similar` holds when the interval lies within [0.5 - MARGIN, 0.5 + MARGIN] and `not_less`
+    when it does not go below 0.5 - MARGIN."""
+    above = low > 0.5 and p_above <= ALPHA
+    below = high < 0.5 and p_below <= ALPHA
     if kind == "greater":
-        return "holds" if low > 0.5 else "does not hold" if high < 0.5 else "inconclusive"
+        return "holds" if above else "does not hold" if below else "inconclusive"
     if kind == "similar":
-        if low > 0.5 or high < 0.5:
+        if above or below:
             return "does not hold"
         return "holds" if low >= 0.5 - MARGIN and high <= 0.5 + MARGIN else "inconclusive"
     if kind == "not_less":
-        return "does not hold" if high < 0.5 else "holds" if low >= 0.5 - MARGIN else "inconclusive"
+        return "does not hold" if below else "holds" if low >= 0.5 - MARGIN else "inconclusive"
     raise ValueError(kind)
 
 

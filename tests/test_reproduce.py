@@ -296,12 +296,12 @@ def test_iqm_and_probability_of_improvement_by_hand():
 
 
 def test_verdicts_and_scores():
-    assert stats.verdict("greater", 0.6, 0.9) == "holds"
-    assert stats.verdict("greater", 0.1, 0.4) == "does not hold"
-    assert stats.verdict("greater", 0.3, 0.9) == "inconclusive"
-    assert stats.verdict("similar", 0.3, 0.7) == "holds"
-    assert stats.verdict("similar", 0.1, 0.9) == "inconclusive"
-    assert stats.verdict("not_less", 0.3, 0.9) == "holds"
+    assert stats.verdict("greater", 0.6, 0.9, 0.01, 1.0) == "holds"
+    assert stats.verdict("greater", 0.1, 0.4, 1.0, 0.01) == "does not hold"
+    assert stats.verdict("greater", 0.3, 0.9, 0.5, 0.5) == "inconclusive"
+    assert stats.verdict("similar", 0.3, 0.7, 0.5, 0.5) == "holds"
+    assert stats.verdict("similar", 0.1, 0.9, 0.5, 0.5) == "inconclusive"
+    assert stats.verdict("not_less", 0.3, 0.9, 0.5, 0.5) == "holds"
     assert stats.combine(["holds", "inconclusive"]) == "inconclusive"
     assert stats.combine(["holds", "does not hold"]) == "does not hold"
     curve = [[10, 1.0], [20, 3.0], [30, 5.0], [40, 7.0]]
