@@ -29,6 +29,8 @@ import time
 from dataclasses import dataclass
 from typing import Callable, List, Optional, Tuple
 
+from mechanism import of_run_dir
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RESULTS = os.path.join(ROOT, "benchmark", "results")
 MAX_CURVE = 5000  # episodes kept per run; longer curves are averaged in consecutive blocks
@@ -359,6 +361,7 @@ def execute(
         raise RuntimeError(f"{' '.join(cmd)}: expected one run folder, found {found}")
     result["run_dir"] = os.path.relpath(found[0], work_dir)
     result["curve"] = _episode_curve(found[0])
+    result["mechanism"] = of_run_dir(found[0])  # what the arm is: sigma's change, each term's share
     eval_path = os.path.join(found[0], "eval.json")
     if os.path.isfile(eval_path):
         with open(eval_path) as f:
@@ -524,34 +527,60 @@ def run_local(
 # ----------------------------------------------------------------------------- one driver per claim
 
 
+def lock_file(path: str, what: str):
+    """Holds the lock file `path` for this process, as fwvpo_utils/runs.py holds a run folder: an flock on an
+    open file, the holder's PID written in it. Held by another process, one line naming `what` and that PID;
+    a lock left by a process that died is free (the kernel dropped its flock) and is taken over. Returns the
+    open file: the lock lasts until it is closed or the process ends."""
+    try:
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        f = open(path, "a+")
+    except OSError as e:
+        raise SystemExit(f"error: the lock {path} for {what} cannot be made: {e.strerror or e}")
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        f.seek(0)
+        pid = f.read().strip() or "unknown"
+        f.close()
+        shown = os.path.relpath(path, ROOT) if path.startswith(ROOT) else path
+        raise SystemExit(f"error: {what} is in use by process {pid} ({shown}); wait for it to end, or stop it")
+    f.seek(0)
+    f.truncate()
+    f.write(f"{os.getpid()}\n")
+    f.flush()
+    return f
+
+
+@contextlib.contextmanager
+def holding(path: str, what: str):
+    f = lock_file(path, what)
+    try:
+        yield
+    finally:
+        f.close()
+
+
+def lock_name(driver: str, *parts: str) -> str:
+    """The path of a driver's lock under runs/<driver>_locks/ for what `parts` name (an absolute path among them
+    is hashed: a results folder or a study reached by another path has the same lock)."""
+    words = [hashlib.sha1(p.encode()).hexdigest()[:6] if os.path.isabs(p) else p.replace(os.sep, "-") for p in parts]
+    return os.path.join(ROOT, "runs", f"{driver}_locks", "_".join(words) + ".lock")
+
+
 def lock_claims(claims_budgets, results_dir: str) -> list:
     """Takes the lock of each (claim, budget) for this results folder, or exits with one line naming the
     PID that holds it: two drivers on one claim would each take the other's run folders for their own.
     The locks (open files) go with the process, however it ends; keep the list until the runs are done."""
-    lock_dir = os.path.join(ROOT, "runs", "reproduce_locks")
-    os.makedirs(lock_dir, exist_ok=True)
-    where = hashlib.sha1(os.path.abspath(results_dir).encode()).hexdigest()[:6]
     held = []
-    for claim, budget in sorted(set(claims_budgets)):
-        path = os.path.join(lock_dir, f"{claim}_{budget}_{where}.lock")
-        f = open(path, "a+")
-        try:
-            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            f.seek(0)
-            pid = f.read().strip() or "unknown"
-            f.close()
-            for other in held:
-                other.close()
-            raise SystemExit(
-                f"error: {claim} at budget {budget} (results in {results_dir}) is being run by another driver, "
-                f"PID {pid} ({os.path.relpath(path, ROOT)}); wait for it to end, or stop it"
-            )
-        f.seek(0)
-        f.truncate()
-        f.write(f"{os.getpid()}\n")
-        f.flush()
-        held.append(f)
+    try:
+        for claim, budget in sorted(set(claims_budgets)):
+            what = f"{claim} at budget {budget} (results in {results_dir})"
+            held.append(lock_file(lock_name("reproduce", claim, budget, os.path.abspath(results_dir)), what))
+    except SystemExit:
+        for other in held:
+            other.close()
+        raise
     return held
 
 

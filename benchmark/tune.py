@@ -429,12 +429,21 @@ def _write_json(path: str, obj: dict):
     os.replace(path + ".tmp", path)
 
 
-def tune(
+def tune(arm: TuneArm, env_id: str, budget: TuneBudget, base: str = "paper", results_dir: str = TUNE_DIR, **kw) -> dict:
+    """Runs the trials of this arm's study that are not stored yet (up to budget.trials) and
+    returns its summary; `kw` as _tune takes them. One process at a time on a study: a second would take
+    the first's running trial for one a stopped invocation left, and mark it failed."""
+    journal = study_paths(results_dir, budget.name, base, env_id, arm.slug)[0]
+    with runner.holding(runner.lock_name("tune", os.path.abspath(journal)), f"the study {journal}"):
+        return _tune(arm, env_id, budget, base, results_dir, **kw)
+
+
+def _tune(
     arm: TuneArm,
     env_id: str,
     budget: TuneBudget,
-    base: str = "paper",
-    results_dir: str = TUNE_DIR,
+    base: str,
+    results_dir: str,
     code_root: str = runner.ROOT,
     work_dir: str = runner.ROOT,
     ray_address: Optional[str] = None,
@@ -442,8 +451,7 @@ def tune(
     log_dir: Optional[str] = None,
     verbose: bool = True,
 ) -> dict:
-    """Runs the trials of this arm's study that are not stored yet (up to budget.trials) and
-    returns its summary. `jobs`: trials at once (each runs its seeds side by side)."""
+    """The study's missing trials run, its summary written. `jobs`: trials at once (each runs its seeds side by side)."""
     import optuna
     from optuna.storages.journal import JournalFileBackend, JournalStorage
     from optuna.trial import TrialState
