@@ -165,6 +165,7 @@ class BayesianLinear(nn.Module):
         rho = math.log(math.expm1(sigma_init / math.sqrt(in_features)))  # softplus(rho) = sigma_init / sqrt(fan-in)
         self.weight_rho = nn.Parameter(torch.full_like(self.weight_mu, rho))
         self.bias_rho = nn.Parameter(torch.full_like(self.bias_mu, rho))
+        self.rho_init = rho  # sigma_change's reference: sigma as this layer began
         self.noise = None
 
     def mu_sigma(self):
@@ -708,10 +709,25 @@ def log_sigma_std(actor: BNNActor) -> float:
     return torch.cat(centred).square().mean().sqrt().item()
 
 
+def sigma_change(actor: BNNActor) -> tuple:
+    """How far the posterior's sigma has moved from its initial value: per Bayesian layer, the mean of
+    |sigma / sigma_0 - 1| over its weights and biases; returns the mean and the std of that over the
+    layers. Exactly 0 while sigma is frozen (--learning-rate-sigma 0): sigma_0 is computed as the layer's
+    sigma was, by the same op on a tensor of the same shape."""
+    changes = []
+    for layer in actor.bayesian_layers():
+        rhos = (layer.weight_rho, layer.bias_rho)
+        ratios = [F.softplus(rho) / F.softplus(torch.full_like(rho, layer.rho_init)) - 1 for rho in rhos]
+        changes.append(torch.cat([r.flatten() for r in ratios]).abs().mean())
+    changes = torch.stack(changes)
+    return changes.mean().item(), changes.std(correction=0).item()
+
+
 def actor_grad_norms(agent, parts: dict) -> dict:
     """For each named part of the loss (the surrogate, each coefficient-weighted regulariser), the norm
     of its gradient on all the actor's parameters, `grad_norm/<part>`, and on the rhos alone,
-    `grad_norm_sigma/<part>`: whether, and how hard, each term acts on q."""
+    `grad_norm_sigma/<part>`: whether, and how hard, each term acts on q. `grad_share/<part>` is a
+    regulariser's norm over the surrogate's: below a few per cent the term hardly moves q."""
     params, sigmas = agent.actor_parameters(), {id(p) for p in agent.actor.sigma_parameters()}
     norms = {}
     for name, part in parts.items():
@@ -722,6 +738,11 @@ def actor_grad_norms(agent, parts: dict) -> dict:
         squares = [(g.square().sum().item(), id(p) in sigmas) for p, g in zip(params, grads) if g is not None]
         norms[f"grad_norm/{name}"] = math.sqrt(sum(s for s, _ in squares))
         norms[f"grad_norm_sigma/{name}"] = math.sqrt(sum(s for s, is_sigma in squares if is_sigma))
+    surrogate = norms["grad_norm/surrogate"]
+    for name in parts:
+        if name != "surrogate":
+            term = norms[f"grad_norm/{name}"]
+            norms[f"grad_share/{name}"] = 0.0 if term == 0 else term / surrogate if surrogate > 0 else math.inf
     return norms
 
 
@@ -934,6 +955,9 @@ def main(args: Args):
             with torch.no_grad():
                 writer.add_scalar("charts/mean_weight_sigma", mean_weight_sigma(agent.actor), global_step)
                 writer.add_scalar("charts/log_sigma_std", log_sigma_std(agent.actor), global_step)
+                change, change_spread = sigma_change(agent.actor)
+                writer.add_scalar("charts/sigma_change", change, global_step)
+                writer.add_scalar("charts/sigma_change_spread", change_spread, global_step)
                 # a spread needs two draws, whatever --num-function-samples is
                 spread = function_spread(agent, b_obs, max(2, args.num_function_samples))
                 writer.add_scalar("charts/function_spread", spread, global_step)

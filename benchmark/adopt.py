@@ -29,6 +29,7 @@ import sys
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 from claims import BUDGETS, CLAIMS  # noqa: E402
+from mechanism import of_run_dir  # noqa: E402
 from runner import RESULTS, ROOT, runs_of, store  # noqa: E402
 
 # Flags that leave every number of the training as it is, with the values they take.
@@ -137,6 +138,12 @@ def adopt(path, budget, results_dir, summary_base=None, claim=None, arm=None):
         )
         if run.get("eval"):
             result["eval"] = run["eval"]
+        # a summary from before the mechanism was recorded: read from the run folder where it is still here
+        mechanism = run.get("mechanism")
+        if "mechanism" not in run and os.path.isdir(os.path.join(ROOT, run["run_dir"])):
+            mechanism = of_run_dir(os.path.join(ROOT, run["run_dir"]))
+        if mechanism:
+            result["mechanism"] = mechanism
         written.append(store(result, r, results_dir))
     return written, found
 

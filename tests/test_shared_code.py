@@ -33,6 +33,7 @@ SHARED = {
             "function_spread",
             "mean_weight_sigma",
             "log_sigma_std",
+            "sigma_change",
             "actor_grad_norms",
             "evaluate",
         )
