@@ -20,11 +20,13 @@ steps in a span), `lowest` (the lowest running mean of 100 episodes in a span) o
 evaluation (mean over its episodes, per seed). Each statistic reads the curve up to a step, the
 comparison's horizon: the step its sentence speaks of, else the paper's steps. A budget whose runs
 stop before it computes the statistic on what it has but does not decide the comparison ("not
-tested at the paper's horizon").
+tested at the paper's horizon"). Where the paper states no steps (MuJoCo's, UNSTATED), the horizon
+is the longest budget that holds the comparison's runs.
 
 A regularised arm is its `default` variant (the values set before any tuning) and, once its tuning
-study (benchmark/tune.py) is finished, also its `tuned` variant beside it, on which the comparisons
-are decided (`with_tuned`).
+study (benchmark/tune.py, at the local budget: 100k steps on CartPole-v1, 300k on Hopper-v4) is
+finished, also its `tuned` variant beside it; a comparison is decided on the variant its `rests_on`
+names (`with_tuned`).
 """
 
 from dataclasses import dataclass, field, replace
@@ -32,6 +34,10 @@ from typing import Dict, Optional, Tuple
 
 CLASSIC = ("CartPole-v1", "Acrobot-v1")
 MUJOCO = ("Hopper-v4", "Walker2d-v4", "HalfCheetah-v4", "Humanoid-v4")
+
+
+# The families whose total steps the paper does not state: its MuJoCo figures give none.
+UNSTATED = ("mujoco",)
 
 
 def family(env_id: str) -> str:
@@ -107,6 +113,7 @@ class Stat:
             "windows": f"each {_steps(self.window)} window's mean, {span}",
             "lowest": f"lowest {self.episodes}-episode running mean, {span}",
             "variants": "eval",
+            "original": "eval on the original env",
         }[self.kind]
 
 
@@ -119,6 +126,7 @@ def _steps(n: Optional[int]) -> str:
 FINAL = Stat("final")
 AUC_500K = Stat("auc", end=500_000)  # "convergence rate": how much is learnt by 500k, long before any horizon
 VARIANTS = Stat("variants")
+ORIGINAL = Stat("original")  # a variants claim's arm on the original env, set against each of its variants
 # Figure 5's "unstable after 2e6 steps", against the level reached in the first 1M: its window from
 # 0 is left out, as it is the learning itself.
 EARLY_WINDOWS = Stat("windows", 500_000, 1_000_000)
@@ -136,7 +144,10 @@ class Test:
     materially worse). score: x's statistic (a Stat, or `final`, `auc`, `variants`); y_score:
     y's, when another (x and y may then be one arm, its early against its late course; a side
     with one value per seed is set against each value of the other). envs: the envs it applies
-    to (None: all of the claim's). decides: part of the verdict, or only reported.
+    to (None: all of the claim's). decides: part of the verdict, or only reported. rests_on: where its
+    arms have a `tuned` variant, `tuned` (decided on it, `default` reported), `default` (decided on
+    `default`, `tuned` reported: the claims about what the method does late, which the studies' 100k
+    steps do not see) or `default only` (no `tuned` copy).
     """
 
     x: str
@@ -147,6 +158,7 @@ class Test:
     decides: bool = True
     says: str = ""
     y_score: Optional[Stat] = None
+    rests_on: str = "tuned"
 
     @property
     def x_stat(self) -> Stat:
@@ -160,8 +172,11 @@ class Test:
         x, y = self.x_stat.describe(), self.y_stat.describe()
         return x if x == y else f"{x} against {y}"
 
-    def horizon(self, claim: str, env_id: str) -> int:
-        """The step the sentence speaks of: the statistics' last step, else the paper's steps."""
+    def horizon(self, claim: str, env_id: str) -> Optional[int]:
+        """The step the sentence speaks of: the statistics' last step, else the paper's steps; None
+        where the paper states no steps for the env (the longest budget stored then decides)."""
+        if family(env_id) in UNSTATED and any(s.end is None for s in (self.x_stat, self.y_stat)):
+            return None
         paper = BUDGETS["paper"].steps_for(claim, env_id)
         return max(s.end or paper for s in (self.x_stat, self.y_stat))
 
@@ -232,11 +247,53 @@ LATE_TESTS = (
         y_score=EARLY_WINDOWS,
         decides=False,
         says="(reported) FWVPO after 2e6 steps against its own first 1M",
+        rests_on="default",
     ),
-    Test("FWVPO", "PPO", score=LATE_WINDOWS, decides=False, says="(reported) FWVPO against PPO after 2e6 steps"),
+    Test(
+        "FWVPO",
+        "PPO",
+        score=LATE_WINDOWS,
+        decides=False,
+        says="(reported) FWVPO against PPO after 2e6 steps",
+        rests_on="default",
+    ),
     # does a Bayesian actor alone, with no regulariser, keep PPO from declining?
-    *(Test("BNN-PPO", "PPO", score=s, decides=False, says=LATE_BNN) for s in (LATE_WINDOWS, LATE_LOWEST)),
+    *(Test("BNN-PPO", "PPO", score=s, decides=False, says=LATE_BNN, rests_on="default") for s in (LATE_WINDOWS, LATE_LOWEST)),
 )
+
+# What keeps FWVPO's level after 2e6 steps where PPO declines: FWVPO's network with its three terms off,
+# σ frozen at its initial value (weight noise alone) or learnt at its default rate (a learned posterior
+# alone), set beside PPO, each other, FWVPO, and the paper's functional-KL and parametric-W arms. None is
+# tuned: each runs the script's defaults under base paper with these flags.
+NO_TERMS = ("--alpha-old", "0", "--alpha-prior", "0", "--alpha-marginal", "0")
+FIXED_NOISE = fwvpo("fixed weight noise (all alphas 0, lr-sigma 0)", *NO_TERMS, "--learning-rate-sigma", "0")
+LEARNED_SIGMA = fwvpo("learned sigma, no regulariser (all alphas 0)", *NO_TERMS)
+MECHANISM = "(mechanism) "
+MECHANISM_QUESTIONS = (
+    (FIXED_NOISE.label, "PPO", "does weight noise alone keep the late level?"),
+    (LEARNED_SIGMA.label, FIXED_NOISE.label, "does learning sigma add to fixed weight noise?"),
+    ("FWVPO", LEARNED_SIGMA.label, "do the W terms add to a learned sigma?"),
+    ("FWVPO", "fBNN-KL-PPO", "functional W against functional KL"),
+    ("FWVPO", "BNN-W-PPO", "functional against parametric W"),
+)
+MECHANISM_TESTS = tuple(
+    Test(x, y, score=s, decides=False, says=MECHANISM + q, rests_on="default only")
+    for x, y, q in MECHANISM_QUESTIONS
+    for s in (LATE_WINDOWS, LATE_LOWEST)
+)
+# learning.py's tags for the long runs of those arms (PPO's and FWVPO's stored ones, fixed weight noise's the
+# one started first)
+LONG_TAGS = {
+    "PPO": "paper3m",
+    "FWVPO": "paper3m",
+    FIXED_NOISE.label: "ctrl_fixednoise3m",
+    LEARNED_SIGMA.label: "ctrl_learnedsigma3m",
+    "BNN-W-PPO": "bnnw3m",
+    "fBNN-KL-PPO": "fbnnkl3m",
+}
+# Seeds past the long budget's 1-3 that the mechanism question asks of PPO and FWVPO: the budget's
+# seeds are per claim, so these are run by learning.py and stored once fig5's long seeds hold them.
+EXTRA_SEEDS = {"PPO": ((4, 5), "paper3m_s45"), "FWVPO": ((4, 5), "paper3m_s45")}
 LEARNING_TESTS_CLASSIC = (
     Test("PPO", "BNN-PPO", score="auc", says="BNN-PPO had a slow convergence rate compared with PPO"),
     Test("BNN-W-PPO", "BNN-PPO", says="BNN-W-PPO was better than both of them"),
@@ -314,9 +371,9 @@ DEFAULT_CLAIMS: Dict[str, Claim] = {
             "where fBNN-W-PPO was slightly better than fBNN-KL-PPO (Section 5.2, CartPole).",
             "curves",
             ("CartPole-v1",),
-            ALL_SIX,
+            (*ALL_SIX, FIXED_NOISE, LEARNED_SIGMA),
             VARIANTS_FLAGS,
-            LATE_TESTS + LEARNING_TESTS_CLASSIC,
+            LATE_TESTS + LEARNING_TESTS_CLASSIC + MECHANISM_TESTS,
             (Panel("CartPole-v1", ()),),
         ),
         Claim(
@@ -370,7 +427,19 @@ DEFAULT_CLAIMS: Dict[str, Claim] = {
             ("CartPole-v1",),
             (PPO, FWVPO),
             VARIANTS_FLAGS,
-            (Test("FWVPO", "PPO", score="variants", says="FWVPO higher than PPO on the variants"),),
+            (
+                Test("FWVPO", "PPO", score="variants", says="FWVPO higher than PPO on the variants", rests_on="default"),
+                # its own half, on FWVPO alone: each variant against its original env
+                Test(
+                    "FWVPO",
+                    "FWVPO",
+                    kind="not_less",
+                    score=VARIANTS,
+                    y_score=ORIGINAL,
+                    says="FWVPO was still very stable and obtained high rewards in variated environments",
+                    rests_on="default",
+                ),
+            ),
             runs_from="fig5",
         ),
         Claim(
@@ -402,20 +471,28 @@ DEFAULT_CLAIMS: Dict[str, Claim] = {
                 fwvpo("no marginal (alpha-marginal 0)", "--alpha-marginal", "0", tunes="FWVPO"),
             ),
             (),
-            (
-                Test("FWVPO", "no old posterior (alpha-old 0)", says="removing the old posterior decreased the performance"),
-                Test("FWVPO", "no marginal (alpha-marginal 0)", says="removing the marginal term decreased the performance"),
-                Test(
-                    "no marginal (alpha-marginal 0)",
-                    "no old posterior (alpha-old 0)",
-                    says="the old posterior slightly more important than the marginal",
-                ),
-                Test("no prior (alpha-prior 0)", "FWVPO", says="removing the prior slightly improved the performance"),
-                # Whether FWVPO's level after 2e6 steps, where PPO declines (fig5), comes from its prior term.
-                *(
-                    Test("FWVPO", "no prior (alpha-prior 0)", score=s, decides=False, says=LATE_PRIOR)
-                    for s in (LATE_WINDOWS, LATE_LOWEST)
-                ),
+            # the ablation is read at FWVPO's horizon, on the arms whose terms act (`default`)
+            tuple(
+                replace(t, rests_on="default")
+                for t in (
+                    Test(
+                        "FWVPO", "no old posterior (alpha-old 0)", says="removing the old posterior decreased the performance"
+                    ),
+                    Test(
+                        "FWVPO", "no marginal (alpha-marginal 0)", says="removing the marginal term decreased the performance"
+                    ),
+                    Test(
+                        "no marginal (alpha-marginal 0)",
+                        "no old posterior (alpha-old 0)",
+                        says="the old posterior slightly more important than the marginal",
+                    ),
+                    Test("no prior (alpha-prior 0)", "FWVPO", says="removing the prior slightly improved the performance"),
+                    # Whether FWVPO's level after 2e6 steps, where PPO declines (fig5), comes from its prior term.
+                    *(
+                        Test("FWVPO", "no prior (alpha-prior 0)", score=s, decides=False, says=LATE_PRIOR)
+                        for s in (LATE_WINDOWS, LATE_LOWEST)
+                    ),
+                )
             ),
             compares_ppo=False,
         ),
@@ -442,7 +519,8 @@ DEFAULT_CLAIMS: Dict[str, Claim] = {
 # it, the same flags with the study's choice after the arm's own and before its ablation (the last
 # flag given wins: "no prior (alpha-prior 0) (tuned)" is the tuned FWVPO without its prior term).
 # Every comparison naming such an arm is then made twice: on `tuned`, which decides, and on
-# `default`, reported only. The study is the local budget's on the claim's family: CartPole-v1 for
+# `default`, reported only; or, for what the method does late (fig5 after 2e6 steps, fig7, fig8),
+# the other way round, as a study of 100k steps does not see it. The study is the local budget's on the claim's family: CartPole-v1 for
 # classic control, Hopper-v4 for MuJoCo, under base paper (also read for base cleanrl's runs).
 # fig9 is FWVPO's sensitivity to its other flags, at the values the rest of the paper uses: it
 # stays on `default`.
@@ -470,8 +548,9 @@ def tuned_arm(arm: Arm, flags: Tuple[str, ...]) -> Arm:
 
 
 def with_tuned(claim: Claim, tune_dir: Optional[str] = None) -> Claim:
-    """The claim with a `tuned` arm beside each arm whose study is finished, and its comparisons
-    decided on them; the claim itself where none is."""
+    """The claim with a `tuned` arm beside each arm whose study is finished, and each comparison
+    naming one made on both variants, decided on the one its `rests_on` says; the claim itself where
+    no study is finished."""
     import tune
 
     if claim.kind == "toy" or claim.name in UNTUNED:
@@ -486,9 +565,13 @@ def with_tuned(claim: Claim, tune_dir: Optional[str] = None) -> Claim:
     arms = tuple(x for a in claim.arms for x in (a, *((found[a.label],) if a.label in found else ())))
     tests = []
     for t in claim.tests:
-        if t.x in found or t.y in found:
+        if (t.x in found or t.y in found) and t.rests_on != "default only":
             x, y = (found[t.x].label if t.x in found else t.x), (found[t.y].label if t.y in found else t.y)
-            tests += [replace(t, decides=False), replace(t, x=x, y=y)]
+            on_tuned = replace(t, x=x, y=y)
+            if t.rests_on == "tuned":
+                tests += [replace(t, decides=False), on_tuned]
+            else:
+                tests += [t, replace(on_tuned, decides=False)]
         else:
             tests.append(t)
     panels = tuple(

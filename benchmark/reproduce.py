@@ -64,6 +64,8 @@ def _bases(claim, bases):
 # ----------------------------------------------------------------------------- analysis
 
 NOT_TESTED = "not tested at the paper's horizon"
+# where the paper states no horizon, the verdict of a budget below the longest that holds the runs
+LONGER = "decided at a longer budget"
 SEEDS_FIGURE_FROM = 1_000_000  # runs this long also get every seed's running mean drawn
 RUNNING_EPISODES = 100
 
@@ -77,7 +79,9 @@ def combine(verdicts):
         return "does not hold"
     if all(v == "holds" for v in verdicts):
         return "holds"
-    return "inconclusive" if "inconclusive" in verdicts else NOT_TESTED
+    if "inconclusive" in verdicts:
+        return "inconclusive"
+    return NOT_TESTED if NOT_TESTED in verdicts else LONGER
 
 
 def stat_values(stat, curves, total, budget):
@@ -119,23 +123,50 @@ def _steps(n):
     return f"{n / 1e6:g}M" if n >= 1_000_000 else f"{n / 1e3:g}k"
 
 
-def _row(test, where, key, budget_name, total, horizon):
-    """A comparison's row of the report, before its text and verdict."""
+def _row(test, where, key, budget_name, total, horizon, stated):
+    """A comparison's row of the report, before its text and verdict. stated: whether the paper gives
+    its horizon (else it is the longest budget's steps that holds its runs)."""
     return dict(
         says=test.says,
+        x=test.x,
+        y=test.y,
         env=where,
         decides=test.decides,
         key=key,
         budget=budget_name,
         steps=total,
         horizon=horizon,
+        stated=stated,
         at_horizon=total >= horizon,
     )
+
+
+def _below(row):
+    """The verdict of a row whose runs stop before its horizon."""
+    return NOT_TESTED if row["stated"] else LONGER
+
+
+def longest_stored(claim, env, arms, base, results_dir, seen):
+    """The steps of the longest budget at which each of `arms` has MIN_SEEDS runs stored on env (else
+    the longest at which each has one), for a comparison whose horizon the paper does not state.
+    seen: a cache of (budget, arm) -> runs stored, for one analysis."""
+    owner = CLAIMS[claim.runs_from] if claim.runs_from else claim
+    counts = []
+    for b in BUDGETS.values():
+        if env not in envs_of(claim, b):
+            continue
+        for arm in arms:
+            if (b.name, arm) not in seen:
+                runs = [r for r in runs_of(claim, b, [base]) if r.env_id == env and r.arm == arm]
+                seen[(b.name, arm)] = sum(load(r, results_dir) is not None for r in runs)
+        counts.append((min(seen[(b.name, arm)] for arm in arms), b.steps_for(owner.name, env)))
+    return next((steps for n, steps in counts if n >= MIN_SEEDS), None) or next(steps for n, steps in counts if n)
 
 
 def analyse(claim, budget, base, results_dir, figure_path):
     """Statistics, verdict and figure of one claim at one budget and base, from stored results;
     None when nothing is stored."""
+    import mechanism
     import plots
     import stats
 
@@ -170,10 +201,17 @@ def analyse(claim, budget, base, results_dir, figure_path):
         ),
         figure=figure_path,
         seeds_figure=None,
+        arms_are=[],  # (env, arm, mechanism.arm_row) of each arm whose runs this claim made (not another's)
     )
     by = {}
     for r, res in have:
         by.setdefault((r.env_id, r.arm), []).append(res)
+    if not claim.runs_from:
+        for env in envs_of(claim, budget):
+            for arm in claim.arms:
+                own = [res for res in by.get((env, arm.label), []) if not res.get("shared_from")]
+                if own:
+                    out["arms_are"].append((env, arm.label, mechanism.arm_row(own)))
     title = f"{claim.figure} ({claim.name}), budget {budget.name}" + ("" if base == "none" else f", base {base}")
 
     if claim.kind == "toy":
@@ -292,6 +330,7 @@ def analyse(claim, budget, base, results_dir, figure_path):
             names = next((scores[(env, a)]["variants"][0] for a in env_curves), [])
             panels.append((env, names, env_curves))
 
+    seen = {}  # longest_stored's counts of stored runs
     for i, test in enumerate(claim.tests):
         for e, env in enumerate(envs):
             if test.envs is not None and env not in test.envs:
@@ -301,6 +340,9 @@ def analyse(claim, budget, base, results_dir, figure_path):
                 continue
             total = budget.steps_for(owner.name, env)
             horizon = test.horizon(owner.name, env)
+            stated = horizon is not None
+            if not stated:
+                horizon = longest_stored(claim, env, (test.x, test.y), base, results_dir, seen)
             if test.x_stat.kind == "variants":
                 lacking = [a for a, sa in ((test.x, sx), (test.y, sy)) if "variants" not in sa]
                 if lacking:
@@ -309,17 +351,21 @@ def analyse(claim, budget, base, results_dir, figure_path):
                     names = (sx.get("variants") or sy.get("variants") or ([None, None],))[0]
                     owners = " and ".join(a + "'s" for a in lacking)
                     for j, name in enumerate(names[1:]):
-                        row = _row(test, env if name is None else f"{env}, {name}", (i, e, j), budget.name, total, horizon)
+                        row = _row(
+                            test, env if name is None else f"{env}, {name}", (i, e, j), budget.name, total, horizon, stated
+                        )
                         row.update(
                             text=f"P({test.x} > {test.y}) not computed: {owners} runs of {_steps(total)} steps "
                             "were trained without --eval-variants",
-                            verdict="inconclusive" if row["at_horizon"] else NOT_TESTED,
+                            verdict="inconclusive" if row["at_horizon"] else _below(row),
                             seeds=0,
                         )
                         out["tests"].append(row)
                     continue
                 (names, mx), (_, my) = sx["variants"], sy["variants"]
-                pairs = [(n, mx[:, j : j + 1], my[:, j : j + 1]) for j, n in enumerate(names) if j > 0]
+                # each variant against the same variant of y, or against y's original env (column 0)
+                yj = (lambda j: 0) if test.y_stat.kind == "original" else (lambda j: j)  # noqa: E731
+                pairs = [(n, mx[:, j : j + 1], my[:, yj(j) : yj(j) + 1]) for j, n in enumerate(names) if j > 0]
             else:
                 pairs = [
                     (
@@ -330,11 +376,11 @@ def analyse(claim, budget, base, results_dir, figure_path):
                 ]
             for j, (variant, x, y) in enumerate(pairs):
                 where = env if variant is None else f"{env}, {variant}"
-                row = _row(test, where, (i, e, j), budget.name, total, horizon)
+                row = _row(test, where, (i, e, j), budget.name, total, horizon, stated)
                 if x is None or y is None:
                     row.update(
                         text=f"{test.describe()}: no value in runs of {_steps(total)} steps",
-                        verdict="inconclusive" if row["at_horizon"] else NOT_TESTED,
+                        verdict="inconclusive" if row["at_horizon"] else _below(row),
                         seeds=0,
                     )
                     out["tests"].append(row)
@@ -342,7 +388,8 @@ def analyse(claim, budget, base, results_dir, figure_path):
                 x, y = _paired(x, y)
                 seed = bootstrap_seed(claim.name, where, test.x, test.y, test.kind, test.x_stat, test.y_stat)
                 p = stats.probability_of_improvement(x, y, budget.reps, seed)
-                v = stats.verdict(test.kind, p[1], p[2])
+                p_above, p_below, labellings = stats.permutation_test(x, y)
+                v = stats.verdict(test.kind, p[1], p[2], p_above, p_below)
                 if min(len(x), len(y)) < MIN_SEEDS:
                     v = "inconclusive"  # a bootstrap over one or two seeds decides nothing
                 same = test.x_stat == test.y_stat
@@ -351,10 +398,17 @@ def analyse(claim, budget, base, results_dir, figure_path):
                     if same
                     else f"P({test.x} on {test.x_stat.describe()} > {test.y} on {test.y_stat.describe()})"
                 )
+                above = int((x.mean(1) > np.mean(y)).sum())
+                count = (
+                    f"{above} of {len(x)} seeds of {test.x} above {test.y}'s mean"
+                    if test.x != test.y
+                    else f"{above} of {len(x)} seeds' {test.x_stat.describe()} above the mean of their {test.y_stat.describe()}"
+                )
                 row.update(
-                    text=f"{on} = {_fmt(p, 2)} ({test.kind}); {int((x.mean(1) > np.mean(y)).sum())} of "
-                    f"{len(x)} seeds of {test.x} above {test.y}'s mean",
-                    verdict=v if row["at_horizon"] else NOT_TESTED,
+                    text=f"{on} = {_fmt(p, 2)} ({test.kind}), {len(x)} against {len(y)} seeds; exact permutation "
+                    f"p = {p_above:.2g} for above, {p_below:.2g} for below (the least {len(x)} against {len(y)} seeds "
+                    f"can give: {1 / labellings:.2g}); {count}",
+                    verdict=v if row["at_horizon"] else _below(row),
                     seeds=min(len(x), len(y)),
                 )
                 out["tests"].append(row)
@@ -482,7 +536,12 @@ def update_readme(readme_path, analyses):
 
 
 def _horizon_note(t):
-    if t["at_horizon"] or t["steps"] is None:
+    if t["steps"] is None:
+        return ""
+    if not t["stated"]:
+        here = "" if t["at_horizon"] else f"; runs here of {_steps(t['steps'])} steps"
+        return f" (horizon not stated by the paper; decided at {_steps(t['horizon'])}, the longest budget stored{here})"
+    if t["at_horizon"]:
         return ""
     return f" (runs of {_steps(t['steps'])} steps; its horizon {_steps(t['horizon'])})"
 
@@ -490,7 +549,9 @@ def _horizon_note(t):
 def _counts(verdicts):
     return (
         ", ".join(
-            f"{verdicts.count(v)} {v}" for v in ("holds", "does not hold", "inconclusive", NOT_TESTED) if verdicts.count(v)
+            f"{verdicts.count(v)} {v}"
+            for v in ("holds", "does not hold", "inconclusive", NOT_TESTED, LONGER)
+            if verdicts.count(v)
         )
         or "none computed yet"
     )
@@ -502,10 +563,10 @@ def verdict_table(analyses, chosen):
     budgets = [b for b in BUDGETS if any(a["budget"].name == b for a in analyses)]
     at = {(a["claim"].name, a["base"], a["budget"].name): a for a in analyses}
     lines = [
-        "| claim | figure | base | verdict | its deciding comparisons decided at | "
+        "| claim | figure | base | verdict | its deciding comparisons decided at | arms they rest on | "
         + " | ".join(f"at `{b}`" for b in budgets)
         + " |",
-        "|---|---|---|---|---|" + "---|" * len(budgets),
+        "|---|---|---|---|---|---|" + "---|" * len(budgets),
     ]
     for c in CLAIMS.values():
         for base in _bases(c, ["paper", "cleanrl"]):
@@ -527,11 +588,31 @@ def verdict_table(analyses, chosen):
             lines.append(
                 f"| {c.name} | {c.figure} | {base} | **{combine([t['verdict'] for t in dec])}** | {where}"
                 + (f"; {below} below its horizon" if below else "")
-                + " | "
+                + f" | {rests_on(c, dec)} | "
                 + " | ".join(cells)
                 + " |"
             )
     return lines
+
+
+def rests_on(claim, rows):
+    """Which variant of its arms a claim's deciding comparisons (rows) set against each other."""
+    from claims import family, tuning_env
+
+    if claim.kind == "toy":
+        return "–"
+    tunable = {a.label[: -len(TUNED)] for a in claim.arms if a.label.endswith(TUNED)}
+    names = {n for t in rows for n in (t.get("x"), t.get("y"))}
+    said = []
+    if any(n.endswith(TUNED) for n in names):
+        said.append(f'tuned at {_steps(BUDGETS["local"].steps[family(tuning_env(claim))])} ("… (tuned)")')
+    if names & tunable:
+        said.append("default values (the tuned ones reported)")
+    if not said:
+        said.append("default values" + ("" if tunable else " (no study tunes them)"))
+    if "PPO" in names:
+        said.append("PPO not tuned")
+    return "; ".join(said)
 
 
 def comparisons_table(chosen):
@@ -684,14 +765,17 @@ def tuning_lines(tune_dir=None):
     lines = [
         "## Tuned and default values",
         "",
-        "The `tuned` variant of an arm is the best finished trial of its tuning study at the local budget, base paper "
-        "(`benchmark/tune.py`: the mean return over the whole run on seeds 101–103, which no verdict uses), once the "
-        "study holds all its trials: the CartPole-v1 study for the classic-control claims, the Hopper-v4 one for the "
-        "MuJoCo claims; fig8's ablations are the tuned FWVPO's, "
-        f"{', '.join(UNTUNED)} stays on `default`. Under base cleanrl the same values are used.{adopted}",
+        "The `tuned` variant of an arm is the best completed trial of its tuning study at the local budget, base paper "
+        "(`benchmark/tune.py`: the mean return over the whole run on seeds 101–103, which no verdict uses, over 100k "
+        'steps on CartPole-v1 and 300k on Hopper-v4: "tuned at 100k", "tuned at 300k"), once the study holds all '
+        "its trials: the CartPole-v1 study for the classic-control claims, the Hopper-v4 one for the MuJoCo claims; "
+        f"fig8's ablations are the tuned FWVPO's, {', '.join(UNTUNED)} stays on `default`. A pruned trial was stopped "
+        "by the pruner before its last step; a failed one ended in an error or was stopped (and its values run again as "
+        "a new trial); only completed trials can be chosen. "
+        f"Under base cleanrl the same values are used.{adopted}",
         "",
-        "| arm | study | claims | state | tuned values | command |",
-        "|---|---|---|---|---|---|",
+        "| arm | study | claims | trials completed, pruned, failed | state | tuned values | command |",
+        "|---|---|---|---|---|---|---|",
     ]
     for env_id in TUNING_ENV.values():
         for label in TUNED_ARMS:
@@ -699,13 +783,21 @@ def tuning_lines(tune_dir=None):
             if not users:
                 continue
             path = tune.study_paths(tune_dir, "local", "paper", env_id, tune.tune_arm(label, env_id).slug)[1]
-            summary = json.load(open(path)) if os.path.isfile(path) else None
+            summary = tune.read_summary(path)
             flags = tune.tuned_flags(label, env_id, results_dir=tune_dir)
+            trials = "–"
+            if summary:
+                states = [t["state"] for t in summary["trials"]]
+                # Optuna records a trial stopped by a signal as failed; the study runs its values again
+                stopped = sum(t["state"] == "fail" and t.get("error") in (None, tune.INTERRUPTED) for t in summary["trials"])
+                trials = f"{states.count('complete')}, {states.count('pruned')}, {states.count('fail')}" + (
+                    f" ({stopped} of them stopped and run again)" if stopped else ""
+                )
             if flags:
                 best, default = summary["best"], summary.get("default") or {}
                 was = f"{default['score']:.1f}" if default.get("score") is not None else default.get("state", "–")
                 state = (
-                    f"tuned: trial {best['number']} of {summary['trials_stored']}, score {best['score']:.1f} "
+                    f"tuned at {_steps(summary['steps'])}: trial {best['number']}, score {best['score']:.1f} "
                     f"(`default`'s trial {default.get('number', '–')}: {was})"
                 )
                 values = f"`{' '.join(flags)}`"
@@ -714,7 +806,123 @@ def tuning_lines(tune_dir=None):
                     f"{summary['trials_stored']} of {summary['trials_target']} trials stored" if summary else "no study stored"
                 )
                 state, values = f"not tuned yet ({held})", "–"
-            lines.append(f"| {label} | {env_id} | {', '.join(users)} | {state} | {values} | `{tune_command(label, env_id)}` |")
+            lines.append(
+                f"| {label} | {env_id} | {', '.join(users)} | {trials} | {state} | {values} | `{tune_command(label, env_id)}` |"
+            )
+    return lines
+
+
+def learning_commands(claim, arm_label, env, budget, seeds, tag):
+    """The benchmark/learning.py command that trains an arm's runs as the claim would (base paper), and the
+    benchmark/adopt.py one that stores them."""
+    arm = claim.arm(arm_label)
+    script = arm.script_for(env)
+    flags = " ".join((*(("--base", "paper") if arm.base_flag else ()), *arm.flags_for(env), *claim.flags))
+    return (
+        f"python benchmark/learning.py --script {script} --env-id {env} --total-timesteps {budget.steps_for(claim.name, env)} "
+        f"--tag {tag} --seeds {' '.join(map(str, seeds))} --jobs 2 -- {flags}",
+        f"python benchmark/adopt.py benchmark/results/{script[:-3]}_{env}_{tag}.json --budget {budget.name}",
+    )
+
+
+def mechanism_lines(analyses):
+    """What keeps FWVPO's late level: fig5's mechanism comparisons at `long`, each with its statistic or,
+    where its runs are not stored, the runs left, their cost and commands."""
+    from claims import EXTRA_SEEDS, FIXED_NOISE, LEARNED_SIGMA, LONG_TAGS, MECHANISM, NO_TERMS
+
+    claim, budget, env = CLAIMS["fig5"], BUDGETS["long"], "CartPole-v1"
+    a = next((a for a in analyses if a["claim"].name == claim.name and a["budget"] == budget and a["base"] == "paper"), None)
+    # the seeds stored of an arm: those with their course (windows), which every run of 3M steps has
+    stored = lambda arm: {w["seed"] for w in (a["windows"] if a else ()) if w["env"] == env and w["arm"] == arm}  # noqa: E731
+    seeds = budget.seeds_for(claim.name)
+    lines = [
+        f"## The mechanism at {_steps(budget.steps_for(claim.name, env))} (fig5, {env}, budget `{budget.name}`, base paper)",
+        "",
+        "What keeps FWVPO's level after 2e6 steps where PPO declines: FWVPO's network with its three terms off and "
+        f"σ frozen at its initial value ({FIXED_NOISE.label}: `fwvpo_ppo.py {' '.join(FIXED_NOISE.flags)}`), or learnt at "
+        f"its default rate ({LEARNED_SIGMA.label}: `fwvpo_ppo.py {' '.join(NO_TERMS)}`), set beside PPO, FWVPO, "
+        "fBNN-KL-PPO and BNN-W-PPO, all at their default values (none tuned). Each comparison reads fig5's statistics "
+        "after 2e6 steps (each 500k window's mean and the lowest 100-episode running mean over 2M–3M) and is reported "
+        "only; each seed's windows are in fig5's section at `long`.",
+        "",
+        "| question | statistic | verdict |",
+        "|---|---|---|",
+    ]
+    left = {}
+    for i, t in enumerate(claim.tests):
+        if not t.says.startswith(MECHANISM):
+            continue
+        rows = [r for r in (a["tests"] if a else ()) if r["key"][0] == i]
+        for r in rows:
+            lines.append(f"| {t.says[len(MECHANISM) :]} | {r['text']} | {r['verdict']} |")
+        if not rows:
+            lacking = [arm for arm in (t.x, t.y) if len(stored(arm)) < MIN_SEEDS]
+            for arm in lacking:
+                left.setdefault(arm, [s for s in seeds if s not in stored(arm)])
+            lines.append(
+                f"| {t.says[len(MECHANISM) :]} | P({t.x} > {t.y}) on {t.x_stat.describe()}: not run yet, "
+                f"{' and '.join(lacking)} not stored (left below) | not run yet |"
+            )
+    if left:
+        lines += ["", "Left to run for it (3M steps each; `learning.py` goes on from its checkpoints when stopped):", ""]
+        for arm, need in left.items():
+            learn, store = learning_commands(claim, arm, env, budget, need, LONG_TAGS[arm])
+            hours = len(need) * core_hours(claim.arm(arm).script_for(env), env, budget.steps_for(claim.name, env))
+            lines.append(
+                f"- {arm}, seeds {', '.join(map(str, need))}: about {hours:.1f} core-hours; `{learn}`, then `{store}`."
+            )
+    extra = []
+    for arm, (more, tag) in EXTRA_SEEDS.items():
+        learn, store = learning_commands(claim, arm, env, budget, more, tag)
+        hours = len(more) * core_hours(claim.arm(arm).script_for(env), env, budget.steps_for(claim.name, env))
+        extra.append(f"- {arm}, seeds {', '.join(map(str, more))}: about {hours:.1f} core-hours; `{learn}`.")
+    lines += [
+        "",
+        f"Also left: seeds {' and '.join(map(str, sorted({s for more, _ in EXTRA_SEEDS.values() for s in more})))} "
+        f"of {' and '.join(EXTRA_SEEDS)} at 3M, for more than {len(seeds)} seeds an arm. The budget's seeds are one list per "
+        f"claim (fig5 at `{budget.name}`: {', '.join(map(str, seeds))}), so `adopt.py` stores these once that list holds "
+        "them (every other arm of fig5 then lacks them too):",
+        "",
+        *extra,
+    ]
+    return lines
+
+
+def _share(v):
+    return "∞" if v == float("inf") else f"{v:.1%}"
+
+
+def arms_table(analyses):
+    """Each arm of each claim at each budget (base paper), from its own stored runs: how far σ moved, how
+    hard each term pulled, and what that makes it (benchmark/mechanism.py)."""
+    from mechanism import SHARE_ACTS, SIGMA_MOVED
+
+    lines = [
+        "## What each arm is",
+        "",
+        "From each arm's own stored runs (`benchmark/mechanism.py`; a claim's arm that is another claim's training is "
+        "listed under that claim): σ's change, the mean over its Bayesian layers of |σ / σ₀ − 1| at the run's end "
+        "(mean over seeds; its spread over layers beside it), and each regulariser term's share of the actor's "
+        "gradient, its gradient norm over the surrogate's (the median over the run, the largest over seeds). An arm "
+        f"whose σ moved less than {SIGMA_MOVED:.0%} and whose every term's share stayed under {SHARE_ACTS:.0%} is "
+        'labelled for what it is; a run stored without these numbers is "not measured".',
+        "",
+        "| budget | claim | env | arm | seeds measured | σ's change (spread over layers) | terms' share | what it is |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for a in analyses:
+        if a["base"] != "paper":
+            continue
+        for env, arm, row in a["arms_are"]:
+            sigma = "–" if row["sigma_change"] is None else f"{row['sigma_change'][0]:.1%} ({row['sigma_change'][1]:.1%})"
+            shares = (
+                "–" if row["shares"] is None else ", ".join(f"{k} {_share(v)}" for k, v in row["shares"].items()) or "no term"
+            )
+            what = row["label"] or ("not measured" if not row["measured"] else "as named")
+            lines.append(
+                f"| `{a['budget'].name}` | {a['claim'].name} | {env} | {arm} | {row['measured']} of {row['seeds']} | "
+                f"{sigma} | {shares} | {what} |"
+            )
     return lines
 
 
@@ -761,6 +969,8 @@ def direct_search_lines(a, results_dir):
 
 
 def report(path, analyses, results_dir):
+    import stats
+
     here = os.path.dirname(os.path.abspath(path))
     chosen = decided(analyses)
     lines = [
@@ -771,19 +981,31 @@ def report(path, analyses, results_dir):
         "Scores: the mean return of the last training episodes at the run's end (`final`), averaged "
         "over a grid of fixed steps up to a step (`auc`), each window's mean return, the lowest running mean of "
         "100 episodes in a span, and each variant's evaluation. Intervals: 95 % stratified "
-        "bootstrap across seeds (rliable); std: sample std. A comparison P(X > Y) holds when its interval "
-        "lies above 0.5, does not hold when it lies below; `similar` holds when it lies within "
-        "[0.25, 0.75]; otherwise, or with fewer than 3 seeds an arm, inconclusive at this budget. Each comparison "
+        "bootstrap across seeds (rliable); std: sample std. Beside each interval of P(X > Y), the exact one-sided "
+        "permutation test of the same statistic (`benchmark/stats.py` `permutation_test`: every way to label the "
+        "seeds X or Y, a tie counting a half), its p for X above Y and for X below. A comparison P(X > Y) holds when "
+        f"its interval lies above 0.5 and its p for above is at most {stats.ALPHA}; does not hold when its interval "
+        f"lies below 0.5 and its p for below is at most {stats.ALPHA}; `similar` holds when the interval lies within "
+        "[0.25, 0.75], `not_less` when it does not go below 0.25; otherwise, or with fewer than 3 seeds an arm, "
+        "inconclusive at this budget. 3 seeds against 3 have 20 labellings: no test on them goes below p = 0.05, so "
+        "3 seeds cannot exclude chance beyond p = 0.05, and a comparison of 3 against 3 holds only when every seed of "
+        "one arm lies above every seed of the other. An arm set against its own course (PPO's 500k–1M against its "
+        "2M–3M) is relabelled as if its two sides were independent seeds. Each comparison "
         'reads its runs up to the step its sentence speaks of (its horizon: Figure 5\'s "after 2e6 steps" 2M–3M, '
         "a convergence rate the first 500k, a final performance the paper's steps); at a budget whose runs stop "
-        f"before it, it is {NOT_TESTED}, whatever its interval. A claim holds when all its deciding comparisons "
-        "hold, each decided at the longest budget that holds runs for it.",
+        f"before it, it is {NOT_TESTED}, whatever its interval. Where the paper states no horizon (the total steps "
+        "of its MuJoCo figures), a comparison is decided at the longest budget that holds its runs, and says so. "
+        "A claim holds when all its deciding comparisons hold, each decided at the longest budget that holds runs "
+        "for it.",
         "",
         "Each regularised arm (BNN-PPO for its `--learning-rate-sigma`, BNN-KL-PPO, BNN-W-PPO, fBNN-KL-PPO, FWVPO) "
         "has two variants: `default`, the values set before any tuning (the arm's plain label), and `tuned`, the "
-        'choice of its finished tuning study (`benchmark/tune.py`, labelled "… (tuned)"), shown side by side. '
-        "Where `tuned` exists the verdicts rest on it and the comparisons on `default` are reported only; where it "
-        'does not they rest on `default` (each study\'s state and command: "Tuned and default values").',
+        'choice of its finished tuning study (`benchmark/tune.py`, labelled "… (tuned)": tuned at 100k steps on '
+        "CartPole-v1, at 300k on Hopper-v4), shown side by side. Where `tuned` exists the verdicts rest on it and "
+        "the comparisons on `default` are reported only, except for what the method does late: fig5 after 2e6 "
+        "steps, fig7 and fig8 rest on `default`, and the tuned-at-100k values are reported beside (a study of 100k "
+        "steps does not see 2M; σ's change and the terms' share of every arm: \"What each arm is\"). PPO was not "
+        "tuned: it runs its base's coefficients. Each study's trials and command: \"Tuned and default values\".",
         "",
     ]
     budgets = [b for b in BUDGETS if any(a["budget"].name == b for a in analyses)]
@@ -801,7 +1023,9 @@ def report(path, analyses, results_dir):
         ]
         if missing:
             lines += ["", f"Not run at budget `{b}`: " + "; ".join(missing) + "."]
+    lines += ["", *mechanism_lines(analyses)]
     lines += ["", *tuning_lines()]
+    lines += ["", *arms_table(analyses)]
     lines += ["", "## Each comparison where it is decided", "", *comparisons_table(chosen)]
     lines += ["", "## What is stored and what is left"]
     for b in budgets:
@@ -881,9 +1105,40 @@ def report(path, analyses, results_dir):
             "",
             f"Commits: {', '.join(a['commits'])}. Packages: {'; '.join(a['versions']) or 'not recorded'}.",
         ]
+    lines += unreadable_lines(results_dir)
     with open(path + ".tmp", "w") as f:
         f.write("\n".join(lines) + "\n")
     os.replace(path + ".tmp", path)
+
+
+def _shown(path):
+    return os.path.relpath(path, ROOT) if path.startswith(ROOT) else path
+
+
+def unreadable_results(results_dir) -> dict:
+    """Every stored result the report reads that is not one (runner.result_problem), by path: the report
+    refuses them, or counts them as runs not made (--unreadable-as-missing) and says so."""
+    bad = {}
+    for claim in CLAIMS.values():
+        for budget in BUDGETS.values():
+            for base in _bases(claim, ["paper", "cleanrl"]):
+                for r in runs_of(claim, budget, [base]):
+                    path = r.path(results_dir)
+                    if path not in bad and os.path.isfile(path) and (problem := runner.result_problem(path)):
+                        bad[path] = problem
+    return bad
+
+
+def unreadable_lines(results_dir) -> list:
+    bad = unreadable_results(results_dir)
+    if not bad:
+        return []
+    return [
+        "",
+        f"Counted as runs not made (`--unreadable-as-missing`): {len(bad)} stored results that cannot be read: "
+        + "; ".join(f"`{os.path.relpath(p, results_dir)}` ({problem})" for p, problem in sorted(bad.items()))
+        + ".",
+    ]
 
 
 def analyse_all(results_dir, report_path):
@@ -937,6 +1192,12 @@ def main(argv=None):
         "--report", default=None, help="default REPRODUCTION.md; for --budget smoke runs/reproduce_smoke/REPRODUCTION.md"
     )
     parser.add_argument("--no-run", action="store_true", help="only the statistics, figures and report")
+    parser.add_argument(
+        "--unreadable-as-missing",
+        action="store_true",
+        help="count a stored result that cannot be read or holds a non-finite number as a run not made, the report "
+        "naming it (default: the report is not made from such a result)",
+    )
     parser.add_argument("--progress-every", type=float, default=30.0, help="seconds between progress lines")
     parser.add_argument("--list", action="store_true", help="the claims and budgets, then exit")
     opts = parser.parse_args(argv)
@@ -1010,6 +1271,15 @@ def main(argv=None):
         print(f"ran {stored} runs in {time.time() - begin:.0f} s", flush=True)
     else:
         print("ran 0 runs", flush=True)
+    unreadable = unreadable_results(results_dir)
+    if unreadable and not opts.unreadable_as_missing:
+        for path, problem in unreadable.items():
+            print(
+                f"error: {_shown(path)} is not a readable result ({problem}); the report and figures are left as they "
+                "were: restore or remove it (its run is made again), or give --unreadable-as-missing",
+                file=sys.stderr,
+            )
+        return 1
     analyses = analyse_all(results_dir, opts.report)
     for a in analyses:
         if a["claim"].name in names and a["budget"].name == budget.name:

@@ -20,7 +20,7 @@ sys.path.insert(0, os.path.join(ROOT, "benchmark"))
 import adopt  # noqa: E402
 import reproduce  # noqa: E402
 import runner  # noqa: E402
-from claims import BUDGETS, CLAIMS, UNSTABLE, core_hours  # noqa: E402
+from claims import BUDGETS, CLAIMS, FIXED_NOISE, LEARNED_SIGMA, UNSTABLE, core_hours  # noqa: E402
 
 FIG5 = CLAIMS["fig5"]
 EVERY = 500  # steps between the episodes of a hand-made curve
@@ -89,7 +89,7 @@ def test_runs_only_below_the_horizon_read_not_tested(tmp_path):
     report = tmp_path / "R.md"
     reproduce.report(str(report), [local], str(tmp_path))
     text = report.read_text()
-    assert "does not hold" not in text.replace("does not hold when it lies below", "")
+    assert "does not hold" not in text.replace("does not hold when its interval", "")
     assert f"| fig5 | Figure 5 | paper | **{reproduce.NOT_TESTED}** |" in text
     # With long runs of PPO and FWVPO too, what they decide is decided at long, BNN-PPO's still at local.
     store_runs(tmp_path, "local", "BNN-PPO", lambda s: 300)
@@ -192,12 +192,21 @@ def test_a_variants_comparison_on_runs_without_the_evaluations_says_so_and_is_de
         a[budget] = reproduce.analyse(fig7, BUDGETS[budget], "paper", str(tmp_path), str(fig))
     three = 3 * core_hours("ppo.py", "CartPole-v1", 3_000_000)  # the cost of training them again
     assert a["long"]["no_variants"] == [("CartPole-v1", "PPO", 3, [], three)] and three > 0
-    rows = [t for t in a["long"]["tests"] if t["decides"]]
+    above_ppo = "FWVPO higher than PPO on the variants"
+    rows = [t for t in a["long"]["tests"] if t["decides"] and t["says"] == above_ppo]
     assert [t["env"] for t in rows] == [f"CartPole-v1, {n}" for n in names[1:]]
     for t in rows:
         assert "not computed: PPO's runs of 3M steps" in t["text"] and t["seeds"] == 0 and t["verdict"] == "inconclusive"
     chosen = reproduce.decided([a["long"], a["local"]])[("fig7", "paper")]
-    assert {t["budget"] for t in chosen} == {"local"} and all(t["seeds"] >= reproduce.MIN_SEEDS for t in chosen)
+    assert {t["budget"] for t in chosen if t["says"] == above_ppo} == {"local"}
+    assert all(t["seeds"] >= reproduce.MIN_SEEDS for t in chosen)
+    # FWVPO's own stability is read on FWVPO alone, so at 3M: each variant 10j below its original env in
+    # every seed (3 against 3 completely separated, p = 0.05 for below) is materially worse
+    own = [t for t in chosen if t["says"].startswith("FWVPO was still very stable") and t["decides"]]
+    assert [t["env"] for t in own] == [f"CartPole-v1, {n}" for n in names[1:]]
+    for t in own:
+        assert t["budget"] == "long" and t["at_horizon"] and t["verdict"] == "does not hold", t
+        assert "P(FWVPO on eval > FWVPO on eval on the original env) = 0.00" in t["text"] and "0.05 for below" in t["text"]
     report = tmp_path / "R.md"
     reproduce.report(str(report), [a["long"], a["local"]], str(tmp_path))
     assert (
@@ -205,3 +214,140 @@ def test_a_variants_comparison_on_runs_without_the_evaluations_says_so_and_is_de
         f"(3 runs). Their comparisons need those trainings rerun with `--save-model --eval-variants`, about {three:.1f} "
         "core-hours." in report.read_text()
     )
+
+
+def store_claim_runs(results, claim, budget, arm, level, extra=None):
+    for r in runner.runs_of(claim, BUDGETS[budget], ["paper"]):
+        if r.arm == arm:
+            total = BUDGETS[budget].steps_for(claim.name, r.env_id)
+            result = dict(spec=r.spec(), command="python ...", curve=curve(total, level, r.seed), **(extra or {}))
+            runner.store(result, r, str(results))
+
+
+def test_a_comparison_whose_horizon_the_paper_does_not_state_is_decided_at_the_longest_budget_stored(tmp_path):
+    fig2 = CLAIMS["fig2"]
+    says = "(reported) FWVPO against PPO"
+
+    def rows(budget):
+        fig = tmp_path / "fig2" / budget / "paper.png"
+        fig.parent.mkdir(parents=True, exist_ok=True)
+        a = reproduce.analyse(fig2, BUDGETS[budget], "paper", str(tmp_path), str(fig))
+        return a, next(t for t in a["tests"] if t["says"] == says)
+
+    for arm in ("PPO", "FWVPO"):
+        store_claim_runs(tmp_path, fig2, "local", arm, lambda s: 800 if arm == "PPO" else 100)
+    local, row = rows("local")
+    # MuJoCo's total steps are not in the paper: with 300k the longest stored, 300k decides
+    assert not row["stated"] and row["horizon"] == 300_000 and row["at_horizon"] and row["verdict"] == "does not hold"
+    for arm in ("PPO", "FWVPO"):
+        store_claim_runs(tmp_path, fig2, "long", arm, lambda s: 800)
+    local, row = rows("local")
+    assert row["horizon"] == 1_000_000 and not row["at_horizon"] and row["verdict"] == reproduce.LONGER
+    long, at_long = rows("long")
+    assert at_long["at_horizon"] and at_long["verdict"] == "inconclusive"  # level at 1M
+    chosen = reproduce.decided([long, local])[("fig2", "paper")]
+    assert next(t for t in chosen if t["says"] == says)["budget"] == "long"
+    report = tmp_path / "R.md"
+    reproduce.report(str(report), [long, local], str(tmp_path))
+    text = report.read_text()
+    assert "(horizon not stated by the paper; decided at 1M, the longest budget stored) (reported only) |" in text
+    assert "decided at 1M, the longest budget stored; runs here of 300k steps) (reported only) |" in text
+    # a convergence rate's horizon is its own 500k, stated whatever the env
+    rate = next(t for t in fig2.tests if t.score == "auc")
+    assert (
+        rate.horizon("fig2", "Hopper-v4") == 500_000
+        and next(t for t in fig2.tests if t.says == says).horizon("fig2", "Hopper-v4") is None
+    )
+
+
+def test_the_controls_summaries_are_stored_as_fig5s_control_arms(tmp_path):
+    results = tmp_path / "results"
+    terms = ["--alpha-old", "0", "--alpha-prior", "0", "--alpha-marginal", "0"]
+    outputs = ["--save-model", "--eval-variants"]
+    fixed = summary(
+        tmp_path,
+        "fwvpo_ppo.py",
+        3_000_000,
+        ["--base", "paper", *terms, "--learning-rate-sigma", "0", *outputs],
+        lambda s: 480,
+        "fwvpo_ppo_CartPole-v1_ctrl_fixednoise3m.json",
+    )
+    assert {(r.claim, r.arm) for r in adopt.adopt(fixed, BUDGETS["long"], str(results))[1]} == {("fig5", FIXED_NOISE.label)}
+    learned = summary(
+        tmp_path,
+        "fwvpo_ppo.py",
+        3_000_000,
+        ["--base", "paper", *terms, *outputs],
+        lambda s: 480,
+        "fwvpo_ppo_CartPole-v1_l.json",
+    )
+    assert {(r.claim, r.arm) for r in adopt.adopt(learned, BUDGETS["long"], str(results))[1]} == {
+        ("fig5", LEARNED_SIGMA.label)
+    }
+    # σ frozen with a term still on is neither
+    partial = summary(
+        tmp_path,
+        "fwvpo_ppo.py",
+        3_000_000,
+        ["--base", "paper", "--alpha-old", "0", "--learning-rate-sigma", "0"],
+        lambda s: 480,
+        "fwvpo_ppo_CartPole-v1_p.json",
+    )
+    with pytest.raises(ValueError, match="is no run"):
+        adopt.adopt(partial, BUDGETS["long"], str(results), claim="fig5")
+
+
+def mechanism_report(tmp_path, analyses):
+    report = tmp_path / "R.md"
+    reproduce.report(str(report), analyses, str(tmp_path))
+    text = report.read_text()
+    return text[text.index("## The mechanism at 3M") : text.index("## Tuned and default values")]
+
+
+def test_the_mechanism_comparisons_not_run_say_what_is_left_and_run_ones_their_statistic(tmp_path):
+    store_runs(tmp_path, "long", "PPO", lambda s: 480 if s < 2_000_000 else 380)
+    store_runs(tmp_path, "long", "FWVPO", lambda s: 470)
+    text = mechanism_report(tmp_path, [analyse(tmp_path, "long")])
+    hours = 3 * core_hours("fwvpo_ppo.py", "CartPole-v1", 3_000_000)
+    assert (
+        f"- {FIXED_NOISE.label}, seeds 1, 2, 3: about {hours:.1f} core-hours; `python benchmark/learning.py --script "
+        "fwvpo_ppo.py --env-id CartPole-v1 --total-timesteps 3000000 --tag ctrl_fixednoise3m --seeds 1 2 3 --jobs 2 -- "
+        "--base paper --alpha-old 0 --alpha-prior 0 --alpha-marginal 0 --learning-rate-sigma 0 --save-model --eval-variants`, "
+        "then `python benchmark/adopt.py benchmark/results/fwvpo_ppo_CartPole-v1_ctrl_fixednoise3m.json --budget long`."
+    ) in text
+    assert f"| does weight noise alone keep the late level? | P({FIXED_NOISE.label} > PPO) on each 500k window's mean" in text
+    assert text.count("| not run yet |") == 10  # five questions, two statistics each
+    assert "- BNN-W-PPO, seeds 1, 2, 3" in text and "- fBNN-KL-PPO, seeds 1, 2, 3" in text
+    assert (
+        "- PPO, seeds 4 and 5" not in text and "- PPO, seeds 4, 5: about" in text and "--tag paper3m_s45 --seeds 4 5" in text
+    )
+    # fixed weight noise stored, level after 2M where PPO falls: its comparison with PPO is computed
+    store_runs(tmp_path, "long", FIXED_NOISE.label, lambda s: 470)
+    text = mechanism_report(tmp_path, [analyse(tmp_path, "long")])
+    computed = [line for line in text.splitlines() if line.startswith("| does weight noise alone keep the late level? |")]
+    assert len(computed) == 2 and all("= 1.00 [1.00, 1.00] (greater), 3 against 3 seeds" in line for line in computed)
+    assert all("p = 0.05 for above" in line and line.endswith("| holds |") for line in computed)
+    assert text.count("| not run yet |") == 8 and "--tag ctrl_fixednoise3m" not in text
+
+
+def test_what_each_arm_is_comes_from_its_stored_numbers(tmp_path):
+    def numbers(sigma, share):
+        return dict(
+            mechanism=dict(
+                source="logged",
+                sigma_change=[[1000, 0.0, 0.0], [3_000_000, sigma, sigma / 2]],
+                share={name: [[1000, v], [3_000_000, v]] for name, v in share.items()},
+            )
+        )
+
+    store_runs(tmp_path, "long", "PPO", lambda s: 480)
+    store_claim_runs(tmp_path, FIG5, "long", FIXED_NOISE.label, lambda s: 470, numbers(0.0, {"old": 0.0}))
+    store_claim_runs(tmp_path, FIG5, "long", "FWVPO", lambda s: 470, numbers(0.4, {"old": 0.2, "prior": 0.01}))
+    store_runs(tmp_path, "long", "BNN-PPO", lambda s: 470)  # stored before the numbers existed
+    report = tmp_path / "R.md"
+    reproduce.report(str(report), [analyse(tmp_path, "long")], str(tmp_path))
+    rows = {line.split(" | ")[3]: line for line in report.read_text().splitlines() if line.startswith("| `long` | fig5 |")}
+    assert rows[FIXED_NOISE.label].endswith("| 3 of 3 | 0.0% (0.0%) | old 0.0% | PPO with fixed weight noise |")
+    assert rows["FWVPO"].endswith("| 3 of 3 | 40.0% (20.0%) | old 20.0%, prior 1.0% | as named |")
+    assert rows["BNN-PPO"].endswith("| 0 of 3 | – | – | not measured |")
+    assert rows["PPO"].endswith("| PPO: no Bayesian layer |")

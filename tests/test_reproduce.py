@@ -57,7 +57,7 @@ def _check_written(results, n_runs):
     assert "P(FWVPO > PPO) on final = " in report  # the probability of improvement and its interval
     assert "| CartPole-v1 | FWVPO | 1 |" in report  # its IQM row
     assert "| algorithm | CartPole-v1 noise |" in report and "| FWVPO | " in report  # the results grid
-    verdicts = ("**holds**", "**does not hold**", "**inconclusive**", f"**{reproduce.NOT_TESTED}**")
+    verdicts = ("**holds**", "**does not hold**", "**inconclusive**", f"**{reproduce.NOT_TESTED}**", f"**{reproduce.LONGER}**")
     for line in report.splitlines():
         if line.startswith("| fig") and " | Figure " in line:  # the verdict table's rows
             assert any(v in line for v in verdicts), line
