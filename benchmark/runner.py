@@ -16,6 +16,7 @@ import fcntl
 import glob
 import hashlib
 import json
+import math
 import os
 import platform
 import shutil
@@ -116,25 +117,43 @@ def runs_of(claim, budget, bases) -> List[Run]:
     return list(unique.values())
 
 
-_UNREADABLE_SAID = set()
+def result_problem(path: str) -> Optional[str]:
+    """Why the file at `path` is not a stored result (cut short, edited by hand, a non-finite number in it),
+    or None when it is one."""
+    return _read_result(path)[1]
 
 
 def read_result(path: str) -> Optional[dict]:
-    """A stored result file, or None (said once per file, in one line) when it is not one: a file cut
-    short or edited by hand counts as missing, so the run is made again rather than the report blocked."""
+    """A stored result file, or None when it is not one (result_problem says why): a run whose file is not
+    a result is made again by a driver, and the report refuses to be made from it."""
+    result, problem = _read_result(path)
+    return result if problem is None else None
+
+
+def _read_result(path: str):
     try:
         with open(path) as f:
-            result = json.load(f)
-        problem = _malformed(result)
+            result = json.load(f, parse_constant=_refuse_non_finite, parse_float=_finite_float)
+    except NonFinite as e:
+        return None, f"a non-finite number ({e}) in it"
     except (OSError, UnicodeDecodeError, ValueError) as e:
-        problem = f"{type(e).__name__}: {e}"
-    if problem is None:
-        return result
-    if path not in _UNREADABLE_SAID:
-        _UNREADABLE_SAID.add(path)
-        where = os.path.relpath(path, ROOT) if path.startswith(ROOT) else path
-        print(f"warning: {where} is not a readable result ({problem}); counted as missing", file=sys.stderr, flush=True)
-    return None
+        return None, f"{type(e).__name__}: {e}"
+    return result, _malformed(result)
+
+
+class NonFinite(ValueError):
+    pass
+
+
+def _refuse_non_finite(word: str):
+    raise NonFinite(word)  # NaN, Infinity, -Infinity: JSON has no such numbers, Python's json writes them
+
+
+def _finite_float(word: str) -> float:
+    value = float(word)
+    if not math.isfinite(value):  # 1e999
+        raise NonFinite(word)
+    return value
 
 
 def _malformed(result) -> Optional[str]:
@@ -198,7 +217,7 @@ def store(result: dict, run: Run, results_dir: str) -> str:
     path = run.path(results_dir)
     os.makedirs(os.path.dirname(path), exist_ok=True)
     with open(path + ".tmp", "w") as f:
-        json.dump(result, f, separators=(",", ":"))
+        json.dump(result, f, separators=(",", ":"), allow_nan=False)  # a NaN stored would stop the report
         f.write("\n")
     os.replace(path + ".tmp", path)
     return path
