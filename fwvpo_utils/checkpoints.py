@@ -136,8 +136,36 @@ def finite(state: dict) -> bool:
     return _non_finite(state) is None
 
 
+# Not a run's numbers: the envs' attributes hold infinities by design (Hopper's healthy z range is (0.7, inf)).
+NOT_NUMBERS = {"envs", "rng", "args", "script"}
+
+
 def _non_finite(state: dict):
-    return next((name for name, p in state["agent"].items() if p.is_floating_point() and not torch.isfinite(p).all()), None)
+    """What of a checkpoint (or a model's weights) no run can go on from, as `non-finite NAME` or `negative NAME`
+    (a normaliser's variance), the agent's names as its state_dict gives them; None where everything is sound."""
+    for name, value in _arrays(state, ""):
+        if not torch.isfinite(value).all():
+            return f"non-finite {name}"
+        if name.rsplit(".", 1)[-1] == "var" and (value < 0).any():
+            return f"a negative variance, {name}"
+    return None
+
+
+def _arrays(value, name: str):
+    """The floating tensors and arrays in a checkpoint's state, with their names; the agent's unprefixed."""
+    if isinstance(value, np.ndarray) and np.issubdtype(value.dtype, np.floating):
+        value = torch.from_numpy(value)
+    if isinstance(value, torch.Tensor):
+        if value.is_floating_point():
+            yield name, value
+    elif isinstance(value, dict):
+        for k, v in value.items():
+            if not name and k in NOT_NUMBERS:
+                continue
+            yield from _arrays(v, k if name in ("", "agent") else f"{name}.{k}")
+    elif isinstance(value, (list, tuple)):
+        for k, v in enumerate(value):
+            yield from _arrays(v, f"{name}.{k}")
 
 
 def save_checkpoint(path: str, state: dict):
@@ -145,7 +173,7 @@ def save_checkpoint(path: str, state: dict):
     is finite: the checkpoint on disk is always one a run can go on from."""
     bad = _non_finite(state)
     if bad is not None:
-        raise SystemExit(f"error: non-finite {bad} at step {state['global_step']}; {last_good(path)}")
+        raise SystemExit(f"error: {bad} at step {state['global_step']}; {last_good(path)}")
     try:
         torch.save(state, path + ".tmp")
         os.replace(path + ".tmp", path)
@@ -186,6 +214,9 @@ def read_checkpoint(run_dir: str, script: str) -> dict:
     missing = sorted(CHECKPOINT_KEYS - ckpt.keys())
     if missing or not isinstance(ckpt["args"], dict):
         raise SystemExit(f"error: {path} lacks {', '.join(missing) or 'its flags'}; it was written by other code")
+    bad = _non_finite(ckpt)
+    if bad is not None:  # a run writes none such: it was changed, or written by other code
+        raise SystemExit(f"error: {path} holds {bad}; no run can go on from it: start the run anew")
     return ckpt
 
 
@@ -198,9 +229,12 @@ def last_good(checkpoint_path: str) -> str:
     if not os.path.isfile(checkpoint_path):
         return "no checkpoint was written yet"
     try:
-        step = load_checkpoint_file(checkpoint_path)["global_step"]
+        ckpt = load_checkpoint_file(checkpoint_path)
+        step, bad = ckpt["global_step"], _non_finite(ckpt)
     except Exception:
         return f"the checkpoint in {os.path.dirname(checkpoint_path)} cannot be read"
+    if bad is not None:
+        return f"the checkpoint in {os.path.dirname(checkpoint_path)} (step {step}) holds {bad}: no run can go on from it"
     return f"the last good checkpoint (step {step}) goes on with --resume {os.path.dirname(checkpoint_path)}"
 
 
@@ -264,9 +298,11 @@ def load_model(path: str, args, device, script: str, make_agent):
         agent.load_state_dict(ckpt["model"])
     except (RuntimeError, TypeError, AttributeError) as e:
         raise SystemExit(f"error: {path}'s weights do not fit its own flags: {str(e).splitlines()[0]}")
-    bad = next((k for k, v in agent.state_dict().items() if v.is_floating_point() and not torch.isfinite(v).all()), None)
+    bad = _non_finite(dict(agent=agent.state_dict()))
     if bad is not None:
-        raise SystemExit(f"error: {path} holds non-finite weights ({bad})")
+        raise SystemExit(
+            f"error: {path} holds {bad.replace('non-finite ', 'non-finite weights: ')}; it cannot be evaluated, retrain it"
+        )
     state = "finished" if ckpt["finished"] else "stopped before the end"
     print(f"loaded {path}: trained {ckpt['global_step']} steps ({state}), base {a['base']}")
     return agent
