@@ -130,7 +130,8 @@ def tune_budget(name: str, env_id: str, arm: TuneArm, trials: Optional[int] = No
     seeds = TUNE_SEEDS if name != "smoke" else TUNE_SEEDS[:1]
     default_trials = {"local": 12, "smoke": 2}[name]
     flags = (*b.flags, *b.script_flags.get(arm.script, ()))
-    return TuneBudget(name, b.steps[family(env_id)], seeds, trials or default_trials, b.window, b.grid, flags)
+    trials = default_trials if trials is None else trials
+    return TuneBudget(name, b.steps[family(env_id)], seeds, trials, b.window, b.grid, flags)
 
 
 def grid_steps(budget: TuneBudget) -> List[int]:
@@ -661,7 +662,16 @@ def main(argv=None):
     unknown = [a for a in labels if a not in SPACES]
     if not labels or unknown:
         parser.error(f"name arms among {', '.join(SPACES)} (or all); unknown: {unknown}")
+    if opts.trials is not None and opts.trials <= 0:
+        parser.error(f"--trials must be positive, got {opts.trials}")
+    if opts.jobs <= 0:
+        parser.error(f"--jobs must be positive, got {opts.jobs}")
+    import gymnasium as gym
+
+    if opts.env_id not in gym.registry:  # else every trial would fail on it, and be stored as failed
+        parser.error(f"unknown --env-id {opts.env_id!r} (see gymnasium.registry for the ids)")
     results_dir = opts.results_dir or (os.path.join(runner.ROOT, "runs", "tune_smoke") if opts.budget == "smoke" else TUNE_DIR)
+    unfinished = []
     try:
         with runner.sigterm_as_ctrl_c() as stopped_by:
             for label in labels:
@@ -671,6 +681,8 @@ def main(argv=None):
                     arm, opts.env_id, budget, opts.base, os.path.abspath(results_dir), ray_address=opts.ray, jobs=opts.jobs
                 )
                 print(_table(summary), flush=True)
+                if summary["best"] is None:
+                    unfinished.append(summary)
     except KeyboardInterrupt:
         print(
             f"stopped by {signal.Signals(stopped_by[0]).name}: the trials that ended are stored; "
@@ -678,7 +690,15 @@ def main(argv=None):
             flush=True,
         )
         return 128 + stopped_by[0]
-    return 0
+    for summary in unfinished:  # a study with no completed trial has no choice: what was asked for was not made
+        failed = [r for r in summary["trials"] if r["state"] == "fail" and r["error"] != INTERRUPTED]
+        first = f"; the first error: {failed[0]['error']}" if failed else ""
+        print(
+            f"error: {summary['arm']} on {summary['env_id']}: no trial completed ({len(failed)} failed{first}); "
+            f"the logs are in {os.path.relpath(os.path.join(runner.ROOT, 'runs', 'tune_logs'), os.getcwd())}",
+            file=sys.stderr,
+        )
+    return 1 if unfinished else 0
 
 
 if __name__ == "__main__":
