@@ -1242,6 +1242,9 @@ def main(argv=None):
     todo = sorted((r for r in runs.values() if load(r, results_dir) is None), key=lambda r: r.seed)
     if reused:
         print(f"{reused} runs are the same training as another claim's stored runs: their results are copied", flush=True)
+    for r in todo if not opts.no_run else ():
+        if os.path.isfile(r.path(results_dir)) and (problem := runner.result_problem(r.path(results_dir))):
+            print(f"{_shown(r.path(results_dir))} is not a readable result ({problem}): its run is made again", flush=True)
     print(
         f"{', '.join(names)} at budget {budget.name}: {len(runs)} runs, {len(runs) - len(todo)} stored, {len(todo)} to run",
         flush=True,
