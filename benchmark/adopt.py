@@ -25,12 +25,13 @@ import hashlib
 import json
 import os
 import sys
+from dataclasses import replace
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 from claims import BUDGETS, CLAIMS  # noqa: E402
 from mechanism import of_run_dir  # noqa: E402
-from runner import RESULTS, ROOT, runs_of, store  # noqa: E402
+from runner import RESULTS, ROOT, read_finite_json, read_result, runs_of, store  # noqa: E402
 
 # Flags that leave every number of the training as it is, with the values they take.
 NEUTRAL = {"--save-model": 0, "--eval-variants": 0, "--checkpoint-every": 1}
@@ -85,12 +86,37 @@ def matches(summary, budget, base, claim=None, arm=None):
     return found
 
 
+def summary_problem(summary):
+    """What keeps a summary's value from being learning.py's (its fields and each seed's curve), or None."""
+    if not isinstance(summary, dict):
+        return f"a JSON {type(summary).__name__}, not an object"
+    kinds = dict(script=str, env_id=str, total_timesteps=int, extra=list, seeds=dict)
+    wrong = [k for k, kind in kinds.items() if not isinstance(summary.get(k), kind)]
+    if wrong:
+        return f"{', '.join(wrong)} missing or not {', '.join(kinds[k].__name__ for k in wrong)}"
+    for seed, run in summary["seeds"].items():
+        if not seed.isdigit() or not isinstance(run, dict) or not isinstance(run.get("curve"), list):
+            return f"seed {seed!r} holds no curve"
+        if not isinstance(run.get("episodes"), int) or not isinstance(run.get("run_dir"), str):
+            return f"seed {seed} lacks its episodes or run_dir"
+        number = lambda x: isinstance(x, (int, float)) and not isinstance(x, bool)  # noqa: E731
+        bad = next((c for c in run["curve"] if not (isinstance(c, list) and len(c) == 2 and all(map(number, c)))), None)
+        if bad is not None:
+            return f"seed {seed}'s curve holds {json.dumps(bad)[:40]}, not a [step, return] pair"
+    return None
+
+
 def adopt(path, budget, results_dir, summary_base=None, claim=None, arm=None):
     """Stores each seed of the summary at `path` as the runs it matches; returns (the paths written, the
     runs matched). Raises ValueError when it matches none, its base is not known, or it is incomplete."""
-    with open(path) as f:
-        summary = json.load(f)
     rel = os.path.relpath(os.path.abspath(path), ROOT)
+    try:
+        summary = read_finite_json(path)
+    except ValueError as e:  # cut short, not JSON, or a NaN in it
+        raise ValueError(f"{rel}: not a readable summary ({e})")
+    problem = summary_problem(summary)
+    if problem is not None:
+        raise ValueError(f"{rel}: not a learning.py summary ({problem})")
     if summary.get("complete") is False:  # summaries from before the flag are whole
         raise ValueError(f"{rel}: an incomplete summary (learning.py has not finished every seed)")
     base = summary.get("base") or summary_base
@@ -103,6 +129,14 @@ def adopt(path, budget, results_dir, summary_base=None, claim=None, arm=None):
             f"{rel}: {summary['script']} {' '.join(summary_args(summary, '<seed>'))} is no run{wanted} at budget "
             f"{budget.name} (script, env, steps, seed, base and flags must be those the arm runs)"
         )
+    for r in found:  # a summary records one training: under one base, whichever --summary-base said
+        for other in {"paper", "cleanrl"} - {r.base}:
+            there = replace(r, base=other).path(results_dir)
+            if os.path.isfile(there) and (read_result(there) or {}).get("source") == rel:
+                raise ValueError(
+                    f"{rel}: its runs are stored already under base {other} ({os.path.relpath(there, ROOT)}); remove "
+                    f"those to store them under base {r.base}"
+                )
     tag = os.path.basename(path)[len(f"{summary['script'][:-3]}_{summary['env_id']}_") : -len(".json")]
     seeds = " ".join(sorted(summary["seeds"], key=int))
     written = []

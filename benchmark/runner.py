@@ -132,17 +132,23 @@ def read_result(path: str) -> Optional[dict]:
 
 def _read_result(path: str):
     try:
-        with open(path) as f:
-            result = json.load(f, parse_constant=_refuse_non_finite, parse_float=_finite_float)
+        result = read_finite_json(path)
     except NonFinite as e:
-        return None, f"a non-finite number ({e}) in it"
+        return None, str(e)
     except (OSError, UnicodeDecodeError, ValueError) as e:
         return None, f"{type(e).__name__}: {e}"
     return result, _malformed(result)
 
 
 class NonFinite(ValueError):
-    pass
+    def __str__(self):
+        return f"a non-finite number ({self.args[0]}) in it"
+
+
+def read_finite_json(path: str):
+    """A JSON file's value; NonFinite (a ValueError) where it holds NaN, Infinity or a number past float's range."""
+    with open(path) as f:
+        return json.load(f, parse_constant=_refuse_non_finite, parse_float=_finite_float)
 
 
 def _refuse_non_finite(word: str):
