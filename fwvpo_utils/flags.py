@@ -207,6 +207,10 @@ SAFE_NAME = re.compile(r"(?![.-])[A-Za-z0-9._-]{1,100}")
 
 
 MAX_BATCH = 10**6
+# Past these one update takes minutes: a typo, not an experiment (the paper's are 80 epochs, 10 function
+# samples, 10 critic steps). Each applies to the scripts that have the flag; --num-minibatches is held
+# to the batch it splits.
+MAX_SIZES = dict(update_epochs=1000, num_function_samples=100, critic_steps=1000)
 # The paper's largest is 15 (Acrobot); a variance past this drowns any observation and overflows float32 draws.
 MAX_NOISE_VAR = 1e4
 
@@ -256,6 +260,7 @@ def check_sizes_and_rates(args):
     for name, most in (("total_timesteps", 10**10), ("num_envs", 1024), ("num_steps", 10**6), ("eval_episodes", 10**5)):
         if getattr(args, name) > most:
             raise SystemExit(f"error: --{name.replace('_', '-')} {getattr(args, name)} is past any sensible size ({most})")
+    check(args, {name: most for name, most in MAX_SIZES.items() if hasattr(args, name)})
     for name in ("learning_rate_actor", "learning_rate_critic"):
         if not 0 < getattr(args, name) <= 1:
             raise SystemExit(f"error: --{name.replace('_', '-')} must be in (0, 1], got {getattr(args, name)}")
@@ -431,10 +436,10 @@ def check_fwvpo_flags(args):
     positive = "positive and finite"
     # sigma_init is a fraction of the prior's scale: past 10 the network is noise
     # a sigma learning rate of 0 freezes sigma at sigma_init (Adam's step is then exactly 0): PPO with fixed weight noise
-    rules = dict(num_function_samples="[1, 1000]", sigma_init="(0, 10]", learning_rate_sigma=">= 0 and finite")
+    rules = dict(num_function_samples="positive", sigma_init="(0, 10]", learning_rate_sigma=">= 0 and finite")
     rules.update(dict.fromkeys(("alpha_old", "alpha_prior", "alpha_marginal", "entropy_hinge_coef"), ">= 0 and finite"))
     rules.update(dict.fromkeys(("entropy_rho", "critic_lr", "gp_variance", "gp_jitter", "gp_lengthscale"), positive))
-    rules.update(critic_steps=("positive", 1000), critic_width=("positive", 4096), regularise_every="positive")
+    rules.update(critic_steps="positive", critic_width=("positive", 4096), regularise_every="positive")
     check(args, dict(rules, measurement_size=("positive", 10_000), pool_capacity=10**7))
     if not args.measurement_size <= args.pool_size <= args.pool_capacity:
         raise SystemExit(
