@@ -259,10 +259,14 @@ def save_model(path: str, script: str, agent, args, global_step: int, finished: 
 
 
 def write_json(path: str, data):
-    """JSON written whole or not at all, as save_model writes a model."""
-    with open(path + ".tmp", "w") as f:
-        json.dump(data, f, indent=2)
-    os.replace(path + ".tmp", path)
+    """JSON written whole or not at all, as save_model writes a model; one line where it cannot be."""
+    try:
+        with open(path + ".tmp", "w") as f:
+            json.dump(data, f, indent=2)
+        os.replace(path + ".tmp", path)
+    except OSError as e:
+        _remove(path + ".tmp")
+        raise SystemExit(f"error: {path} could not be written: {_reason(e)}")
 
 
 def load_model(path: str, args, device, script: str, make_agent):

@@ -13,6 +13,7 @@ import re
 import signal
 import sys
 import textwrap
+import threading
 import time
 import typing
 import warnings
@@ -22,6 +23,7 @@ from typing import Annotated, Callable, Optional
 import numpy as np
 import torch
 import tyro
+from tensorboard.summary.writer.event_file_writer import _AsyncWriterThread
 from torch.utils.tensorboard import SummaryWriter
 
 from fwvpo_utils.checkpoints import (
@@ -122,6 +124,45 @@ def lock_run_dir(run_dir: str):
     _LOCKS[key] = f
 
 
+class LogWriter:
+    """A run's tensorboard writer, whose failed write (a full disk, a file-size limit, a folder made read-only)
+    is one line naming the log and the checkpoint to go on from. The writer writes in a thread of its own and
+    raises what failed there at the next call."""
+
+    def __init__(self, writer: SummaryWriter, run_dir: str, last_good: Callable[[], str]):
+        self.writer, self.dir, self.last_good = writer, run_dir, last_good
+
+    def _checked(self, method, *args, **kwargs):
+        try:
+            return method(*args, **kwargs)
+        except OSError as e:
+            raise SystemExit(f"error: the log in {self.dir} cannot be written ({e.strerror or e}); {self.last_good()}")
+
+    def add_scalar(self, *args, **kwargs):
+        return self._checked(self.writer.add_scalar, *args, **kwargs)
+
+    def add_text(self, *args, **kwargs):
+        return self._checked(self.writer.add_text, *args, **kwargs)
+
+    def flush(self):
+        return self._checked(self.writer.flush)
+
+    def close(self):
+        return self._checked(self.writer.close)
+
+
+_thread_excepthook = threading.excepthook
+
+
+def _quiet_writer_thread(args):
+    """The writer thread's failure goes untold here: the run's thread meets it at its next write (LogWriter)."""
+    if not isinstance(args.thread, _AsyncWriterThread):
+        _thread_excepthook(args)
+
+
+threading.excepthook = _quiet_writer_thread
+
+
 def flag_names(names) -> str:
     return ", ".join("--" + name.replace("_", "-") for name in names)
 
@@ -182,7 +223,7 @@ class Run:
     # The state at the end of the last whole iteration, and the step of the checkpoint on disk.
     last_state: Optional[dict] = None
     written_step: Optional[int] = None
-    writer: Optional[SummaryWriter] = None
+    writer: Optional["LogWriter"] = None
     # The last 20 episodes' returns, for the progress line.
     recent_returns: list = field(default_factory=list)
 
@@ -248,7 +289,7 @@ class Run:
             flush=True,
         )
 
-    def open_log(self) -> SummaryWriter:
+    def open_log(self) -> LogWriter:
         """The run's tensorboard log (and Weights and Biases run), opened once a resumed run's state is put
         back: a checkpoint that does not fit leaves nothing written."""
         args, run_dir, resumed = self.args, self.dir, self.resumed
@@ -268,7 +309,11 @@ class Run:
                 dir=run_dir,
             )
         # On resuming, the log goes on in the same folder; what it held past the checkpoint is dropped.
-        writer = SummaryWriter(run_dir, purge_step=resumed["global_step"] + 1 if resumed is not None else None)
+        try:
+            writer = SummaryWriter(run_dir, purge_step=resumed["global_step"] + 1 if resumed is not None else None)
+        except OSError as e:
+            raise SystemExit(f"error: the log in {run_dir} cannot be written ({e.strerror or e}); {self.last_good()}")
+        writer = LogWriter(writer, run_dir, self.last_good)
         if resumed is None:
             writer.add_text("base", f"{args.base}: {base_values}")
             writer.add_text(
@@ -367,12 +412,21 @@ class Run:
         stop.reported = True
 
     def finish(self, agent, global_step: int, envs, evaluate: Callable):
-        """The end of training: the model saved if asked, the evaluations, the logs closed."""
-        if self.args.save_model and self.save_model(agent, global_step, finished=True):
+        """The end of training: the model saved if asked, the evaluations, the logs closed; a model asked for
+        and not written ends the run with a non-zero status, once it is evaluated."""
+        saved = not self.args.save_model or self.save_model(agent, global_step, finished=True)
+        if saved and self.args.save_model:
             print(f"model saved to {self.model_path}")
         evaluate_all(agent, self.args, self.writer, self.dir, self.device, global_step, evaluate)
         envs.close()
         self.close_logs()
+        if not saved:
+            weights = (
+                f"the trained weights are in {self.checkpoint_path}"
+                if self.written_step == global_step
+                else "free space and train it again"
+            )
+            raise SystemExit(f"error: --save-model: {self.model_path} is not written (the error above says why); {weights}")
 
 
 def start_run(args, Args, script: str, resolve: Callable, make_agent: Callable) -> Run:
@@ -446,7 +500,7 @@ def episode_returns(envs, policy: Callable, episodes: int, seed: int) -> np.ndar
     return np.array(returns[:episodes])
 
 
-def evaluate_all(agent, args, writer: SummaryWriter, run_dir: str, device, global_step: int, evaluate: Callable):
+def evaluate_all(agent, args, writer: LogWriter, run_dir: str, device, global_step: int, evaluate: Callable):
     """Evaluation on the env, then on each paper variant if asked; to tensorboard and eval.json.
     `evaluate(agent, args, episodes, device, variant, seed)` is the script's: it acts as the script acts."""
     results = {}
