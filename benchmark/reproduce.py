@@ -201,7 +201,7 @@ def analyse(claim, budget, base, results_dir, figure_path):
         ),
         figure=figure_path,
         seeds_figure=None,
-        arms_are=[],  # (env, arm, mechanism.arm_row) of each arm whose runs this claim made (not another's)
+        arms_are=[],  # (env, arm, its runs' commands, mechanism.arm_row) of each arm whose runs are not another claim's copy
     )
     by = {}
     for r, res in have:
@@ -211,7 +211,8 @@ def analyse(claim, budget, base, results_dir, figure_path):
             for arm in claim.arms:
                 own = [res for res in by.get((env, arm.label), []) if not res.get("shared_from")]
                 if own:
-                    out["arms_are"].append((env, arm.label, mechanism.arm_row(own)))
+                    commands = frozenset(res["command"] for res in own)
+                    out["arms_are"].append((env, arm.label, commands, mechanism.arm_row(own)))
     title = f"{claim.figure} ({claim.name}), budget {budget.name}" + ("" if base == "none" else f", base {base}")
 
     if claim.kind == "toy":
@@ -901,7 +902,7 @@ def arms_table(analyses):
         "## What each arm is",
         "",
         "From each arm's own stored runs (`benchmark/mechanism.py`; a claim's arm that is another claim's training is "
-        "listed under that claim): σ's change, the mean over its Bayesian layers of |σ / σ₀ − 1| at the run's end "
+        "listed once, under the first claim): σ's change, the mean over its Bayesian layers of |σ / σ₀ − 1| at the run's end "
         "(mean over seeds; its spread over layers beside it), and each regulariser term's share of the actor's "
         "gradient, its gradient norm over the surrogate's (the median over the run, the largest over seeds). An arm "
         f"whose σ moved less than {SIGMA_MOVED:.0%} and whose every term's share stayed under {SHARE_ACTS:.0%} is "
@@ -910,10 +911,14 @@ def arms_table(analyses):
         "| budget | claim | env | arm | seeds measured | σ's change (spread over layers) | terms' share | what it is |",
         "|---|---|---|---|---|---|---|---|",
     ]
+    seen = set()  # one row per training: a summary adopted by two claims (fig5's and fig8's FWVPO) is listed once
     for a in analyses:
         if a["base"] != "paper":
             continue
-        for env, arm, row in a["arms_are"]:
+        for env, arm, commands, row in a["arms_are"]:
+            if commands in seen:
+                continue
+            seen.add(commands)
             sigma = "–" if row["sigma_change"] is None else f"{row['sigma_change'][0]:.1%} ({row['sigma_change'][1]:.1%})"
             shares = (
                 "–" if row["shares"] is None else ", ".join(f"{k} {_share(v)}" for k, v in row["shares"].items()) or "no term"

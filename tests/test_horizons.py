@@ -39,11 +39,15 @@ def curve(total, level, seed):
     return [[s, round(float(level(s) + rng.uniform(-5, 5)), 3)] for s in range(EVERY, total + 1, EVERY)]
 
 
+def command(run):
+    return f"python {run.script} {' '.join(run.args)}"
+
+
 def store_runs(results, budget, arm, level, seeds=(1, 2, 3)):
     for r in runner.runs_of(FIG5, BUDGETS[budget], ["paper"]):
         if r.arm == arm and r.seed in seeds:
             result = dict(
-                spec=r.spec(), command="python ...", curve=curve(BUDGETS[budget].steps_for("fig5", r.env_id), level, r.seed)
+                spec=r.spec(), command=command(r), curve=curve(BUDGETS[budget].steps_for("fig5", r.env_id), level, r.seed)
             )
             runner.store(result, r, str(results))
 
@@ -220,7 +224,7 @@ def store_claim_runs(results, claim, budget, arm, level, extra=None):
     for r in runner.runs_of(claim, BUDGETS[budget], ["paper"]):
         if r.arm == arm:
             total = BUDGETS[budget].steps_for(claim.name, r.env_id)
-            result = dict(spec=r.spec(), command="python ...", curve=curve(total, level, r.seed), **(extra or {}))
+            result = dict(spec=r.spec(), command=command(r), curve=curve(total, level, r.seed), **(extra or {}))
             runner.store(result, r, str(results))
 
 
@@ -344,9 +348,22 @@ def test_what_each_arm_is_comes_from_its_stored_numbers(tmp_path):
     store_claim_runs(tmp_path, FIG5, "long", FIXED_NOISE.label, lambda s: 470, numbers(0.0, {"old": 0.0}))
     store_claim_runs(tmp_path, FIG5, "long", "FWVPO", lambda s: 470, numbers(0.4, {"old": 0.2, "prior": 0.01}))
     store_runs(tmp_path, "long", "BNN-PPO", lambda s: 470)  # stored before the numbers existed
+    # fig8's FWVPO is the same training (one summary adopted under both claims): listed once, under fig5
+    fig8 = CLAIMS["fig8"]
+    fig5_commands = {r.seed: command(r) for r in runner.runs_of(FIG5, BUDGETS["long"], ["paper"]) if r.arm == "FWVPO"}
+    for r in runner.runs_of(fig8, BUDGETS["long"], ["paper"]):
+        if r.arm == "FWVPO":
+            result = dict(spec=r.spec(), command=fig5_commands[r.seed], curve=curve(3_000_000, lambda s: 470, r.seed))
+            runner.store(result, r, str(tmp_path))
+    store_claim_runs(tmp_path, fig8, "long", "no prior (alpha-prior 0)", lambda s: 470)
+    fig = tmp_path / "fig8" / "long" / "paper.png"
+    fig.parent.mkdir(parents=True, exist_ok=True)
+    at_fig8 = reproduce.analyse(fig8, BUDGETS["long"], "paper", str(tmp_path), str(fig))
     report = tmp_path / "R.md"
-    reproduce.report(str(report), [analyse(tmp_path, "long")], str(tmp_path))
-    rows = {line.split(" | ")[3]: line for line in report.read_text().splitlines() if line.startswith("| `long` | fig5 |")}
+    reproduce.report(str(report), [analyse(tmp_path, "long"), at_fig8], str(tmp_path))
+    lines = report.read_text().splitlines()
+    assert [line.split(" | ")[3] for line in lines if line.startswith("| `long` | fig8 |")] == ["no prior (alpha-prior 0)"]
+    rows = {line.split(" | ")[3]: line for line in lines if line.startswith("| `long` | fig5 |")}
     assert rows[FIXED_NOISE.label].endswith("| 3 of 3 | 0.0% (0.0%) | old 0.0% | PPO with fixed weight noise |")
     assert rows["FWVPO"].endswith("| 3 of 3 | 40.0% (20.0%) | old 20.0%, prior 1.0% | as named |")
     assert rows["BNN-PPO"].endswith("| 0 of 3 | – | – | not measured |")
