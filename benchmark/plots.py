@@ -22,7 +22,8 @@ def _grid(n):
 
 def _styles(arms):
     """A colour per arm, shared by its `default` and `tuned` variants (beyond ten arms the default cycle
-    repeats colours); where both are drawn, the `default` one dashed, since the verdicts rest on `tuned`."""
+    repeats colours); where both are drawn, the `default` one dashed, to tell them apart (which of the two a
+    comparison rests on is its `rests_on`, benchmark/claims.py)."""
     bases = list(dict.fromkeys(a.removesuffix(TUNED) for a in arms))
     return {
         a: dict(
