@@ -993,8 +993,9 @@ def report(path, analyses, results_dir):
         f"lies below 0.5 and its p for below is at most {stats.ALPHA}; `similar` holds when the interval lies within "
         "[0.25, 0.75], `not_less` when it does not go below 0.25; otherwise, or with fewer than 3 seeds an arm, "
         "inconclusive at this budget. 3 seeds against 3 have 20 labellings: no test on them goes below p = 0.05, so "
-        "3 seeds cannot exclude chance beyond p = 0.05, and a comparison of 3 against 3 holds only when every seed of "
-        "one arm lies above every seed of the other. An arm set against its own course (PPO's 500k–1M against its "
+        "3 seeds cannot exclude chance beyond p = 0.05, and a comparison of 3 against 3 holds only when no other "
+        "labelling of its seeds gives a statistic as high (with one value a seed: every seed of one arm above every "
+        "seed of the other). An arm set against its own course (PPO's 500k–1M against its "
         "2M–3M) is relabelled as if its two sides were independent seeds. Each comparison "
         'reads its runs up to the step its sentence speaks of (its horizon: Figure 5\'s "after 2e6 steps" 2M–3M, '
         "a convergence rate the first 500k, a final performance the paper's steps); at a budget whose runs stop "
