@@ -673,11 +673,45 @@ def ray_address(address: str, timeout: float = 10.0) -> str:
             with socket.socket(family, kind, proto) as s:
                 s.settimeout(timeout)
                 s.connect(sockaddr)
-            return address
         except OSError as e:
             problem = e
+            continue
+        not_ray = _not_ray(found, host, port, timeout)
+        if not_ray is not None:
+            raise SystemExit(
+                f"error: --ray: what answers at {target} is not a Ray cluster ({not_ray}); give its head's GCS address "
+                "(HOST:6379 unless `ray start --head --port` said otherwise) or its client server's (ray://HOST:10001)"
+            )
+        return address
     hint = f"; {RAY_START}" if address == "auto" else " (is the cluster up? `ray status` on its head says)"
     raise SystemExit(f"error: --ray: nothing answers at {target} ({problem}){hint}")
+
+
+def _not_ray(address: str, host: str, port: int, timeout: float) -> Optional[str]:
+    """Why what listens at host:port is not Ray (its GCS, or with ray:// its client server), or None: any
+    server accepts a TCP connection, and ray.init retries on one that is not Ray's for minutes."""
+    import grpc
+
+    channel = grpc.insecure_channel(f"[{host}]:{port}" if ":" in host else f"{host}:{port}")
+    try:
+        if address.startswith("ray://"):
+            try:
+                grpc.channel_ready_future(channel).result(timeout=timeout)
+            except grpc.FutureTimeoutError:
+                return f"no gRPC server, as Ray's client server is, answered in {timeout:.0f} s"
+            return None
+        from ray.core.generated import gcs_service_pb2, gcs_service_pb2_grpc
+
+        try:
+            stub = gcs_service_pb2_grpc.NodeInfoGcsServiceStub(channel)
+            stub.GetClusterId(gcs_service_pb2.GetClusterIdRequest(), timeout=timeout)
+        except grpc.RpcError as e:
+            if e.code() in (grpc.StatusCode.UNAUTHENTICATED, grpc.StatusCode.PERMISSION_DENIED):
+                return None  # a GCS that wants a token: Ray's
+            return f"no Ray GCS answered: {e.code().name}"
+        return None
+    finally:
+        channel.close()
 
 
 def _ray_task(spec: dict) -> dict:
