@@ -11,11 +11,13 @@ import os
 import random
 import re
 import signal
+import socket
 import sys
 import textwrap
 import threading
 import time
 import typing
+import urllib.parse
 import warnings
 from dataclasses import asdict, dataclass, field, fields, make_dataclass
 from typing import Annotated, Callable, Optional
@@ -478,12 +480,49 @@ def start_run(args, Args, script: str, resolve: Callable, make_agent: Callable) 
     torch.set_num_threads(args.num_threads)
     device = torch.device("cuda" if args.cuda else "cpu")
 
+    if args.track:
+        check_tracking()
     # A model that cannot be loaded is refused before anything is written.
     loaded = load_model(args.load_model, args, device, script, make_agent) if args.load_model else None
     run_dir = args.resume if resumed is not None else new_run_dir(run_name)
     lock_run_dir(run_dir)
     print(f"run folder {run_dir} (tensorboard --logdir runs)")
     return Run(script, args, run_dir, run_name, device, resumed, loaded)
+
+
+OFFLINE = "or set WANDB_MODE=offline to log to the run folder and `wandb sync` it later"
+
+
+def check_tracking(timeout: float = 5.0):
+    """--track, before anything is written: wandb's key found (never asked for without a terminal) and its
+    server reachable within `timeout`, unless WANDB_MODE keeps the run offline; else one line. wandb.init
+    itself retries for minutes on a server it cannot reach."""
+    try:
+        import wandb
+    except ImportError:
+        raise SystemExit("error: --track needs the wandb package (pip install wandb)")
+    if os.environ.get("WANDB_MODE") in ("offline", "disabled", "dryrun"):
+        return
+    try:
+        wandb.login(verify=False)
+    except wandb.errors.UsageError as e:
+        raise SystemExit(f"error: --track: {str(e).splitlines()[0]} (or set WANDB_API_KEY), {OFFLINE}")
+    url = urllib.parse.urlsplit(wandb.setup().settings.base_url)  # with WANDB_BASE_URL, as wandb.init reads it
+    answer = {}
+
+    def connect():
+        try:
+            socket.create_connection((url.hostname, url.port or (443 if url.scheme == "https" else 80)), timeout).close()
+            answer["ok"] = True
+        except OSError as e:
+            answer["error"] = e.strerror or str(e)
+
+    thread = threading.Thread(target=connect, daemon=True)  # a resolver that never answers holds only this thread
+    thread.start()
+    thread.join(timeout)
+    if "ok" not in answer:
+        reason = answer.get("error", f"no answer in {timeout:.0f} s")
+        raise SystemExit(f"error: --track: {url.geturl()} cannot be reached ({reason}); check the network, {OFFLINE}")
 
 
 def episode_returns(envs, policy: Callable, episodes: int, seed: int) -> np.ndarray:
