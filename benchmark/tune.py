@@ -460,7 +460,6 @@ def _tune(
     optuna.logging.set_verbosity(optuna.logging.WARNING)  # each trial's line is ours, below
     journal, summary_path = study_paths(results_dir, budget.name, base, env_id, arm.slug)
     os.makedirs(os.path.dirname(journal), exist_ok=True)
-    storage = JournalStorage(JournalFileBackend(journal))
     grid = grid_steps(budget)
     rung = max(1, budget.grid // 5)  # the first rung at 20 % of the run
     sampler_cfg = dict(name="TPESampler", seed=0, multivariate=True, n_startup_trials=max(2, budget.trials // 3))
@@ -471,14 +470,21 @@ def _tune(
         seed=sampler_cfg["seed"], multivariate=True, n_startup_trials=sampler_cfg["n_startup_trials"]
     )
     pruner = optuna.pruners.SuccessiveHalvingPruner(min_resource=grid[rung - 1], reduction_factor=3, min_early_stopping_rate=0)
-    study = optuna.create_study(
-        study_name=f"{base}__{env_id}__{arm.slug}__{budget.name}",
-        storage=storage,
-        load_if_exists=True,
-        direction="maximize",
-        sampler=sampler,
-        pruner=pruner,
-    )
+    try:  # Optuna replays the whole journal here, and meets a line cut short, garbled or not text as it goes
+        storage = JournalStorage(JournalFileBackend(journal))
+        study = optuna.create_study(
+            study_name=f"{base}__{env_id}__{arm.slug}__{budget.name}",
+            storage=storage,
+            load_if_exists=True,
+            direction="maximize",
+            sampler=sampler,
+            pruner=pruner,
+        )
+    except (ValueError, AssertionError, KeyError, TypeError) as e:  # JSONDecodeError and UnicodeDecodeError among them
+        raise SystemExit(
+            f"error: {journal} is not a readable Optuna journal ({type(e).__name__}: {str(e)[:80]}); restore it from git, "
+            "or move it away to start the study anew"
+        )
     if not study.trials:
         study.set_user_attr("sampler", sampler_cfg)
         study.set_user_attr("pruner", pruner_cfg)
