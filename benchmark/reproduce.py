@@ -1289,6 +1289,8 @@ def main(argv=None):
                 file=sys.stderr,
             )
         return 1
+    for path, problem in unreadable.items():
+        print(f"warning: {_shown(path)} is not a readable result ({problem}); counted as missing", file=sys.stderr)
     analyses = analyse_all(results_dir, opts.report)
     for a in analyses:
         if a["claim"].name in names and a["budget"].name == budget.name:

@@ -68,6 +68,9 @@ def test_unreadable_as_missing_counts_the_run_as_not_made_and_the_report_names_i
     _spoil(bad, "NaN")
     rc, out, err = _main(results, tmp_path / "R.md", "--unreadable-as-missing")
     assert rc == 0, out + err
+    assert err.strip().splitlines() == [
+        f"warning: {bad} is not a readable result (a non-finite number (NaN) in it); counted as missing"
+    ]
     text = (tmp_path / "R.md").read_text()
     assert f"{len(runs) - 1} of {len(runs)} runs stored" in text
     assert f"`{os.path.relpath(bad, results)}` (a non-finite number (NaN) in it)" in text
