@@ -8,7 +8,10 @@ Rows: names (an --exp-name that escapes runs/), bounds (sizes and noise past sen
 a run still running), finished (a resume of a finished run), seed (--seed given with its default on
 resume), foreign (a checkpoint from other code), crafted (a checkpoint whose unpickling would run
 code), full-disk (a checkpoint and a model past `ulimit -f`), stop (SIGTERM with no checkpoint due),
-load-model (model files that do not fit). The tests hold each; this shows them on the command line.
+load-model (model files that do not fit), sizes (--update-epochs and other sizes past sense), log-full (the
+log and the model past `ulimit -f`), bad-checkpoint (a NaN checkpoint, a negative normaliser variance), track (--track
+with no key, or a server that does not answer), ray-http (--ray at a server that is not Ray). The tests hold each;
+this shows them on the command line.
 """
 
 import argparse
@@ -25,9 +28,9 @@ TINY = ["--num-steps", "128", "--update-epochs", "1", "--eval-episodes", "0"]
 ENV = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
 
 
-def run(args, cwd, script="ppo.py", **kw):
+def run(args, cwd, script="ppo.py", env=ENV, **kw):
     return subprocess.run(
-        [sys.executable, os.path.join(ROOT, script), *args], cwd=cwd, env=ENV, capture_output=True, text=True, **kw
+        [sys.executable, os.path.join(ROOT, script), *args], cwd=cwd, env=env, capture_output=True, text=True, **kw
     )
 
 
@@ -182,6 +185,69 @@ def row_load_model(cwd):
         show(
             "load-model", f"--load-model of a model file with {what}", run(["--load-model", path, "--eval-episodes", "1"], cwd)
         )
+
+
+def row_sizes(cwd):
+    show("sizes", "--update-epochs 1000000", run(["--update-epochs", "1000000"], cwd))
+    show("sizes", "fwvpo_ppo.py --num-function-samples 1000", run(["--num-function-samples", "1000"], cwd, "fwvpo_ppo.py"))
+
+
+def limited(kib, flags, cwd):
+    cmd = f"ulimit -f {kib}; exec {sys.executable} {os.path.join(ROOT, 'ppo.py')} {' '.join(flags)}"
+    return subprocess.run(["bash", "-c", cmd], cwd=cwd, env=ENV, capture_output=True, text=True)
+
+
+def row_log_full(cwd):
+    # the tensorboard log past `ulimit -f` mid-run, then --save-model's file past it at the end
+    flags = ["--total-timesteps", "50000", "--num-steps", "500", "--update-epochs", "1", "--checkpoint-every", "0"]
+    show("log-full", "ulimit -f 8 (KiB): the log mid-run", limited(8, [*flags, "--eval-episodes", "0"], cwd))
+    flags[1] = "1000"
+    out = limited(40, [*flags, "--eval-episodes", "2", "--save-model"], cwd)
+    show("log-full", f"ulimit -f 40 with --save-model (evaluated: {'eval CartPole-v1' in out.stdout})", out)
+
+
+def row_bad_checkpoint(cwd):
+    import torch
+
+    run_dir = trained(cwd, "--save-model")
+    ckpt = resumable(run_dir)
+    ckpt["agent"]["obs_normalizer.mean"].fill_(float("nan"))
+    torch.save(ckpt, os.path.join(run_dir, "checkpoint.pt"))
+    show("bad-checkpoint", "--resume of a checkpoint with NaN in obs_normalizer.mean", run(["--resume", run_dir], cwd))
+    path = os.path.join(run_dir, "ppo.model")
+    model = torch.load(path, weights_only=True)
+    model["model"]["obs_normalizer.var"].fill_(-1.0)
+    torch.save(model, path)
+    show("bad-checkpoint", "--load-model of a model with a negative variance", run(["--load-model", path], cwd))
+
+
+def row_track(cwd):
+    env = {k: v for k, v in ENV.items() if not k.startswith("WANDB_")}
+    for what, extra in (
+        ("no key", {}),
+        ("a key, a server that refuses", dict(WANDB_API_KEY="a" * 40, WANDB_BASE_URL="http://127.0.0.1:9")),
+    ):
+        begin = time.time()
+        out = run(["--track", *TINY], cwd, env=dict(env, HOME=cwd, **extra), stdin=subprocess.DEVNULL)
+        left = os.path.isdir(os.path.join(cwd, "runs"))
+        show("track", f"--track with {what} ({time.time() - begin:.0f} s, run folder left: {left})", out)
+
+
+def row_ray_http(cwd):
+    import http.server
+    import threading
+
+    class Quiet(http.server.BaseHTTPRequestHandler):
+        def log_message(self, *args):
+            pass
+
+    server = http.server.HTTPServer(("127.0.0.1", 0), Quiet)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    begin = time.time()
+    out = run(["fig6", "--budget", "smoke", "--ray", f"127.0.0.1:{server.server_port}", "--results-dir", "r", "--report", "R.md"],
+              cwd, "benchmark/reproduce.py")  # fmt: skip
+    show("ray-http", f"reproduce.py --ray at an HTTP server ({time.time() - begin:.0f} s)", out)
+    server.shutdown()
 
 
 ROWS = {name[4:].replace("_", "-"): f for name, f in globals().items() if name.startswith("row_")}

@@ -505,8 +505,8 @@ def check_tracking(timeout: float = 5.0):
         return
     try:
         wandb.login(verify=False)
-    except wandb.errors.UsageError as e:
-        raise SystemExit(f"error: --track: {str(e).splitlines()[0]} (or set WANDB_API_KEY), {OFFLINE}")
+    except wandb.errors.UsageError:  # no key, and no terminal to ask for one
+        raise SystemExit(f"error: --track: no Weights and Biases API key (run `wandb login` or set WANDB_API_KEY), {OFFLINE}")
     url = urllib.parse.urlsplit(wandb.setup().settings.base_url)  # with WANDB_BASE_URL, as wandb.init reads it
     answer = {}
 

@@ -29,7 +29,10 @@ def test_track_with_no_key_is_one_line_and_leaves_no_run_folder(tmp_path):
     out, _ = _track(tmp_path)
     assert out.returncode == 1 and "Traceback" not in out.stderr
     (line,) = out.stderr.strip().splitlines()
-    assert line.startswith("error: --track: No API key configured") and "WANDB_MODE=offline" in line
+    assert line == (
+        "error: --track: no Weights and Biases API key (run `wandb login` or set WANDB_API_KEY), or set "
+        "WANDB_MODE=offline to log to the run folder and `wandb sync` it later"
+    )
     assert not os.path.exists(tmp_path / "runs")
 
 
