@@ -569,7 +569,7 @@ def lock_file(path: str, what: str):
         pid = f.read().strip() or "unknown"
         f.close()
         shown = os.path.relpath(path, ROOT) if path.startswith(ROOT) else path
-        raise SystemExit(f"error: {what} is in use by process {pid} ({shown}); wait for it to end, or stop it")
+        raise SystemExit(f"error: {what} is in use by another process, PID {pid} ({shown}); wait for it to end, or stop it")
     f.seek(0)
     f.truncate()
     f.write(f"{os.getpid()}\n")

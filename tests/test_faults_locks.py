@@ -51,7 +51,7 @@ def test_a_second_tune_on_a_running_study_is_refused_naming_the_first_and_the_fi
         while not os.path.isfile(calls):  # its first trial is running
             assert first.poll() is None, first.communicate()
             time.sleep(0.05)
-        with pytest.raises(SystemExit, match=f"the study .*fake.journal.jsonl is in use by process {first.pid} "):
+        with pytest.raises(SystemExit, match=f"the study .*fake.journal.jsonl is in use by another process, PID {first.pid} "):
             tune.tune(ARM, ENV, tune.TuneBudget(**budget), verbose=False, **fake)
         out, err = first.communicate(timeout=60)
     finally:
@@ -112,7 +112,7 @@ def test_a_second_learning_driver_on_a_running_tag_is_refused_naming_the_first(t
         out, _ = second.communicate(timeout=60)
         assert second.returncode == 1
         assert out.strip().splitlines() == [
-            f"error: the tag {tag} of ppo.py on CartPole-v1 is in use by process {first.pid} "
+            f"error: the tag {tag} of ppo.py on CartPole-v1 is in use by another process, PID {first.pid} "
             f"(runs/learning_locks/ppo_CartPole-v1_{tag}.lock); wait for it to end, or stop it"
         ]
         rest, _ = first.communicate(timeout=120)
