@@ -26,7 +26,8 @@ left running by a stopped invocation (Ctrl-C, or a SIGTERM, which stops it the s
 stopped, exit status 143) runs again from its start with the same values. Beside each
 journal a summary (`<base>__<env>__<arm>.json`) holds the search space, the objective and every
 trial's flags, score, seeds' scores and steps; `tuned_flags(arm, env_id)` reads the choice from it.
-One invocation per study at a time.
+One invocation per study at a time: a second is refused, naming the first's PID (its lock is under
+runs/tune_locks/, and a lock its holder left by dying is taken over).
 """
 
 import argparse
