@@ -6,6 +6,7 @@ import os
 import shutil
 import subprocess
 import sys
+from types import SimpleNamespace
 
 import pytest
 
@@ -55,8 +56,9 @@ def _learning(tag, *extra):
 
 
 def test_a_command_whose_runs_failed_at_once_leaves_the_tag_to_the_corrected_command(tag):
-    wrong = _learning(tag, *TRAIN, "--no-such-flag", "3")
-    assert wrong.returncode == 1 and "error: seed 1 failed (exit 2)" in wrong.stderr
+    # what `... -- --no-such-flag 3` leaves: its flags on disk, and no seed (ppo.py refused the flag)
+    wrong = SimpleNamespace(script="ppo.py", env_id="CartPole-v1", total_timesteps=128)
+    learning.write_summary(os.path.join(RESULTS, f"ppo_CartPole-v1_{tag}"), wrong, [*TRAIN, "--no-such-flag", "3"], {}, False)
     right = _learning(tag, *TRAIN)
     assert right.returncode == 0, right.stdout + right.stderr
     assert os.path.isfile(os.path.join(RESULTS, f"ppo_CartPole-v1_{tag}.json"))

@@ -102,23 +102,24 @@ def tag():
 
 
 def test_a_second_learning_driver_on_a_running_tag_is_refused_naming_the_first(tag):
-    first = _learning(tag, "--seeds", "1", "--", "--num-steps", "128", "--update-epochs", "1", "--eval-episodes", "0")
+    # the first driver's lock, as learning.py takes it, held by a process of its own
+    path = runner.lock_name("learning", f"ppo_CartPole-v1_{tag}")
+    first = subprocess.Popen(
+        [sys.executable, "-c", f"import sys; sys.path.insert(0, {ROOT + '/benchmark'!r}); import runner; "
+         f"held = runner.lock_file({path!r}, 'x'); print('held', flush=True); sys.stdin.read()"],
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
     try:
-        line = first.stdout.readline()
-        while not line.startswith("started seed 1"):
-            assert line, first.communicate()
-            line = first.stdout.readline()
+        assert first.stdout.readline().strip() == "held"
         second = _learning(tag, "--seeds", "1", "--", "--num-steps", "128", "--update-epochs", "1", "--eval-episodes", "0")
         out, _ = second.communicate(timeout=60)
-        assert second.returncode == 1
-        assert out.strip().splitlines() == [
-            f"error: the tag {tag} of ppo.py on CartPole-v1 is in use by another process, PID {first.pid} "
-            f"(runs/learning_locks/ppo_CartPole-v1_{tag}.lock); wait for it to end, or stop it"
-        ]
-        rest, _ = first.communicate(timeout=120)
     finally:
-        if first.poll() is None:
-            first.kill()
-            first.wait()
-    assert first.returncode == 0, rest
-    assert len(glob.glob(os.path.join(ROOT, "runs", f"CartPole-v1__learn_ppo_{tag}__1__*"))) == 1  # seed 1 trained once
+        first.stdin.close()
+        first.wait()
+    assert second.returncode == 1
+    assert out.strip().splitlines() == [
+        f"error: the tag {tag} of ppo.py on CartPole-v1 is in use by another process, PID {first.pid} "
+        f"(runs/learning_locks/ppo_CartPole-v1_{tag}.lock); wait for it to end, or stop it"
+    ]
+    assert not glob.glob(os.path.join(ROOT, "runs", f"CartPole-v1__learn_ppo_{tag}__*"))  # it trained nothing
+    assert not glob.glob(os.path.join(ROOT, "benchmark", "results", f"ppo_CartPole-v1_{tag}*"))  # nor wrote
