@@ -141,8 +141,8 @@ NOT_NUMBERS = {"envs", "rng", "args", "script"}
 
 
 def _non_finite(state: dict):
-    """What of a checkpoint (or a model's weights) no run can go on from, as `non-finite NAME` or `negative NAME`
-    (a normaliser's variance), the agent's names as its state_dict gives them; None where everything is sound."""
+    """What of a checkpoint (or a model's weights) no run can go on from, as `non-finite NAME` or `a negative
+    variance, NAME` (a normaliser's), the agent's names as its state_dict gives them; None where all is sound."""
     for name, value in _arrays(state, ""):
         if not torch.isfinite(value).all():
             return f"non-finite {name}"

@@ -225,7 +225,7 @@ class Run:
     # The state at the end of the last whole iteration, and the step of the checkpoint on disk.
     last_state: Optional[dict] = None
     written_step: Optional[int] = None
-    writer: Optional["LogWriter"] = None
+    writer: Optional[LogWriter] = None
     # The last 20 episodes' returns, for the progress line.
     recent_returns: list = field(default_factory=list)
 
