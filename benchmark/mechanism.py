@@ -87,7 +87,7 @@ def of_run_dir(run_dir: str):
         source = "logged"
     else:
         saved = _saved_state(run_dir)
-        change = saved and sigma_change_of_state(saved[1], saved[2]["sigma_init"])
+        change = saved and "sigma_init" in saved[2] and sigma_change_of_state(saved[1], saved[2]["sigma_init"])
         if not change:
             return None
         sigma, source = [(saved[0], *change)], "saved weights at its last step; shares from the logged gradient norms"

@@ -120,6 +120,15 @@ def test_a_run_logged_before_the_scalars_is_read_from_its_gradient_norms_and_sav
     assert step == 7 and (mean, spread) == pytest.approx(hand_sigma_change(actor), abs=1e-6)
 
 
+def test_a_ppo_run_has_no_numbers_to_read(tmp_path, monkeypatch):
+    import ppo
+
+    monkeypatch.chdir(tmp_path)
+    ppo.main(ppo.Args(env_id="CartPole-v1", total_timesteps=256, num_steps=128, eval_episodes=0, save_model=True))
+    (run_dir,) = (tmp_path / "runs").iterdir()
+    assert mechanism.of_run_dir(str(run_dir)) is None
+
+
 def stored(sigma_change, shares, script="fwvpo_ppo.py"):
     return dict(
         spec=dict(script=script),
