@@ -30,8 +30,6 @@ import time
 from dataclasses import dataclass
 from typing import Callable, List, Optional, Tuple
 
-from mechanism import of_run_dir
-
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RESULTS = os.path.join(ROOT, "benchmark", "results")
 MAX_CURVE = 5000  # episodes kept per run; longer curves are averaged in consecutive blocks
@@ -386,6 +384,12 @@ def execute(
         raise RuntimeError(f"{' '.join(cmd)}: expected one run folder, found {found}")
     result["run_dir"] = os.path.relpath(found[0], work_dir)
     result["curve"] = _episode_curve(found[0])
+    # imported here, from the code that ran: on a Ray worker this module came by value, with no benchmark/ on the path
+    benchmark = os.path.join(code_root, "benchmark")
+    if benchmark not in sys.path:
+        sys.path.insert(0, benchmark)
+    from mechanism import of_run_dir
+
     result["mechanism"] = of_run_dir(found[0])  # what the arm is: sigma's change, each term's share
     eval_path = os.path.join(found[0], "eval.json")
     if os.path.isfile(eval_path):
