@@ -202,6 +202,7 @@ class Claim:
     runs_from: Optional[str] = None  # a variants claim reads the eval.json of this claim's runs
     local_envs: Optional[Tuple[str, ...]] = None  # envs of the local budget (None: all)
     compares_ppo: bool = True
+    limits: str = ""  # what the estimators its arms rest on cannot see at the sizes used (benchmark/estimator_limits.py)
 
     def arm(self, label: str) -> Arm:
         return next(a for a in self.arms if a.label == label)
@@ -348,6 +349,22 @@ def _sens_tests():
     return tuple(tests)
 
 
+# Measured by benchmark/estimator_limits.py (benchmark/results/estimator_limits.json; docs/implementation.md).
+W_LIMITS = (
+    "FWVPO's W estimates see a shift in q's mean function on S (0.5 a state, within 4 % after one iteration of "
+    "critic steps) but hardly a change in its spread (a 20 % change comes out 94-99 % low; a spread of 0.25 against "
+    "the prior's 1 97-100 % low unless the draws are correlated across S), and are blind to which output is which: "
+    "its W terms regularise mainly the mean of each output's values on S."
+)
+SSGE_LIMITS = (
+    "fBNN-KL-PPO's SSGE score on the GP prior's covariance is nearly orthogonal to the exact score (cosine 0.01-0.03, "
+    "its norm 0.2-2 % of the exact one) at every |S| its geometric draw gives (35-256): its functional KL's gradient "
+    "is then its prior half alone."
+)
+MEASUREMENT_LIMITS = (
+    " At |S| = 1024 (--measurement-size 512) the critic sees no change in spread of values independent across states."
+)
+
 DEFAULT_CLAIMS: Dict[str, Claim] = {
     c.name: c
     for c in [
@@ -375,6 +392,7 @@ DEFAULT_CLAIMS: Dict[str, Claim] = {
             VARIANTS_FLAGS,
             LATE_TESTS + LEARNING_TESTS_CLASSIC + MECHANISM_TESTS,
             (Panel("CartPole-v1", ()),),
+            limits=f"{W_LIMITS} {SSGE_LIMITS}",
         ),
         Claim(
             "fig2",
@@ -388,6 +406,7 @@ DEFAULT_CLAIMS: Dict[str, Claim] = {
             VARIANTS_FLAGS,
             LEARNING_TESTS_MUJOCO,
             local_envs=("Hopper-v4",),
+            limits=f"{W_LIMITS} {SSGE_LIMITS}",
         ),
         Claim(
             "fig6",
@@ -404,6 +423,7 @@ DEFAULT_CLAIMS: Dict[str, Claim] = {
                 Test("FWVPO", "PPO", score="auc", envs=("Acrobot-v1",), says="a faster convergence rate on Acrobot"),
                 Test("FWVPO", "PPO", kind="similar", score="auc", envs=("CartPole-v1",), says="a comparable rate on CartPole"),
             ),
+            limits=W_LIMITS,
         ),
         Claim(
             "fig3",
@@ -416,6 +436,7 @@ DEFAULT_CLAIMS: Dict[str, Claim] = {
             NOISE,
             (Test("FWVPO", "PPO", says="FWVPO consistently higher rewards than PPO with noise"),),
             local_envs=("Hopper-v4",),
+            limits=W_LIMITS,
         ),
         Claim(
             "fig7",
@@ -441,6 +462,7 @@ DEFAULT_CLAIMS: Dict[str, Claim] = {
                 ),
             ),
             runs_from="fig5",
+            limits=W_LIMITS,
         ),
         Claim(
             "fig4",
@@ -454,6 +476,7 @@ DEFAULT_CLAIMS: Dict[str, Claim] = {
             (Test("FWVPO", "PPO", score="variants", says="FWVPO higher than PPO on every variant"),),
             runs_from="fig2",
             local_envs=("Hopper-v4",),
+            limits=W_LIMITS,
         ),
         Claim(
             "fig8",
@@ -495,6 +518,7 @@ DEFAULT_CLAIMS: Dict[str, Claim] = {
                 )
             ),
             compares_ppo=False,
+            limits=W_LIMITS,
         ),
         Claim(
             "fig9",
@@ -510,6 +534,7 @@ DEFAULT_CLAIMS: Dict[str, Claim] = {
             _sens_tests(),
             tuple(Panel(t, tuple(f"{t} {v}" for v in vals)) for t, (_, vals) in SENSITIVITY.items()),
             compares_ppo=False,
+            limits=W_LIMITS + MEASUREMENT_LIMITS,
         ),
     ]
 }

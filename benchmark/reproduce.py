@@ -1046,6 +1046,7 @@ def report(path, analyses, results_dir):
             "",
             f"> {c.statement}",
             "",
+            *([f"Estimator limits (docs/implementation.md): {c.limits}", ""] if c.limits else []),
             f"Command: `python benchmark/reproduce.py {c.name} --budget {b.name}{base_opt}`"
             + (f" (its runs are {c.runs_from}'s)" if c.runs_from else ""),
             "",

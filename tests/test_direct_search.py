@@ -93,6 +93,7 @@ def _finished_study(results_dir, label, env_id, flags, complete=True):
         complete=complete,
         trials_stored=12 if complete else 5,
         trials_target=12,
+        steps=100_000 if env_id == "CartPole-v1" else 300_000,
         best=dict(number=7, score=321.0, flags=list(flags)),
         default=dict(number=0, state="complete", score=300.0),
         trials=[],
@@ -129,10 +130,10 @@ def test_a_finished_study_gives_the_claims_a_tuned_arm(tmp_path, monkeypatch):
     assert any(r.arm == "FWVPO (tuned)" and "--alpha-old" in r.args for r in runs)
     # and the report says which study is finished and which is not, with the command
     text = "\n".join(reproduce.tuning_lines(str(tmp_path)))
-    assert "| FWVPO | CartPole-v1 | fig5, fig6, fig7, fig8 | tuned: trial 7 of 12, score 321.0" in text
+    assert "| FWVPO | CartPole-v1 | fig5, fig6, fig7, fig8 | 0, 0, 0 | tuned at 100k: trial 7, score 321.0" in text
     assert f"`{' '.join(FLAGS)}`" in text
     assert (
-        "| BNN-KL-PPO | Hopper-v4 | fig2 | not tuned yet (5 of 12 trials stored) | – | "
+        "| BNN-KL-PPO | Hopper-v4 | fig2 | 0, 0, 0 | not tuned yet (5 of 12 trials stored) | – | "
         "`python benchmark/tune.py BNN-KL-PPO --env-id Hopper-v4 --budget local` |"
     ) in text
-    assert "| BNN-PPO | CartPole-v1 | fig5 | not tuned yet (no study stored) |" in text
+    assert "| BNN-PPO | CartPole-v1 | fig5 | – | not tuned yet (no study stored) |" in text

@@ -94,3 +94,12 @@ def test_the_closed_forms_the_w_estimate_is_held_to():
     assert far["euclidean"] == pytest.approx(far["scripts"] * math.sqrt(128))
     assert far["per_state"] == pytest.approx(0.75 * math.sqrt(2 / math.pi))
     assert estimator_limits.closed_forms(dict(q=(0.5, 1.0), p=(0.0, 1.0)), 128)["scripts"] == 0.5
+
+
+def test_every_claim_resting_on_an_estimator_says_its_measured_limits_beside_it():
+    from claims import CLAIMS
+
+    for c in CLAIMS.values():
+        scripts = {s for arm in c.arms for s in arm.script.values()}
+        assert ("FWVPO's W estimates" in c.limits) == bool(scripts & {"fwvpo_ppo.py", "fwvpo_continuous.py"}), c.name
+        assert ("SSGE" in c.limits) == ("fbnn_kl_ppo.py" in scripts), c.name
