@@ -64,16 +64,16 @@ def _saved_state(run_dir: str):
     """(global step, agent state dict, flags) of a run folder's model file, else of its checkpoint, else None."""
     import torch
 
+    for path in sorted(glob.glob(os.path.join(run_dir, "*.model"))):
+        saved = torch.load(path, weights_only=True)
+        return saved["global_step"], saved["model"], saved["args"]
+    if not os.path.isfile(os.path.join(run_dir, "checkpoint.pt")):
+        return None
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-    from fwvpo_utils.checkpoints import load_checkpoint_file
+    from fwvpo_utils.checkpoints import load_checkpoint_file  # a checkpoint holds more than tensors: its safe loader
 
-    for path in sorted(glob.glob(os.path.join(run_dir, "*.model"))) + [os.path.join(run_dir, "checkpoint.pt")]:
-        if not os.path.isfile(path):
-            continue
-        saved = torch.load(path, weights_only=True) if path.endswith(".model") else load_checkpoint_file(path)
-        state = saved["model"] if path.endswith(".model") else saved["agent"]
-        return saved["global_step"], state, saved["args"]
-    return None
+    saved = load_checkpoint_file(os.path.join(run_dir, "checkpoint.pt"))
+    return saved["global_step"], saved["agent"], saved["args"]
 
 
 def of_run_dir(run_dir: str):

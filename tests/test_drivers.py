@@ -387,16 +387,17 @@ def fake_results(tmp_path, monkeypatch):
     return results, runs
 
 
-def _no_run(results, report):
+def _no_run(results, report, *flags):
     out, err = io.StringIO(), io.StringIO()
-    argv = ["fig6", "--budget", "local", "--results-dir", str(results), "--report", str(report), "--no-run"]
+    argv = ["fig6", "--budget", "local", "--results-dir", str(results), "--report", str(report), "--no-run", *flags]
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
         rc = reproduce.main(argv)
     assert rc == 0, out.getvalue() + err.getvalue()
     return out.getvalue(), err.getvalue()
 
 
-def test_a_results_file_cut_short_or_malformed_is_named_in_one_line_and_counted_missing(fake_results, tmp_path):
+def test_a_results_file_cut_short_or_malformed_is_named_in_one_line_and_counted_missing_when_asked(fake_results, tmp_path):
+    # without --unreadable-as-missing the report refuses such a file (tests/test_faults_report.py)
     results, runs = fake_results
     cut, bad = runs[0].path(str(results)), runs[1].path(str(results))
     with open(cut) as f:
@@ -405,7 +406,7 @@ def test_a_results_file_cut_short_or_malformed_is_named_in_one_line_and_counted_
         f.write(text[: len(text) // 2])
     with open(bad, "w") as f:
         json.dump({"spec": [], "curve": 3}, f)
-    out, err = _no_run(results, tmp_path / "R.md")
+    out, err = _no_run(results, tmp_path / "R.md", "--unreadable-as-missing")
     for path in (cut, bad):
         (line,) = [line for line in err.splitlines() if path in line]
         assert "not a readable result" in line

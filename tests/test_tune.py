@@ -52,7 +52,8 @@ def fake(tmp_path):
     code.mkdir()
     (code / "fake_train.py").write_text(FAKE)
     (code / "benchmark").mkdir()  # a Ray task runs the shipped code's runner
-    shutil.copy(os.path.join(os.path.dirname(tune.__file__), "runner.py"), code / "benchmark")
+    for module in ("runner.py", "mechanism.py"):  # runner reads each run's mechanism numbers with mechanism.py
+        shutil.copy(os.path.join(os.path.dirname(tune.__file__), module), code / "benchmark")
     work = tmp_path / "work"
     work.mkdir()
     return dict(code_root=str(code), work_dir=str(work), results_dir=str(tmp_path / "results"))
