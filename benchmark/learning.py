@@ -29,7 +29,8 @@ import numpy as np
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from runner import die_with_parent, git_commit, package_versions, split_at_dashes  # noqa: E402
+from mechanism import of_run_dir  # noqa: E402
+from runner import die_with_parent, git_commit, lock_file, lock_name, package_versions, split_at_dashes  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -62,8 +63,21 @@ def main():
 
     if len(set(opts.seeds)) != len(opts.seeds):
         raise SystemExit(f"error: --seeds has a seed twice: {opts.seeds}")
-
     exp = f"learn_{opts.script[:-3]}_{opts.tag}"
+    sys.path.insert(0, ROOT)
+    from fwvpo_utils.flags import SAFE_NAME
+
+    # the tag names the summary's file and the runs' --exp-name: the scripts' rule for a name holds for both
+    if not SAFE_NAME.fullmatch(opts.tag) or not SAFE_NAME.fullmatch(exp):
+        raise SystemExit(
+            f"error: --tag {opts.tag!r} must be 1-{100 - len(exp) + len(opts.tag)} letters, digits, '.', '_' or '-', "
+            "not starting with '.' or '-' (it names the summary's file and the runs' folders)"
+        )
+    # one driver per tag, held until main returns: a second would train the first's seeds again
+    _held = lock_file(
+        lock_name("learning", f"{opts.script[:-3]}_{opts.env_id}_{opts.tag}"),
+        f"the tag {opts.tag} of {opts.script} on {opts.env_id}",
+    )
     env = dict(os.environ, OMP_NUM_THREADS="1")
     logs = os.path.join(ROOT, "benchmark", "results")
     os.makedirs(logs, exist_ok=True)
@@ -74,7 +88,7 @@ def main():
         print(f"seeds {sorted(runs)} are stored in {os.path.relpath(path, ROOT)}*.json: not run again", flush=True)
     for seed in pending:
         refuse_other_flags(resumable(opts.env_id, exp, seed), command(opts, exp, seed, extra)[2:])
-    if not os.path.isfile(path + ".json") and not os.path.isfile(path + "_incomplete.json"):
+    if not runs:
         # the flags are on disk before any run starts: a stopped invocation is held to them
         write_summary(path, opts, extra, runs, complete=False)
     # A SIGTERM ends this driver as Ctrl-C does (its runs are stopped, and what finished is written),
@@ -123,6 +137,7 @@ def main():
                     episodes=len(r),
                     last=float(r[-opts.last :].mean()) if len(r) else None,
                     curve=[[int(step), float(ret)] for step, ret in curve],
+                    mechanism=of_run_dir(run_dir),  # what the arm is: sigma's change, each term's share
                     # the code and packages that finished the seed (a resumed seed's earlier parts are not
                     # recorded: resume a tag's runs in one frozen checkout)
                     commit=git_commit(ROOT),
@@ -282,6 +297,10 @@ def stored_seeds(path, total_timesteps, extra):
                     f"error: {os.path.relpath(name, ROOT)} is not a readable summary ({type(e).__name__}: {e}); "
                     "remove it (its seeds run again) or give another --tag"
                 )
+            if not seeds and not summary.get("complete"):
+                # written before any seed finished: a command whose runs failed at once holds nothing to keep
+                # (a stopped run it left is held to its flags by its checkpoint, refuse_other_flags)
+                continue
             if total != total_timesteps or flags != extra:
                 raise SystemExit(
                     f"error: {os.path.relpath(name, ROOT)} holds this tag's runs with --total-timesteps "
