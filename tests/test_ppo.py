@@ -477,7 +477,9 @@ def test_a_full_disk_at_the_final_save_leaves_no_partial_model_and_the_run_evalu
         raise OSError(28, "No space left on device")
 
     monkeypatch.setattr(ppo.torch, "save", disk_full)
-    ppo.main(ppo.Args(env_id="CartPole-v1", save_model=True, checkpoint_every=0, total_timesteps=256, **TINY))
+    with pytest.raises(SystemExit) as stop:  # the model asked for is not there: not a success
+        ppo.main(ppo.Args(env_id="CartPole-v1", save_model=True, checkpoint_every=0, total_timesteps=256, **TINY))
+    assert stop.value.code not in (0, None)
     out = capsys.readouterr().out
     assert "error: the model could not be written" in out and "No space left on device" in out
     assert "eval CartPole-v1:" in out  # the evaluation still runs and is written
