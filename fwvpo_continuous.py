@@ -60,20 +60,22 @@ class Args(PPOArgs, ContinuousActionArgs, RunArgs):
     """weight draws per minibatch for the surrogate and for log pi_old"""
     sigma_init: float = 0.5
     """initial standard deviation of each Bayesian weight as a fraction of its layer's prior scale: sigma_init / sqrt(fan-in)"""
-    learning_rate_sigma: float = 8.68e-6
-    """the learning rate of every rho (sigma = softplus(rho)), in its own Adam group with eps 1e-8 (not annealed; 0 freezes sigma at its initial value); tuned on Hopper-v4, 3e-3 before"""
+    learning_rate_sigma: float = 0.01
+    """the learning rate of every rho (sigma = softplus(rho)), in its own Adam group with eps 1e-8 (not annealed; 0 freezes sigma at its initial value)"""
     ratio: Literal["mixture", "paired"] = "paired"
     """the surrogate's ratio: varpi(a|s; theta_i) / pi_old(a|s) (mixture) or / varpi(a|s; theta_old,i), theta_i and theta_old,i from one eps_i (paired)"""
 
     # FWVPO, eq. (12)
-    # The paper gives no alpha: these three and learning_rate_sigma are Hopper-v4's tuned values
-    # (benchmark/tune.py, 300k steps, seeds 101-103; benchmark/results/tune/README.md).
-    alpha_old: float = 1.14e-4
-    """alpha1, the coefficient of W[q_old || q]^2 (0: off, with its critic); tuned on Hopper-v4, 0.1 before"""
-    alpha_prior: float = 0.0165
-    """alpha2, the coefficient of W[q || p0]^2 (0: off, with its critic); tuned on Hopper-v4, 0.01 before"""
-    alpha_marginal: float = 4.54e-4
-    """alpha3, the coefficient of W_Y, eq. (11) (0: off, with its critic); tuned on Hopper-v4, 0.1 before"""
+    # The paper gives no alpha. These three and learning_rate_sigma are values at which, on Hopper-v4 at 300k
+    # steps, sigma learns and the terms act (benchmark/results/README.md, "The main command's defaults"). The
+    # 300k-tuned values are another option: --alpha-old 1.14e-4 --alpha-prior 0.0165 --alpha-marginal 4.54e-4
+    # --learning-rate-sigma 8.68e-6 (benchmark/results/tune/README.md); sigma hardly moves at them.
+    alpha_old: float = 1.0
+    """alpha1, the coefficient of W[q_old || q]^2 (0: off, with its critic). Hopper-v4's 300k-tuned option, at which sigma hardly moves: --alpha-old 1.14e-4 --alpha-prior 0.0165 --alpha-marginal 4.54e-4 --learning-rate-sigma 8.68e-6"""
+    alpha_prior: float = 0.01
+    """alpha2, the coefficient of W[q || p0]^2 (0: off, with its critic)"""
+    alpha_marginal: float = 0.1
+    """alpha3, the coefficient of W_Y, eq. (11) (0: off, with its critic)"""
     entropy_hinge_coef: float = 0.0
     """coefficient of a hinge proxy for the entropy condition of eq. (12) (0: off)"""
     entropy_rho: float = 1.0

@@ -10,6 +10,10 @@ the shares from its logged `grad_norm/<term>` over `grad_norm/surrogate` (the sa
 change from its saved model or checkpoint (its last step alone); with neither it is not measured.
 
     python benchmark/mechanism.py runs/CartPole-v1__learn_fwvpo_ppo_ctrl_fixednoise3m__1__*
+
+A stored result made before the numbers were logged gets them from its training run again, once the new run's
+episodes are the stored curve's (the same training), with
+`python benchmark/mechanism.py --attach benchmark/results/<claim>/<budget>/<run>.json runs/<its run folder>`.
 """
 
 import glob
@@ -114,10 +118,11 @@ def run_summary(mechanism: dict) -> dict:
 def label(sigma_change: float, shares: dict):
     """What an arm is when its name says more: a posterior that moved less than SIGMA_MOVED and terms whose
     median share stayed under SHARE_ACTS is PPO with fixed weight noise; a posterior that moved with such
-    terms is a learned posterior without its regularisers. None: the arm is what it names."""
+    terms is a learned posterior without its regularisers; a posterior that hardly moved under terms that act is
+    those terms on fixed weight noise. None: the arm is what it names."""
     acting = any(share >= SHARE_ACTS for share in shares.values())
     if acting:
-        return None
+        return None if sigma_change >= SIGMA_MOVED else "its terms on fixed weight noise (sigma moved < 5 %)"
     return "PPO with fixed weight noise" if sigma_change < SIGMA_MOVED else "a learned posterior, its terms negligible"
 
 
@@ -143,8 +148,41 @@ def arm_row(stored_runs: list) -> dict:
     return row
 
 
+def attach(stored_path: str, run_dir: str) -> dict:
+    """Writes a run folder's numbers into a stored result that lacks them, when the folder holds the same
+    training: its episodes equal the stored curve's, step for step and return for return (to the stored 3
+    decimals), so the stored run is this one. Refused in one line otherwise."""
+    import json
+
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    with open(stored_path) as f:
+        stored = json.load(f)
+    acc = EventAccumulator(run_dir, size_guidance={"scalars": 0})
+    acc.Reload()
+    episodes = [[int(e.step), round(float(e.value), 3)] for e in acc.Scalars("charts/episodic_return")]
+    if episodes != stored.get("curve"):
+        raise SystemExit(f"error: {run_dir}'s episodes are not {stored_path}'s curve: another training, not attached")
+    mechanism = of_run_dir(run_dir)
+    if mechanism is None:
+        raise SystemExit(f"error: {run_dir} has no numbers to attach (no Bayesian layer, or nothing logged or saved)")
+    stored["mechanism"] = dict(mechanism, source=f"{mechanism['source']}; the same training run again, its curve identical")
+    with open(stored_path + ".tmp", "w") as f:
+        json.dump(stored, f, separators=(",", ":"))
+        f.write("\n")
+    os.replace(stored_path + ".tmp", stored_path)
+    return stored
+
+
 def main():
-    for run_dir in sys.argv[1:]:
+    argv = sys.argv[1:]
+    if argv[:1] == ["--attach"]:
+        if len(argv) != 3:
+            raise SystemExit("usage: python benchmark/mechanism.py --attach STORED_RESULT.json RUN_DIR")
+        attach(argv[1], argv[2])
+        print(f"{argv[1]}: numbers attached from {argv[2]}")
+        return
+    for run_dir in argv:
         mechanism = of_run_dir(run_dir)
         if mechanism is None:
             print(f"{run_dir}: not measured (no Bayesian layer, or no logged change and no saved weights)")

@@ -758,8 +758,9 @@ def tuning_lines(tune_dir=None):
 
     tune_dir = tune_dir or tune.TUNE_DIR
     adopted = "".join(
-        f" `{a.script[fam]}`'s defaults are its {TUNING_ENV[fam]} study's choice; its `default` variant passes the "
-        f"values before tuning, `{' '.join(flags)}`."
+        f" `{a.script[fam]}`'s defaults are neither its {TUNING_ENV[fam]} study's choice nor the values before tuning "
+        "(they are values at which σ learns and its terms act there: benchmark/results/README.md); its `default` "
+        f"variant passes the values before tuning, `{' '.join(flags)}`."
         for a in ALL_SIX
         for fam, flags in a.untuned
     )

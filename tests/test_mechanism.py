@@ -147,5 +147,33 @@ def test_an_arm_with_sigma_frozen_and_no_share_is_labelled_ppo_with_fixed_weight
     assert moving["label"] != "PPO with fixed weight noise" and moving["sigma_change"][0] == pytest.approx(0.4)
     acting = mechanism.arm_row([stored(0.0, {"w_old": 0.01}), stored(0.3, {"w_old": 0.2})])
     assert acting["label"] is None and acting["shares"] == {"w_old": 0.2}
+    frozen_acting = mechanism.arm_row([stored(0.001, {"w_prior": 0.13, "w_old": 0.0})])
+    assert frozen_acting["label"] == "its terms on fixed weight noise (sigma moved < 5 %)"
     unmeasured = mechanism.arm_row([dict(spec=dict(script="fwvpo_ppo.py"))])
     assert unmeasured["measured"] == 0 and unmeasured["sigma_change"] is None and unmeasured["label"] is None
+
+
+def test_a_stored_result_gets_the_numbers_of_a_run_only_when_its_curve_is_that_runs(tmp_path):
+    import json
+
+    run_dir = tmp_path / "run"
+    writer = SummaryWriter(str(run_dir))
+    for step, ret in ((10, 12.0), (25, 14.5)):
+        writer.add_scalar("charts/episodic_return", ret, step)
+    writer.add_scalar("charts/sigma_change", 0.2, 25)
+    writer.add_scalar("charts/sigma_change_spread", 0.01, 25)
+    writer.add_scalar("grad_share/w_old", 0.3, 25)
+    writer.close()
+    same, other = tmp_path / "same.json", tmp_path / "other.json"
+    same.write_text(json.dumps(dict(curve=[[10, 12.0], [25, 14.5]])))
+    other.write_text(json.dumps(dict(curve=[[10, 12.0], [25, 14.501]])))
+    with pytest.raises(SystemExit, match="not attached"):
+        mechanism.attach(str(other), str(run_dir))
+    assert "mechanism" not in json.loads(other.read_text())
+    mechanism.attach(str(same), str(run_dir))
+    row = mechanism.arm_row([json.loads(same.read_text())])
+    assert (
+        row["measured"] == 1
+        and row["sigma_change"] == pytest.approx((0.2, 0.01))
+        and row["shares"]["w_old"] == pytest.approx(0.3)
+    )

@@ -41,7 +41,7 @@ TINY = dict(total_timesteps=256, num_steps=128, update_epochs=2, eval_episodes=0
 BNN_TINY = dict(num_function_samples=3)
 FBNN_TINY = dict(num_function_samples=3, measurement_max=64)
 # Every term of eq. (12) at a weight where dropping it moves the numbers far past the tolerances:
-# fwvpo_continuous.py's tuned defaults make two of them hundreds of times smaller (fwvpo_ppo.py's are these).
+# fwvpo_ppo.py's defaults (fwvpo_continuous.py's have alpha-old 1 and a sigma learning rate of 0.01).
 FWVPO_TINY = dict(
     num_function_samples=3,
     measurement_size=8,
