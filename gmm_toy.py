@@ -237,6 +237,10 @@ def main(args: Args) -> list:
             raise SystemExit(f"error: --{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
     if args.gp_coef < 0:
         raise SystemExit(f"error: --gp-coef must be non-negative, got {args.gp_coef}")
+    # past these one figure takes hours (its defaults: 600 steps, 256 samples, 5 critic steps, 128 units)
+    for name, most in (("steps", 100_000), ("num_samples", 100_000), ("critic_steps", 1000), ("critic_hidden", 4096)):
+        if getattr(args, name) > most:
+            raise SystemExit(f"error: --{name.replace('_', '-')} {getattr(args, name)} is past any sensible size ({most})")
     torch.set_num_threads(1)
     os.makedirs(args.output_dir, exist_ok=True)
 

@@ -20,3 +20,15 @@ def test_a_size_past_its_bound_is_one_line_before_anything_runs(script, name):
         module.resolve_args(module.Args(env_id=env_id, **{name: most + 1}))
     assert str(e.value) == f"error: --{name.replace('_', '-')} {most + 1} is past any sensible size ({most})"
     module.resolve_args(module.Args(env_id=env_id, **{name: most}))
+
+
+@pytest.mark.parametrize(
+    "name, most", [("steps", 100_000), ("num_samples", 100_000), ("critic_steps", 1000), ("critic_hidden", 4096)]
+)
+def test_a_toy_size_past_its_bound_is_one_line_before_anything_runs(name, most, tmp_path):
+    import gmm_toy
+
+    with pytest.raises(SystemExit) as e:
+        gmm_toy.main(gmm_toy.Args(output_dir=str(tmp_path / "out"), **{name: most + 1}))
+    assert str(e.value) == f"error: --{name.replace('_', '-')} {most + 1} is past any sensible size ({most})"
+    assert not (tmp_path / "out").exists()  # nothing is written
