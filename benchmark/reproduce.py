@@ -891,7 +891,12 @@ def mechanism_lines(analyses):
 
 
 def _share(v):
-    return "∞" if v == float("inf") else f"{v:.1%}"
+    return "∞" if v == float("inf") else _percent(v)
+
+
+def _percent(v):
+    """Two significant digits: a sigma that moved 0.013 % is not 0.0 %."""
+    return f"{v * 100:.2g}%"
 
 
 def arms_table(analyses):
@@ -920,7 +925,11 @@ def arms_table(analyses):
             if commands in seen:
                 continue
             seen.add(commands)
-            sigma = "–" if row["sigma_change"] is None else f"{row['sigma_change'][0]:.1%} ({row['sigma_change'][1]:.1%})"
+            sigma = (
+                "–"
+                if row["sigma_change"] is None
+                else f"{_percent(row['sigma_change'][0])} ({_percent(row['sigma_change'][1])})"
+            )
             shares = (
                 "–" if row["shares"] is None else ", ".join(f"{k} {_share(v)}" for k, v in row["shares"].items()) or "no term"
             )

@@ -364,7 +364,7 @@ def test_what_each_arm_is_comes_from_its_stored_numbers(tmp_path):
     lines = report.read_text().splitlines()
     assert [line.split(" | ")[3] for line in lines if line.startswith("| `long` | fig8 |")] == ["no prior (alpha-prior 0)"]
     rows = {line.split(" | ")[3]: line for line in lines if line.startswith("| `long` | fig5 |")}
-    assert rows[FIXED_NOISE.label].endswith("| 3 of 3 | 0.0% (0.0%) | old 0.0% | PPO with fixed weight noise |")
-    assert rows["FWVPO"].endswith("| 3 of 3 | 40.0% (20.0%) | old 20.0%, prior 1.0% | as named |")
+    assert rows[FIXED_NOISE.label].endswith("| 3 of 3 | 0% (0%) | old 0% | PPO with fixed weight noise |")
+    assert rows["FWVPO"].endswith("| 3 of 3 | 40% (20%) | old 20%, prior 1% | as named |")
     assert rows["BNN-PPO"].endswith("| 0 of 3 | – | – | not measured |")
     assert rows["PPO"].endswith("| PPO: no Bayesian layer |")
