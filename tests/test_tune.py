@@ -220,8 +220,9 @@ def _pairs(flags):
     return dict(zip(flags[::2], flags[1::2]))
 
 
-def test_fwvpo_continuous_defaults_are_hoppers_tuned_values_and_its_default_arm_keeps_the_values_before():
+def test_fwvpo_continuous_defaults_let_sigma_learn_its_help_gives_hoppers_tuned_values_and_its_default_arm_the_values_before():
     import dataclasses
+    import re
 
     import reproduce
     import runner
@@ -236,15 +237,25 @@ def test_fwvpo_continuous_defaults_are_hoppers_tuned_values_and_its_default_arm_
 
     chosen = {f: float(v) for f, v in _pairs(tune.tuned_flags("FWVPO", "Hopper-v4")).items()}
     assert set(chosen) == {p.flag for p in tune.SPACES["FWVPO"]}
-    assert defaults(fwvpo_continuous, chosen) == chosen
+    # the values at which sigma learns and the terms act on Hopper-v4 (benchmark/results/README.md)
+    acting = {"--alpha-old": 1.0, "--alpha-prior": 0.01, "--alpha-marginal": 0.1, "--learning-rate-sigma": 0.01}
+    assert defaults(fwvpo_continuous, chosen) == acting != chosen
+    # --help offers the study's choice, value for value: the docstring under alpha_old, which tyro shows
+    import ast
+
+    tree = ast.parse(open(fwvpo_continuous.__file__).read())
+    body = next(n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == "Args").body
+    i = next(k for k, n in enumerate(body) if isinstance(n, ast.AnnAssign) and n.target.id == "alpha_old")
+    offered = re.search(r"300k-tuned option[^:]*: ((?:--[a-z-]+ [0-9.e-]+ ?){4})", body[i + 1].value.value)
+    assert offered and {f: float(v) for f, v in _pairs(tuple(offered.group(1).split())).items()} == chosen
     # The values before tuning: the study's trial 0, fwvpo_ppo.py's defaults (CartPole-v1's study is
     # not adopted as defaults), and what MuJoCo's `default` FWVPO passes.
     before = {f: float(v) for f, v in _pairs(FWVPO_UNTUNED).items()}
     assert before == {p.flag: p.default for p in tune.SPACES["FWVPO"]} == defaults(fwvpo_ppo, before)
-    assert before != chosen
+    assert before != chosen and before != acting
     runs = {r.arm: r.args for r in runner.runs_of(CLAIMS["fig2"], BUDGETS["local"], ["paper"]) if r.seed == 1}
     assert {f: float(v) for f, v in _pairs(runs["FWVPO"]).items() if f in before} == before
-    # the tuned arm passes the study's choice alone, so it is the script run as a user runs it
+    # the tuned arm passes the study's choice
     assert [a for a in runs["FWVPO (tuned)"] if a in before] == list(chosen)
     tuned = _pairs(runs["FWVPO (tuned)"])
     assert {f: float(tuned[f]) for f in chosen} == chosen
