@@ -29,7 +29,7 @@ import torch.optim as optim
 from torch.distributions.categorical import Categorical
 from torch.distributions.normal import Normal
 
-from fwvpo_utils import flags
+from fwvpo_utils import flags, kernels
 from fwvpo_utils.envs import FiniteObservations, GaussianObsNoise, ObsNormalizer, make_base_env
 from fwvpo_utils.fastpath import draw_normal, linear_layers, mlp_forward
 from fwvpo_utils.flags import FROM_BASE, ContinuousActionArgs, PPOArgs, obs_noise_variances
@@ -173,7 +173,7 @@ class BayesianLinear(nn.Module):
         bias = torch.addcmul(bias_mu, bias_sigma, bias_eps)
         if x.dim() == 2:
             x = x.expand(num_draws, *x.shape)
-        return torch.baddbmm(bias, x, weight)
+        return kernels.baddbmm(bias, x, weight)
 
 
 class BNNActor(nn.Module):
@@ -199,7 +199,7 @@ class BNNActor(nn.Module):
             # rollout step, on one observation, as much as the arithmetic
             x = layer.forward(x, num_draws, next(mu_sigmas, None)) if isinstance(layer, BayesianLinear) else layer.forward(x)
             if k < len(self.layers) - 1:
-                x = torch.tanh(x)
+                x = kernels.tanh(x)
         return x
 
     def bayesian_layers(self):
@@ -252,9 +252,9 @@ class Agent(nn.Module):
         self.obs_normalizer = ObsNormalizer(obs_dim, norm_obs)
         self.critic = nn.Sequential(
             layer_init(nn.Linear(obs_dim, 64), orthogonal=orthogonal_init),
-            nn.Tanh(),
+            kernels.Tanh(),
             layer_init(nn.Linear(64, 64), orthogonal=orthogonal_init),
-            nn.Tanh(),
+            kernels.Tanh(),
             layer_init(nn.Linear(64, 1), std=1.0, orthogonal=orthogonal_init),
         )
         self.actor = BNNActor(obs_dim, act_dim, bnn_layers, sigma_init, orthogonal_init)
@@ -309,11 +309,22 @@ class Agent(nn.Module):
         return torch.multinomial(probs, 1, True).view(-1), mlp_forward(critic, x)
 
     def draw_log_probs(self, x, action, num_draws):
-        """log varpi(a|s; theta_i) and the entropy of varpi(.|s; theta_i), each [num_draws, B]."""
-        dist = self.varpi(self.actor(x, num_draws))
+        """log varpi(a|s; theta_i) and the entropy of varpi(.|s; theta_i), each [num_draws, B]. For discrete
+        actions from the normalised logits directly, and for continuous ones summed over the action's
+        dimensions: what `varpi`'s Categorical or Normal gives, without the Categorical's softmax over a
+        few actions or the log of the Normal's std expanded to every row and draw, each costlier than
+        the actor's last layer."""
         if self.continuous:
-            return dist.log_prob(action).sum(-1), dist.entropy().sum(-1)
-        return dist.log_prob(action), dist.entropy()
+            out = self.actor(x, num_draws)
+            mean = torch.tanh(out) if self.tanh_mean else out
+            std = self.action_std if self.fixed_action_std else self.actor_logstd.exp()
+            log_std = std.log()  # [1, act_dim]: Normal(mean, std)'s log-density and entropy by their formulas
+            log_prob = -((action - mean) ** 2) / (2 * std**2) - log_std - math.log(math.sqrt(2 * math.pi))
+            entropy = (0.5 + 0.5 * math.log(2 * math.pi) + log_std).sum(-1)
+            return log_prob.sum(-1), entropy.expand(log_prob.shape[:-1])
+        log_p = kernels.log_softmax(self.actor(x, num_draws))
+        log_prob = log_p.gather(-1, action.long().expand(num_draws, -1).unsqueeze(-1)).squeeze(-1)
+        return log_prob, -(log_p.exp() * log_p).sum(-1)
 
 
 # Algorithm ----------------------------------------------------------------------------------------

@@ -26,9 +26,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 import torch.optim as optim
-from torch.distributions.normal import Normal
 
-from fwvpo_utils import flags
+from fwvpo_utils import flags, kernels
 from fwvpo_utils.envs import FiniteObservations, GaussianObsNoise, ObsNormalizer, make_base_env
 from fwvpo_utils.fastpath import draw_normal, linear_layers, mlp_forward
 from fwvpo_utils.flags import ContinuousActionArgs, PPOArgs, obs_noise_variances
@@ -190,7 +189,7 @@ class BayesianLinear(nn.Module):
         bias = torch.addcmul(bias_mu, bias_sigma, bias_eps)
         if x.dim() == 2:
             x = x.expand(num_draws, *x.shape)
-        return torch.baddbmm(bias, x, weight)
+        return kernels.baddbmm(bias, x, weight)
 
 
 class BNNActor(nn.Module):
@@ -216,7 +215,7 @@ class BNNActor(nn.Module):
             # rollout step, on one observation, as much as the arithmetic
             x = layer.forward(x, num_draws, next(mu_sigmas, None)) if isinstance(layer, BayesianLinear) else layer.forward(x)
             if k < len(self.layers) - 1:
-                x = torch.tanh(x)
+                x = kernels.tanh(x)
         return x
 
     def bayesian_layers(self):
@@ -268,9 +267,9 @@ class Agent(nn.Module):
         self.obs_normalizer = ObsNormalizer(obs_dim, norm_obs)
         self.critic = nn.Sequential(
             layer_init(nn.Linear(obs_dim, 64), orthogonal=orthogonal_init),
-            nn.Tanh(),
+            kernels.Tanh(),
             layer_init(nn.Linear(64, 64), orthogonal=orthogonal_init),
-            nn.Tanh(),
+            kernels.Tanh(),
             layer_init(nn.Linear(64, 1), std=1.0, orthogonal=orthogonal_init),
         )
         self.actor = BNNActor(obs_dim, act_dim, bnn_layers, sigma_init, orthogonal_init)
@@ -291,13 +290,6 @@ class Agent(nn.Module):
         """x: observations already normalised."""
         return self.critic(x)
 
-    def distribution(self, x, num_draws=1):
-        """varpi(a|s; theta_i) for `num_draws` weight draws theta_i ~ q, batch shape [num_draws, B]."""
-        out = self.actor(x, num_draws)
-        mean = torch.tanh(out) if self.tanh_mean else out
-        std = self.action_std if self.fixed_action_std else self.actor_logstd.exp()
-        return Normal(mean, std.expand_as(mean))
-
     @torch.no_grad()
     def acting_weights(self):
         """What `act` reads, taken once a rollout: the actor's `posterior()` and the critic's `linear_layers`."""
@@ -308,7 +300,7 @@ class Agent(nn.Module):
         """A rollout step's action from the mixture policy, theta ~ q then a ~ varpi(.|s; theta), and V(s). One
         draw serves the batch; each row's action is still a draw from pi(.|s). The log-probability of the
         mixture is not the drawn varpi's: `mixture_log_prob` estimates it. The action is the one
-        `distribution(x).sample()[0]` draws, from the same random stream, without building a distribution
+        `Normal(mean, std).sample()` draws, from the same random stream, without building a distribution
         object, which costs more than the network at every step. `weights`: `acting_weights()`."""
         posterior, critic = weights
         out = self.actor.forward(x, 1, posterior)[0]  # `.forward`: see BNNActor.forward
@@ -317,9 +309,16 @@ class Agent(nn.Module):
         return draw_normal(mean, std.expand_as(mean)), mlp_forward(critic, x)
 
     def draw_log_probs(self, x, action, num_draws):
-        """log varpi(a|s; theta_i) and the entropy of varpi(.|s; theta_i), each [num_draws, B]."""
-        dist = self.distribution(x, num_draws)
-        return dist.log_prob(action).sum(-1), dist.entropy().sum(-1)
+        """log varpi(a|s; theta_i) and the entropy of varpi(.|s; theta_i), each [num_draws, B], varpi(.|s; theta_i) =
+        Normal(mean, std): torch's Normal by its formulas, summed over the action's dimensions, with std
+        [1, act_dim] unexpanded (Normal takes its log at every row and draw, costlier than the last layer)."""
+        out = self.actor(x, num_draws)
+        mean = torch.tanh(out) if self.tanh_mean else out
+        std = self.action_std if self.fixed_action_std else self.actor_logstd.exp()
+        log_std = std.log()
+        log_prob = -((action - mean) ** 2) / (2 * std**2) - log_std - math.log(math.sqrt(2 * math.pi))
+        entropy = (0.5 + 0.5 * math.log(2 * math.pi) + log_std).sum(-1)
+        return log_prob.sum(-1), entropy.expand(log_prob.shape[:-1])
 
 
 class LipschitzCritics(nn.Module):

@@ -28,7 +28,7 @@ import torch.nn.functional as F
 import torch.optim as optim
 from torch.distributions.categorical import Categorical
 
-from fwvpo_utils import flags
+from fwvpo_utils import flags, kernels
 from fwvpo_utils.envs import FiniteObservations, GaussianObsNoise, ObsNormalizer, make_base_env
 from fwvpo_utils.fastpath import linear_layers, mlp_forward
 from fwvpo_utils.flags import PPOArgs, obs_noise_variances
@@ -184,7 +184,7 @@ class BayesianLinear(nn.Module):
         bias = torch.addcmul(bias_mu, bias_sigma, bias_eps)
         if x.dim() == 2:
             x = x.expand(num_draws, *x.shape)
-        return torch.baddbmm(bias, x, weight)
+        return kernels.baddbmm(bias, x, weight)
 
 
 class BNNActor(nn.Module):
@@ -210,7 +210,7 @@ class BNNActor(nn.Module):
             # rollout step, on one observation, as much as the arithmetic
             x = layer.forward(x, num_draws, next(mu_sigmas, None)) if isinstance(layer, BayesianLinear) else layer.forward(x)
             if k < len(self.layers) - 1:
-                x = torch.tanh(x)
+                x = kernels.tanh(x)
         return x
 
     def bayesian_layers(self):
@@ -251,9 +251,9 @@ class Agent(nn.Module):
         self.obs_normalizer = ObsNormalizer(obs_dim, norm_obs)
         self.critic = nn.Sequential(
             layer_init(nn.Linear(obs_dim, 64), orthogonal=orthogonal_init),
-            nn.Tanh(),
+            kernels.Tanh(),
             layer_init(nn.Linear(64, 64), orthogonal=orthogonal_init),
-            nn.Tanh(),
+            kernels.Tanh(),
             layer_init(nn.Linear(64, 1), std=1.0, orthogonal=orthogonal_init),
         )
         self.actor = BNNActor(obs_dim, act_dim, bnn_layers, sigma_init, orthogonal_init)
@@ -290,9 +290,12 @@ class Agent(nn.Module):
         return torch.multinomial(probs, 1, True).view(-1), mlp_forward(critic, x)
 
     def draw_log_probs(self, x, action, num_draws):
-        """log varpi(a|s; theta_i) and the entropy of varpi(.|s; theta_i), each [num_draws, B]."""
-        dist = self.distribution(x, num_draws)
-        return dist.log_prob(action), dist.entropy()
+        """log varpi(a|s; theta_i) and the entropy of varpi(.|s; theta_i), each [num_draws, B], from the
+        normalised logits directly: what `distribution`'s Categorical gives, without its softmax over a
+        few actions, which costs more than the actor's last layer."""
+        log_p = kernels.log_softmax(self.actor(x, num_draws))
+        log_prob = log_p.gather(-1, action.long().expand(num_draws, -1).unsqueeze(-1)).squeeze(-1)
+        return log_prob, -(log_p.exp() * log_p).sum(-1)
 
 
 class LipschitzCritics(nn.Module):

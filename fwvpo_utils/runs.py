@@ -28,6 +28,7 @@ import tyro
 from tensorboard.summary.writer.event_file_writer import _AsyncWriterThread
 from torch.utils.tensorboard import SummaryWriter
 
+from fwvpo_utils import kernels
 from fwvpo_utils.checkpoints import (
     env_state,
     finite,
@@ -478,6 +479,7 @@ def start_run(args, Args, script: str, resolve: Callable, make_agent: Callable) 
     torch.manual_seed(args.seed)
     torch.backends.cudnn.deterministic = args.torch_deterministic
     torch.set_num_threads(args.num_threads)
+    kernels.keep_freed_memory()
     device = torch.device("cuda" if args.cuda else "cpu")
 
     if args.track:
