@@ -10,6 +10,9 @@ algorithm and imports from this package only what acts around it:
 - `runs`: a run's folder, log and lock, `--resume` and `--load-model`, signals and the stop line,
   episode logging, evaluation at the end, and the command line.
 - `fastpath`: the rollout's written-out torch calls (the same numbers, without per-call dispatch).
+- `kernels`: faster equivalents of the ops the update spends its time in (tanh, a narrow layer's
+  product, log-softmax over a few actions; each the plain op to float32 rounding), and the
+  allocator setting `start_run` makes.
 
 It imports nothing from the scripts: a script hands it what it needs (its name, its Args, its agent).
 """

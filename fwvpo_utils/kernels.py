@@ -1,5 +1,5 @@
 """Faster equivalents of the torch ops a Bayesian actor's update spends its time in, on this project's
-shapes (docs/implementation.md, "Speed", has the measurements). Each computes what the op it names
+shapes (docs/benchmarks.md, "The update's kernels", has the measurements). Each computes what the op it names
 computes, to float32 rounding, values and gradients (tests/test_kernels.py checks both against the
 plain op); none changes what the algorithm does. The scripts call them where they would call the op.
 """

@@ -106,10 +106,19 @@ def test_no_script_holds_a_copy_of_the_run_machinery():
     import fwvpo_utils.envs
     import fwvpo_utils.fastpath
     import fwvpo_utils.flags
+    import fwvpo_utils.kernels
     import fwvpo_utils.runs
 
     machinery = set()
-    for module in (fwvpo_utils.checkpoints, fwvpo_utils.envs, fwvpo_utils.fastpath, fwvpo_utils.flags, fwvpo_utils.runs):
+    shared = (
+        fwvpo_utils.checkpoints,
+        fwvpo_utils.envs,
+        fwvpo_utils.fastpath,
+        fwvpo_utils.flags,
+        fwvpo_utils.kernels,
+        fwvpo_utils.runs,
+    )
+    for module in shared:
         machinery |= set(top_level_definitions(str(Path(module.__file__).relative_to(ROOT))))
     machinery -= {"resolve_args"}  # each script's own resolve_args calls the shared one, then checks its flags
     copies = {script: sorted(machinery & set(DEFINITIONS[script])) for script in TRAINING}

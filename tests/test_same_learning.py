@@ -1,0 +1,43 @@
+"""benchmark/same_learning.py, the seeds check of a speed change, on hand-made learning.py summaries:
+the same curves are the same learning; curves every one of which lies above the others' are not."""
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmark"))
+import same_learning  # noqa: E402
+
+
+def summary(tmp_path, name, levels, script="fwvpo_ppo.py"):
+    """A summary whose seed i's episodes, every 2,000 steps, all return levels[i]."""
+    seeds = {
+        str(i + 1): dict(curve=[[step, level] for step in range(2000, 100_001, 2000)], commit="abc1234")
+        for i, level in enumerate(levels)
+    }
+    path = tmp_path / name
+    path.write_text(json.dumps(dict(script=script, env_id="CartPole-v1", total_timesteps=100_000, extra=[], seeds=seeds)))
+    return str(path)
+
+
+def test_the_same_curves_are_the_same_learning(tmp_path, capsys):
+    levels = [300, 350, 400, 450, 500]
+    assert same_learning.main([summary(tmp_path, "b.json", levels), summary(tmp_path, "a.json", levels), "--reps", "500"]) == 0
+    assert "P(after > before) = 0.50" in capsys.readouterr().out
+
+
+def test_every_seed_after_above_every_seed_before_is_not(tmp_path, capsys):
+    before = summary(tmp_path, "b.json", [100, 110, 120, 130, 140])
+    after = summary(tmp_path, "a.json", [300, 310, 320, 330, 340])
+    assert same_learning.main([before, after, "--reps", "500"]) == 1
+    out = capsys.readouterr().out
+    assert "P(after > before) = 1.00 [1.00, 1.00]" in out and "p = 0.00397 above" in out  # 1 / C(10, 5)
+
+
+def test_summaries_of_two_experiments_are_refused(tmp_path):
+    before = summary(tmp_path, "b.json", [1, 2, 3])
+    after = summary(tmp_path, "a.json", [1, 2, 3], script="bnn_kl_ppo.py")
+    with pytest.raises(SystemExit, match="differ in script"):
+        same_learning.main([before, after])
