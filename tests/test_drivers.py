@@ -97,12 +97,17 @@ def _first_child(proc, timeout=60):
 
 
 def _log_of(child, timeout=60):
-    """The log a run writes to, once it has written its first line (its signal handlers are set by then)."""
-    path = os.readlink(f"/proc/{child}/fd/1")
+    """The log a run writes to, once it has written its first line (its signal handlers are set by then).
+    Until the forked child has put its log on its stdout, its stdout is the driver's (a pipe)."""
+    path = None
     end = time.time() + timeout
     while time.time() < end and _alive(child):
-        if os.path.getsize(path) > 0:
-            return path
+        try:
+            path = os.readlink(f"/proc/{child}/fd/1")
+            if os.path.isfile(path) and os.path.getsize(path) > 0:
+                return path
+        except OSError:  # gone, or its fd table in the middle of the exec
+            pass
         time.sleep(0.1)
     raise AssertionError(f"the run wrote nothing to {path}")
 
