@@ -27,11 +27,10 @@ import os
 import sys
 from dataclasses import replace
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-
-from claims import BUDGETS, CLAIMS  # noqa: E402
-from mechanism import of_run_dir  # noqa: E402
-from runner import RESULTS, ROOT, read_finite_json, read_result, runs_of, store  # noqa: E402
+from benchmark import RESULTS, ROOT
+from benchmark.claims import BUDGETS, CLAIMS
+from benchmark.mechanism import of_run_dir
+from benchmark.runner import read_finite_json, read_result, runs_of, store
 
 # Flags that leave every number of the training as it is, with the values they take.
 NEUTRAL = {"--save-model": 0, "--eval-variants": 0, "--checkpoint-every": 1}

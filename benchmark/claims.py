@@ -32,6 +32,8 @@ names (`with_tuned`).
 from dataclasses import dataclass, field, replace
 from typing import Dict, Optional, Tuple
 
+from benchmark.tuned import TUNE_DIR, tuned_flags
+
 CLASSIC = ("CartPole-v1", "Acrobot-v1")
 MUJOCO = ("Hopper-v4", "Walker2d-v4", "HalfCheetah-v4", "Humanoid-v4")
 
@@ -576,14 +578,12 @@ def with_tuned(claim: Claim, tune_dir: Optional[str] = None) -> Claim:
     """The claim with a `tuned` arm beside each arm whose study is finished, and each comparison
     naming one made on both variants, decided on the one its `rests_on` says; the claim itself where
     no study is finished."""
-    import tune
-
     if claim.kind == "toy" or claim.name in UNTUNED:
         return claim
     env_id = tuning_env(claim)
     found = {}
     for a in claim.arms:
-        if a.tunes and (flags := tune.tuned_flags(a.tunes, env_id, results_dir=tune_dir or tune.TUNE_DIR)):
+        if a.tunes and (flags := tuned_flags(a.tunes, env_id, results_dir=tune_dir or TUNE_DIR)):
             found[a.label] = tuned_arm(a, flags)
     if not found:
         return claim

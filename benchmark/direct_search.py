@@ -44,13 +44,9 @@ from types import SimpleNamespace
 
 import numpy as np
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, ROOT)
-
-from runner import package_versions  # noqa: E402
-
-from fwvpo_utils.envs import FiniteObservations, GaussianObsNoise, make_base_env  # noqa: E402
-from fwvpo_utils.flags import obs_noise_variances  # noqa: E402
+from benchmark.runner import ROOT, package_versions
+from fwvpo_utils.envs import FiniteObservations, GaussianObsNoise, make_base_env
+from fwvpo_utils.flags import obs_noise_variances
 
 OUT_DIR = os.path.join(ROOT, "benchmark", "results", "direct_search")
 SEARCH_SEED, EVAL_SEED, SELECT_SEED = 10_000, 20_000, 30_000

@@ -38,10 +38,8 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from runner import git_commit, load_script, package_versions  # noqa: E402
+from benchmark.runner import ROOT, git_commit, load_script, package_versions
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 OUTPUT = os.path.join(ROOT, "benchmark", "results", "estimator_limits.json")
 # (b)'s pairs of Gaussians, q (the critic's x side) against p: per output dimension mean + sd L z, z ~ N(0, I)
 # on S, L = I (states independent) or, for `gp`, the Cholesky factor of fwvpo_ppo.py's GP prior covariance

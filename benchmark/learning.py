@@ -26,22 +26,18 @@ import sys
 import time
 
 import numpy as np
-from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from mechanism import of_run_dir  # noqa: E402
-from runner import die_with_parent, git_commit, lock_file, lock_name, package_versions, split_at_dashes  # noqa: E402
-
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from benchmark.mechanism import of_run_dir
+from benchmark.runner import ROOT, die_with_parent, git_commit, lock_file, lock_name, package_versions, split_at_dashes
+from benchmark.scalars import read_scalars
 
 
 def episode_returns(run_dir):
     """The (step, return) of every training episode, (0, 2) when none ended."""
-    acc = EventAccumulator(run_dir, size_guidance={"scalars": 0})
-    acc.Reload()
-    if "charts/episodic_return" not in acc.Tags().get("scalars", []):
+    episodes = read_scalars(run_dir).get("charts/episodic_return")
+    if episodes is None:
         return np.zeros((0, 2))
-    return np.array([(e.step, e.value) for e in acc.Scalars("charts/episodic_return")])
+    return np.array(episodes)
 
 
 def main():
@@ -64,7 +60,6 @@ def main():
     if len(set(opts.seeds)) != len(opts.seeds):
         raise SystemExit(f"error: --seeds has a seed twice: {opts.seeds}")
     exp = f"learn_{opts.script[:-3]}_{opts.tag}"
-    sys.path.insert(0, ROOT)
     from fwvpo_utils.flags import SAFE_NAME
 
     # the tag names the summary's file and the runs' --exp-name: the scripts' rule for a name holds for both
@@ -251,7 +246,6 @@ def refuse_other_flags(run_dir, words):
     resuming it would file a run of those flags as this experiment."""
     if run_dir is None:
         return
-    sys.path.insert(0, ROOT)
     from fwvpo_utils.checkpoints import load_checkpoint_file
 
     path = os.path.relpath(os.path.join(run_dir, "checkpoint.pt"), ROOT)

@@ -23,18 +23,12 @@ import sys
 
 import numpy as np
 
+from benchmark.scalars import read_scalars
+
 # Below these an arm's posterior is called fixed and its terms negligible (issue: "moved < 5 %", "share < 5 %").
 SIGMA_MOVED = 0.05
 SHARE_ACTS = 0.05
 POINTS = 200  # samples of a run's course kept in a stored result
-
-
-def _scalars(run_dir: str) -> dict:
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
-    acc = EventAccumulator(run_dir, size_guidance={"scalars": 0})
-    acc.Reload()
-    return {tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags().get("scalars", [])}
 
 
 def _thin(pairs: list) -> list:
@@ -73,7 +67,6 @@ def _saved_state(run_dir: str):
         return saved["global_step"], saved["model"], saved["args"]
     if not os.path.isfile(os.path.join(run_dir, "checkpoint.pt")):
         return None
-    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     from fwvpo_utils.checkpoints import load_checkpoint_file  # a checkpoint holds more than tensors: its safe loader
 
     saved = load_checkpoint_file(os.path.join(run_dir, "checkpoint.pt"))
@@ -83,7 +76,7 @@ def _saved_state(run_dir: str):
 def of_run_dir(run_dir: str):
     """A run's numbers, {"source", "sigma_change": [[step, mean, spread], ...], "share": {term: [[step, share], ...]}},
     or None for a run with no Bayesian layer or nothing to read them from."""
-    scalars = _scalars(run_dir)
+    scalars = read_scalars(run_dir)
     shares = {tag[len("grad_share/") :]: v for tag, v in scalars.items() if tag.startswith("grad_share/")}
     if "charts/sigma_change" in scalars:
         spread = dict(scalars["charts/sigma_change_spread"])
@@ -154,13 +147,9 @@ def attach(stored_path: str, run_dir: str) -> dict:
     decimals), so the stored run is this one. Refused in one line otherwise."""
     import json
 
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
     with open(stored_path) as f:
         stored = json.load(f)
-    acc = EventAccumulator(run_dir, size_guidance={"scalars": 0})
-    acc.Reload()
-    episodes = [[int(e.step), round(float(e.value), 3)] for e in acc.Scalars("charts/episodic_return")]
+    episodes = [[int(s), round(float(v), 3)] for s, v in read_scalars(run_dir)["charts/episodic_return"]]
     if episodes != stored.get("curve"):
         raise SystemExit(f"error: {run_dir}'s episodes are not {stored_path}'s curve: another training, not attached")
     mechanism = of_run_dir(run_dir)

@@ -11,8 +11,9 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-from claims import TUNED  # noqa: E402
-from stats import running_means  # noqa: E402
+
+from benchmark.claims import TUNED  # noqa: E402
+from benchmark.stats import running_means  # noqa: E402
 
 
 def _grid(n):

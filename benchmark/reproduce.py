@@ -30,17 +30,15 @@ import zlib
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-
-import runner  # noqa: E402
-from claims import BUDGETS, CLAIMS, NOISE, TUNED, core_hours, envs_of  # noqa: E402
-from runner import RESULTS, ROOT, load, runs_of  # noqa: E402
+from benchmark import RESULTS, ROOT, runner
+from benchmark.claims import BUDGETS, CLAIMS, NOISE, TUNED, core_hours, envs_of
+from benchmark.runner import load, runs_of
 
 MIN_SEEDS = 3  # seeds each arm needs before a comparison can hold or fail
 
 
 def _std(x):
-    import stats
+    from benchmark import stats
 
     v = stats.sample_std(x)
     return "–" if np.isnan(v) else f"{v:.1f}"
@@ -87,7 +85,7 @@ def combine(verdicts):
 def stat_values(stat, curves, total, budget):
     """(seeds x values) of a statistic of each seed's curve, over the steps a run of `total` steps has
     of its span; None where a seed has no value (no episode in a window, a span past its end)."""
-    import stats
+    from benchmark import stats
 
     if stat.kind in ("final", "auc"):
         end = total if stat.end is None else min(stat.end, total)
@@ -166,9 +164,7 @@ def longest_stored(claim, env, arms, base, results_dir, seen):
 def analyse(claim, budget, base, results_dir, figure_path):
     """Statistics, verdict and figure of one claim at one budget and base, from stored results;
     None when nothing is stored."""
-    import mechanism
-    import plots
-    import stats
+    from benchmark import mechanism, plots, stats
 
     runs = runs_of(claim, budget, [base])
     loaded = [(r, load(r, results_dir)) for r in runs]
@@ -436,7 +432,7 @@ def analyse(claim, budget, base, results_dir, figure_path):
 def windows_of(curve, total, window=500_000):
     """A long run's course: the mean of each window from `window` on, the lowest running mean of
     RUNNING_EPISODES episodes in the first 1M (from `window` on) and after 2M."""
-    import stats
+    from benchmark import stats
 
     return dict(
         means=stats.window_means(curve, window, total - window + 1, window),
@@ -598,7 +594,7 @@ def verdict_table(analyses, chosen):
 
 def rests_on(claim, rows):
     """Which variant of its arms a claim's deciding comparisons (rows) set against each other."""
-    from claims import family, tuning_env
+    from benchmark.claims import family, tuning_env
 
     if claim.kind == "toy":
         return "–"
@@ -753,10 +749,10 @@ def windows_table(a):
 
 def tuning_lines(tune_dir=None):
     """Each tuning study the claims read: finished (its choice) or not (the command that makes it)."""
-    import tune
-    from claims import ALL_SIX, TUNED_ARMS, TUNING_ENV, UNTUNED, claims_tuned_by, tune_command
+    from benchmark import tune, tuned
+    from benchmark.claims import ALL_SIX, TUNED_ARMS, TUNING_ENV, UNTUNED, claims_tuned_by, tune_command
 
-    tune_dir = tune_dir or tune.TUNE_DIR
+    tune_dir = tune_dir or tuned.TUNE_DIR
     adopted = "".join(
         f" `{a.script[fam]}`'s defaults are neither its {TUNING_ENV[fam]} study's choice nor the values before tuning "
         "(they are values at which σ learns and its terms act there: benchmark/results/README.md); its `default` "
@@ -784,9 +780,9 @@ def tuning_lines(tune_dir=None):
             users = claims_tuned_by(label, env_id)
             if not users:
                 continue
-            path = tune.study_paths(tune_dir, "local", "paper", env_id, tune.tune_arm(label, env_id).slug)[1]
-            summary = tune.read_summary(path)
-            flags = tune.tuned_flags(label, env_id, results_dir=tune_dir)
+            path = tuned.study_paths(tune_dir, "local", "paper", env_id, tune.tune_arm(label, env_id).slug)[1]
+            summary = tuned.read_summary(path)
+            flags = tuned.tuned_flags(label, env_id, results_dir=tune_dir)
             trials = "–"
             if summary:
                 states = [t["state"] for t in summary["trials"]]
@@ -830,7 +826,7 @@ def learning_commands(claim, arm_label, env, budget, seeds, tag):
 def mechanism_lines(analyses):
     """What keeps FWVPO's late level: fig5's mechanism comparisons at `long`, each with its statistic or,
     where its runs are not stored, the runs left, their cost and commands."""
-    from claims import EXTRA_SEEDS, FIXED_NOISE, LEARNED_SIGMA, LONG_TAGS, MECHANISM, NO_TERMS
+    from benchmark.claims import EXTRA_SEEDS, FIXED_NOISE, LEARNED_SIGMA, LONG_TAGS, MECHANISM, NO_TERMS
 
     claim, budget, env = CLAIMS["fig5"], BUDGETS["long"], "CartPole-v1"
     a = next((a for a in analyses if a["claim"].name == claim.name and a["budget"] == budget and a["base"] == "paper"), None)
@@ -902,7 +898,7 @@ def _percent(v):
 def arms_table(analyses):
     """Each arm of each claim at each budget (base paper), from its own stored runs: how far σ moved, how
     hard each term pulled, and what that makes it (benchmark/mechanism.py)."""
-    from mechanism import SHARE_ACTS, SIGMA_MOVED
+    from benchmark.mechanism import SHARE_ACTS, SIGMA_MOVED
 
     lines = [
         "## What each arm is",
@@ -944,7 +940,7 @@ def arms_table(analyses):
 def direct_search_lines(a, results_dir):
     """Beside a noisy claim's envs: the best return of a memoryless policy found by
     benchmark/direct_search.py on the same noisy env, or the command that finds it."""
-    import direct_search
+    from benchmark import direct_search
 
     claim = a["claim"]
     if not set(NOISE) <= set(claim.flags):
@@ -984,7 +980,7 @@ def direct_search_lines(a, results_dir):
 
 
 def report(path, analyses, results_dir):
-    import stats
+    from benchmark import stats
 
     here = os.path.dirname(os.path.abspath(path))
     chosen = decided(analyses)

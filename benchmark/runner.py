@@ -30,8 +30,9 @@ import time
 from dataclasses import dataclass
 from typing import Callable, List, Optional, Tuple
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-RESULTS = os.path.join(ROOT, "benchmark", "results")
+from benchmark import ROOT
+from benchmark.scalars import read_scalars
+
 MAX_CURVE = 5000  # episodes kept per run; longer curves are averaged in consecutive blocks
 
 
@@ -79,7 +80,7 @@ class Run:
 
 def runs_of(claim, budget, bases) -> List[Run]:
     """Every run a claim needs at a budget and bases; a variants claim needs its source's runs."""
-    from claims import CLAIMS, envs_of
+    from benchmark.claims import CLAIMS, envs_of
 
     owner = CLAIMS[claim.runs_from] if claim.runs_from else claim
     runs = []
@@ -239,7 +240,7 @@ def split_at_dashes(argv: List[str]) -> Tuple[List[str], List[str]]:
 
 
 def load_script(path: str, name: Optional[str] = None):
-    """A training script imported as a module, with the `fwvpo_utils` of its own checkout (revisions.py
+    """A training script imported as a module, with the `fwvpo_utils` of its own checkout (cost/before_after.py
     loads two checkouts' scripts in one process), kept in sys.modules under `name` (its file's name by
     default) because tyro reads Args' docstrings through it."""
     import importlib.util
@@ -293,13 +294,7 @@ def git_commit(code_root: str) -> Optional[str]:
 
 
 def _episode_curve(run_dir: str) -> List[List[float]]:
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
-    acc = EventAccumulator(run_dir, size_guidance={"scalars": 0})
-    acc.Reload()
-    if "charts/episodic_return" not in acc.Tags().get("scalars", []):
-        return []
-    curve = [[int(e.step), round(float(e.value), 3)] for e in acc.Scalars("charts/episodic_return")]
+    curve = [[int(s), round(float(v), 3)] for s, v in read_scalars(run_dir).get("charts/episodic_return", [])]
     if len(curve) > MAX_CURVE:  # blocks of consecutive episodes: their last step and mean return
         k = -(-len(curve) // MAX_CURVE)
         curve = [
@@ -384,11 +379,9 @@ def execute(
         raise RuntimeError(f"{' '.join(cmd)}: expected one run folder, found {found}")
     result["run_dir"] = os.path.relpath(found[0], work_dir)
     result["curve"] = _episode_curve(found[0])
-    # imported here, from the code that ran: on a Ray worker this module came by value, with no benchmark/ on the path
-    benchmark = os.path.join(code_root, "benchmark")
-    if benchmark not in sys.path:
-        sys.path.insert(0, benchmark)
-    from mechanism import of_run_dir
+    # imported here, from the code that ran: on a Ray worker this module came by value, and the shipped code is the
+    # worker's working folder, first on its path
+    from benchmark.mechanism import of_run_dir
 
     result["mechanism"] = of_run_dir(found[0])  # what the arm is: sigma's change, each term's share
     eval_path = os.path.join(found[0], "eval.json")

@@ -25,7 +25,7 @@ trials stored there (finished, stopped by the pruner, or failed) are not run aga
 left running by a stopped invocation (Ctrl-C, or a SIGTERM, which stops it the same way: its trainings
 stopped, exit status 143) runs again from its start with the same values. Beside each
 journal a summary (`<base>__<env>__<arm>.json`) holds the search space, the objective and every
-trial's flags, score, seeds' scores and steps; `tuned_flags(arm, env_id)` reads the choice from it.
+trial's flags, score, seeds' scores and steps; `benchmark/tuned.py` reads the choice from it.
 One invocation per study at a time: a second is refused, naming the first's PID (its lock is under
 runs/tune_locks/, and a lock its holder left by dying is taken over).
 """
@@ -45,11 +45,10 @@ import time
 from dataclasses import dataclass
 from typing import Dict, List, Optional, Sequence, Tuple
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from benchmark import runner
+from benchmark.scalars import read_scalars
+from benchmark.tuned import TUNE_DIR, study_paths
 
-import runner  # noqa: E402
-
-TUNE_DIR = os.path.join(runner.RESULTS, "tune")
 TUNE_SEEDS = (101, 102, 103)  # no verdict uses them: claims.py's seeds are 1-10
 OBJECTIVE = (
     "maximise the mean episodic return over the whole run (its area under the curve: the mean return of the "
@@ -117,7 +116,7 @@ class TuneBudget:
 
 
 def tune_arm(label: str, env_id: str) -> TuneArm:
-    from claims import ALL_SIX
+    from benchmark.claims import ALL_SIX
 
     arm = next(a for a in ALL_SIX if a.label == label)
     return TuneArm(label, arm.script_for(env_id), arm.flags, SPACES[label])
@@ -125,7 +124,7 @@ def tune_arm(label: str, env_id: str) -> TuneArm:
 
 def tune_budget(name: str, env_id: str, arm: TuneArm, trials: Optional[int] = None) -> TuneBudget:
     """The claims' budget of that name: its steps, window, grid and flags, on the tuning seeds."""
-    from claims import BUDGETS, family
+    from benchmark.claims import BUDGETS, family
 
     b = BUDGETS[name]
     seeds = TUNE_SEEDS if name != "smoke" else TUNE_SEEDS[:1]
@@ -155,33 +154,23 @@ def _fmt(v: float) -> str:
     return f"{v:.3g}"
 
 
-def study_paths(results_dir: str, budget: str, base: str, env_id: str, slug: str) -> Tuple[str, str]:
-    stem = os.path.join(results_dir, budget, f"{base}__{env_id}__{slug}")
-    return stem + ".journal.jsonl", stem + ".json"
-
-
 # ----------------------------------------------------------------------------- reading a running training
 
 
 def read_progress(run_dirs: Sequence[str]) -> Tuple[List[List[float]], int]:
     """The episodes logged so far and the largest step of any scalar: every episode at or before
     that step has been logged (the writer writes in order)."""
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
     curve, last = [], -1
     for d in run_dirs:
         try:
-            acc = EventAccumulator(d, size_guidance={"scalars": 0})
-            acc.Reload()
+            scalars = read_scalars(d)
         except Exception:  # a file being written: read it next time
             continue
-        tags = acc.Tags().get("scalars", [])
-        for tag in tags:
-            events = acc.Scalars(tag)
+        for events in scalars.values():
             if events:
-                last = max(last, int(events[-1].step))
-        if "charts/episodic_return" in tags:
-            curve = [[int(e.step), float(e.value)] for e in acc.Scalars("charts/episodic_return")]
+                last = max(last, int(events[-1][0]))
+        if "charts/episodic_return" in scalars:
+            curve = [[int(s), float(v)] for s, v in scalars["charts/episodic_return"]]
     return curve, last
 
 
@@ -235,8 +224,7 @@ def _ray_seed_task(spec: dict, exp: str, poll_s: float):
     pruner), it stops the training."""
     code_root = os.getcwd()  # Ray's runtime_env working_dir: the code, shipped to the worker
     # runner from the shipped code, not by value: its module state (a loaded libc) does not pickle
-    sys.path.insert(0, os.path.join(code_root, "benchmark"))
-    import runner as shipped
+    from benchmark import runner as shipped
 
     work_dir = tempfile.mkdtemp(prefix="fwvpo_tune_")
     box, procs = {}, []
@@ -585,43 +573,6 @@ def _tune(
     result = summary()
     _write_json(summary_path, result)
     return result
-
-
-def tuned_flags(
-    arm_label: str, env_id: str, budget: str = "local", base: str = "paper", results_dir: str = TUNE_DIR
-) -> Optional[Tuple[str, ...]]:
-    """The flags of the best finished trial of that arm's study, once the study holds all its
-    trials; None while it does not (no study stored, or one not finished)."""
-    slug = "".join(c if c.isalnum() else "-" for c in arm_label).strip("-").lower()
-    summary = read_summary(study_paths(results_dir, budget, base, env_id, slug)[1])
-    if summary is None or not summary["complete"] or not summary["best"]:
-        return None
-    return tuple(summary["best"]["flags"])
-
-
-def read_summary(path: str) -> Optional[dict]:
-    """A study's stored summary, None when there is none; one line naming the file when it cannot be read,
-    as every claim that reads its choice (and so every reproduce.py command) stops there."""
-    if not os.path.isfile(path):
-        return None
-    try:
-        with open(path) as f:
-            summary = json.load(f)
-        if not isinstance(summary, dict) or not isinstance(summary.get("trials"), list):
-            raise ValueError("not a study's summary")
-        best = summary.get("best")
-        if "complete" not in summary or not (best is None or isinstance(best, dict) and isinstance(best.get("flags"), list)):
-            raise ValueError("no complete and best fields")
-    except (OSError, UnicodeDecodeError, ValueError) as e:
-        shown = os.path.relpath(path, runner.ROOT) if path.startswith(runner.ROOT) else path
-        raise SystemExit(
-            f"error: {shown} is not a readable tuning summary ({type(e).__name__}: {e}); restore it from git, or "
-            "remove it and run its study's tune.py command again, which writes it anew from the journal beside it"
-        )
-    return summary
-
-
-# ----------------------------------------------------------------------------- command line
 
 
 def _table(summary: dict) -> str:

@@ -3,18 +3,13 @@ claims' `tuned` variants read from a finished tuning study."""
 
 import json
 import os
-import sys
 
 import numpy as np
 import pytest
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, os.path.join(ROOT, "benchmark"))
+from benchmark import claims, direct_search, reproduce, tune
 
-import claims  # noqa: E402
-import direct_search  # noqa: E402
-import reproduce  # noqa: E402
-import tune  # noqa: E402
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 @pytest.fixture(scope="module")

@@ -1,8 +1,8 @@
 """The benchmark drivers (benchmark/learning.py, benchmark/reproduce.py, benchmark/tune.py) on what goes
 wrong around them: a tag reused with other flags, a run that ends no episode, a signal or SIGKILL to the
 driver, two drivers on one claim, an address where no Ray cluster answers, a results file cut short,
-and the same stored results reported twice; and how the timing drivers (benchmark.py, phases.py,
-arithmetic.py, revisions.py) load a script."""
+and the same stored results reported twice; and how the timing drivers (cost/throughput.py, phase_times.py,
+update_arithmetic.py, before_after.py) load a script."""
 
 import contextlib
 import dataclasses
@@ -21,12 +21,10 @@ import time
 import numpy as np
 import pytest
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, os.path.join(ROOT, "benchmark"))
+from benchmark import reproduce, runner, tune
 
-import reproduce  # noqa: E402
-import runner  # noqa: E402
-import tune  # noqa: E402
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
 
 TRAIN = ["--num-steps", "128", "--update-epochs", "2", "--eval-episodes", "0", "--checkpoint-every", "1"]
 ENV = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
@@ -431,7 +429,7 @@ def test_the_same_stored_results_give_the_same_report_byte_for_byte(fake_results
 
 
 def test_a_script_loaded_by_the_timing_drivers_imports_the_package_of_its_own_checkout(tmp_path):
-    # revisions.py times two checkouts' scripts in one process: each must run on its own fwvpo_utils
+    # cost/before_after.py times two checkouts' scripts in one process: each must run on its own fwvpo_utils
     other = tmp_path / "other"
     shutil.copytree(os.path.join(ROOT, "fwvpo_utils"), other / "fwvpo_utils")
     shutil.copy(os.path.join(ROOT, "ppo.py"), other / "ppo.py")

@@ -5,8 +5,6 @@ and the closed forms the benchmark holds the W estimate to."""
 
 import copy
 import math
-import os
-import sys
 
 import gymnasium as gym
 import numpy as np
@@ -15,9 +13,7 @@ import torch
 
 import fbnn_kl_ppo
 import fwvpo_ppo
-
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmark"))
-import estimator_limits  # noqa: E402
+from benchmark import estimator_limits
 
 M = 8  # measurement-size: |S| = 2 M, |Y| = M
 
@@ -97,7 +93,7 @@ def test_the_closed_forms_the_w_estimate_is_held_to():
 
 
 def test_every_claim_resting_on_an_estimator_says_its_measured_limits_beside_it():
-    from claims import CLAIMS
+    from benchmark.claims import CLAIMS
 
     for c in CLAIMS.values():
         scripts = {s for arm in c.arms for s in arm.script.values()}

@@ -5,14 +5,13 @@ import contextlib
 import io
 import json
 import os
-import sys
 
 import pytest
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, os.path.join(ROOT, "benchmark"))
+from benchmark import adopt
 
-import adopt  # noqa: E402
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
 from test_horizons import summary  # noqa: E402
 
 

@@ -10,11 +10,11 @@ from types import SimpleNamespace
 
 import pytest
 
+from benchmark import learning
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RESULTS = os.path.join(ROOT, "benchmark", "results")
-sys.path.insert(0, os.path.join(ROOT, "benchmark"))
 
-import learning  # noqa: E402
 
 TRAIN = ["--num-steps", "128", "--update-epochs", "1", "--eval-episodes", "0"]
 

@@ -12,11 +12,10 @@ import time
 
 import pytest
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, os.path.join(ROOT, "benchmark"))
+from benchmark import runner, tune
 
-import runner  # noqa: E402
-import tune  # noqa: E402
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
 from test_tune import ARM, ENV, FAKE  # noqa: E402
 
 ENV_VARS = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
@@ -41,7 +40,7 @@ def _dead_pid() -> int:
 def test_a_second_tune_on_a_running_study_is_refused_naming_the_first_and_the_first_loses_nothing(fake):
     budget = dict(name="test", steps=400, seeds=(101,), trials=2, window=5, grid=4, poll_s=0.02)
     first = subprocess.Popen(
-        [sys.executable, "-c", f"import sys; sys.path[:0] = [{ROOT + '/tests'!r}, {ROOT + '/benchmark'!r}]; import tune; "
+        [sys.executable, "-c", f"import sys; sys.path.insert(0, {ROOT + '/tests'!r}); from benchmark import tune; "
          f"from test_tune import ARM, ENV; print('trials', len(tune.tune(ARM, ENV, tune.TuneBudget(**{budget!r}), "
          f"verbose=False, **{fake!r})['trials']), flush=True)"],
         env=dict(ENV_VARS, FAKE_DELAY="0.3"), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
@@ -105,7 +104,7 @@ def test_a_second_learning_driver_on_a_running_tag_is_refused_naming_the_first(t
     # the first driver's lock, as learning.py takes it, held by a process of its own
     path = runner.lock_name("learning", f"ppo_CartPole-v1_{tag}")
     first = subprocess.Popen(
-        [sys.executable, "-c", f"import sys; sys.path.insert(0, {ROOT + '/benchmark'!r}); import runner; "
+        [sys.executable, "-c", f"import sys; from benchmark import runner; "
          f"held = runner.lock_file({path!r}, 'x'); print('held', flush=True); sys.stdin.read()"],
         stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
     )  # fmt: skip

@@ -8,16 +8,13 @@ import io
 import json
 import os
 import shutil
-import sys
 
 import pytest
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, os.path.join(ROOT, "benchmark"))
+from benchmark import claims, reproduce, tune
 
-import claims  # noqa: E402
-import reproduce  # noqa: E402
-import tune  # noqa: E402
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
 from test_drivers import fake_results  # noqa: E402, F401
 
 

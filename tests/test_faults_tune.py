@@ -3,14 +3,13 @@ gymnasium does not know are one line before anything runs, and a study whose eve
 a journal cut short, garbled or binary is one line."""
 
 import os
-import sys
 
 import pytest
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, os.path.join(ROOT, "benchmark"))
+from benchmark import tune
 
-import tune  # noqa: E402
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
 from test_tune import ARM, ENV  # noqa: E402
 
 

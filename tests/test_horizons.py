@@ -9,18 +9,15 @@ import io
 import json
 import os
 import re
-import sys
 
 import numpy as np
 import pytest
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, os.path.join(ROOT, "benchmark"))
+from benchmark import adopt, reproduce, runner
+from benchmark.claims import BUDGETS, CLAIMS, FIXED_NOISE, LEARNED_SIGMA, UNSTABLE, core_hours
 
-import adopt  # noqa: E402
-import reproduce  # noqa: E402
-import runner  # noqa: E402
-from claims import BUDGETS, CLAIMS, FIXED_NOISE, LEARNED_SIGMA, UNSTABLE, core_hours  # noqa: E402
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
 
 FIG5 = CLAIMS["fig5"]
 EVERY = 500  # steps between the episodes of a hand-made curve

@@ -10,9 +10,9 @@ import sys
 
 import torch
 
+from benchmark import runner
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, os.path.join(ROOT, "benchmark"))
-import runner  # noqa: E402
 
 TRAIN = ["--num-steps", "128", "--update-epochs", "2", "--eval-episodes", "0", "--checkpoint-every", "1"]
 

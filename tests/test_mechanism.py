@@ -2,8 +2,6 @@
 gradient, as the scripts compute and log them, as benchmark/mechanism.py reads them, and its labels."""
 
 import math
-import os
-import sys
 from types import SimpleNamespace
 
 import numpy as np
@@ -15,9 +13,8 @@ import bnn_kl_ppo
 import fbnn_kl_ppo
 import fwvpo_continuous
 import fwvpo_ppo
-
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmark"))
-import mechanism  # noqa: E402
+from benchmark import mechanism
+from benchmark.scalars import read_scalars
 
 BNN_SCRIPTS = [bnn_kl_ppo, fbnn_kl_ppo, fwvpo_ppo, fwvpo_continuous]
 SIGMA_INIT = 0.5
@@ -64,7 +61,7 @@ def test_a_terms_share_is_its_gradient_norm_over_the_surrogates_and_zero_when_it
 
 
 def logged(run_dir):
-    return {tag: [v for _, v in values] for tag, values in mechanism._scalars(str(run_dir)).items()}
+    return {tag: [v for _, v in values] for tag, values in read_scalars(str(run_dir)).items()}
 
 
 FWVPO_TINY = dict(

@@ -13,11 +13,10 @@ import sys
 import numpy as np
 import pytest
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, os.path.join(ROOT, "benchmark"))
+from benchmark import reproduce, stats
 
-import reproduce  # noqa: E402
-import stats  # noqa: E402
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
 
 CLAIMS = ["fig1", "fig6"]
 # fig6 holds a third arm once FWVPO's tuning study is finished (claims.py's `tuned` variants)
@@ -124,7 +123,7 @@ def test_the_results_grid_is_written_between_the_readmes_markers(local_run, tmp_
 
 
 def test_a_run_stopped_before_its_result_was_stored_goes_on_from_its_checkpoint(local_run, tmp_path):
-    import runner
+    from benchmark import runner
 
     results = tmp_path / "results"
     shutil.copytree(local_run[0], results)
@@ -252,7 +251,7 @@ def test_an_interval_does_not_move_when_arms_are_added_beside_it(tmp_path):
     # the other arms' intervals and the other comparisons' exactly as the whole claim does.
     from dataclasses import replace
 
-    import runner
+    from benchmark import runner
 
     claim, budget = reproduce.CLAIMS["fig8"], replace(reproduce.BUDGETS["local"], reps=300)
     rng = np.random.default_rng(0)
@@ -310,7 +309,7 @@ def test_verdicts_and_scores():
 
 
 def test_a_claims_run_that_is_another_claims_training_is_copied_not_run_again(tmp_path):
-    import runner
+    from benchmark import runner
 
     smoke = reproduce.BUDGETS["smoke"]
     fig5 = {r.arm: r for r in reproduce.runs_of(reproduce.CLAIMS["fig5"], smoke, ["paper"])}
@@ -332,7 +331,7 @@ def test_a_claims_run_that_is_another_claims_training_is_copied_not_run_again(tm
 
 
 def test_a_tuned_arm_is_drawn_in_its_defaults_colour_and_the_default_dashed_beside_it():
-    import plots
+    from benchmark import plots
 
     arms = ["PPO", "BNN-PPO", "BNN-PPO (tuned)", "BNN-KL-PPO", "FWVPO", "FWVPO (tuned)"] + [f"A{i}" for i in range(5)]
     styles = plots._styles(arms)
@@ -345,8 +344,8 @@ def test_a_tuned_arm_is_drawn_in_its_defaults_colour_and_the_default_dashed_besi
 
 
 def test_what_is_stored_is_counted_once_in_core_hours_where_another_claim_shares_it(tmp_path):
-    import runner
-    from claims import core_hours
+    from benchmark import runner
+    from benchmark.claims import core_hours
 
     local = reproduce.BUDGETS["local"]
     fig5 = next(r for r in reproduce.runs_of(reproduce.CLAIMS["fig5"], local, ["paper"]) if r.arm == "FWVPO")

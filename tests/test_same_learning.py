@@ -1,14 +1,11 @@
-"""benchmark/same_learning.py, the seeds check of a speed change, on hand-made learning.py summaries:
+"""benchmark/cost/same_learning.py, the seeds check of a speed change, on hand-made learning.py summaries:
 the same curves are the same learning; curves every one of which lies above the others' are not."""
 
 import json
-import sys
-from pathlib import Path
 
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmark"))
-import same_learning  # noqa: E402
+from benchmark.cost import same_learning
 
 
 def summary(tmp_path, name, levels, script="fwvpo_ppo.py"):

@@ -1,14 +1,10 @@
 """The exact permutation test beside rliable's interval (benchmark/stats.py), on scores whose p is
 counted by hand, and the verdict it gates."""
 
-import os
-import sys
-
 import numpy as np
 import pytest
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmark"))
-import stats  # noqa: E402
+from benchmark import stats
 
 
 def test_three_against_three_completely_separated_gives_one_twentieth():

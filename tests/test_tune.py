@@ -2,13 +2,11 @@ import json
 import math
 import os
 import shutil
-import sys
 
 import pytest
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmark"))
-
-import tune  # noqa: E402
+from benchmark import tune
+from benchmark.tuned import tuned_flags
 
 PEAK = 0.03  # the fake training's best coefficient
 ENV = "CartPole-v1"
@@ -51,9 +49,10 @@ def fake(tmp_path):
     code = tmp_path / "code"
     code.mkdir()
     (code / "fake_train.py").write_text(FAKE)
-    (code / "benchmark").mkdir()  # a Ray task runs the shipped code's runner
-    for module in ("runner.py", "mechanism.py"):  # runner reads each run's mechanism numbers with mechanism.py
-        shutil.copy(os.path.join(os.path.dirname(tune.__file__), module), code / "benchmark")
+    # a Ray task runs the shipped code's runner, which reads each run's mechanism numbers with its mechanism.py
+    shutil.copytree(
+        os.path.dirname(tune.__file__), code / "benchmark", ignore=shutil.ignore_patterns("results", "__pycache__")
+    )
     work = tmp_path / "work"
     work.mkdir()
     return dict(code_root=str(code), work_dir=str(work), results_dir=str(tmp_path / "results"))
@@ -160,7 +159,7 @@ def test_an_interrupted_trial_runs_again_with_its_values(fake):
 
 
 def test_tuning_and_evaluation_seeds_are_disjoint():
-    from claims import BUDGETS, CLAIMS
+    from benchmark.claims import BUDGETS, CLAIMS
 
     verdict_seeds = {s for b in BUDGETS.values() for c in CLAIMS for s in b.seeds_for(c)}
     assert verdict_seeds and not verdict_seeds & set(tune.TUNE_SEEDS)
@@ -171,15 +170,15 @@ def test_tuning_and_evaluation_seeds_are_disjoint():
 
 
 def test_a_stored_choice_is_read_back_as_flags(fake):
-    assert tune.tuned_flags("Fake", ENV, "test", results_dir=fake["results_dir"]) is None
+    assert tuned_flags("Fake", ENV, "test", results_dir=fake["results_dir"]) is None
     budget = tune.TuneBudget("test", steps=400, seeds=(101,), trials=3, window=5, grid=4, poll_s=0.02)
     tune.tune(ARM, ENV, tune.TuneBudget(**{**budget.__dict__, "trials": 2}), verbose=False, **fake)
     summary = tune.tune(ARM, ENV, budget, verbose=False, **fake)
-    flags = tune.tuned_flags("Fake", ENV, "test", results_dir=fake["results_dir"])
+    flags = tuned_flags("Fake", ENV, "test", results_dir=fake["results_dir"])
     assert flags == tuple(summary["best"]["flags"])
     best = max((r for r in summary["trials"] if r["state"] == "complete"), key=lambda r: r["score"])
     assert flags == ("--coef", best["flags"][1])
-    assert tune.tuned_flags("Fake", "Acrobot-v1", "test", results_dir=fake["results_dir"]) is None
+    assert tuned_flags("Fake", "Acrobot-v1", "test", results_dir=fake["results_dir"]) is None
     # a study short of its trials gives no choice
     tune.tune(ARM, ENV, tune.TuneBudget(**{**budget.__dict__, "name": "short", "trials": 1}), verbose=False, **fake)
     path = tune.study_paths(fake["results_dir"], "short", "paper", ENV, "fake")[1]
@@ -188,14 +187,14 @@ def test_a_stored_choice_is_read_back_as_flags(fake):
     short["trials_target"], short["complete"] = 5, False
     with open(path, "w") as f:
         json.dump(short, f)
-    assert tune.tuned_flags("Fake", ENV, "short", results_dir=fake["results_dir"]) is None
+    assert tuned_flags("Fake", ENV, "short", results_dir=fake["results_dir"]) is None
 
 
 def test_every_arm_searches_its_scripts_flags_on_the_same_budget():
     import dataclasses
     import importlib
 
-    from claims import ALL_SIX
+    from benchmark.claims import ALL_SIX
 
     budgets = set()
     for label, space in tune.SPACES.items():
@@ -224,18 +223,16 @@ def test_fwvpo_continuous_defaults_let_sigma_learn_its_help_gives_hoppers_tuned_
     import dataclasses
     import re
 
-    import reproduce
-    import runner
-    from claims import BUDGETS, CLAIMS, FWVPO_UNTUNED
-
     import fwvpo_continuous
     import fwvpo_ppo
+    from benchmark import reproduce, runner
+    from benchmark.claims import BUDGETS, CLAIMS, FWVPO_UNTUNED
 
     def defaults(script, flags):
         args = dataclasses.asdict(script.Args())
         return {f: args[f[2:].replace("-", "_")] for f in flags}
 
-    chosen = {f: float(v) for f, v in _pairs(tune.tuned_flags("FWVPO", "Hopper-v4")).items()}
+    chosen = {f: float(v) for f, v in _pairs(tuned_flags("FWVPO", "Hopper-v4")).items()}
     assert set(chosen) == {p.flag for p in tune.SPACES["FWVPO"]}
     # the values at which sigma learns and the terms act on Hopper-v4 (benchmark/results/README.md)
     acting = {"--alpha-old": 1.0, "--alpha-prior": 0.01, "--alpha-marginal": 0.1, "--learning-rate-sigma": 0.01}

@@ -3,7 +3,7 @@ the episodes that end in each window of `--window` steps (the first, from 0, lef
 learning itself), and the lowest mean of `--episodes` consecutive episodes after `--after` steps,
 which shows a dip that a window's mean smooths over.
 
-    python benchmark/windows.py benchmark/results/ppo_CartPole-v1_paper1m.json \\
+    python benchmark/inspect_runs/curve_course.py benchmark/results/ppo_CartPole-v1_paper1m.json \\
         benchmark/results/fwvpo_ppo_CartPole-v1_paper1m.json
 
 `--plot PATH` also draws every seed's running mean of `--episodes` episodes, a colour per summary.
@@ -12,7 +12,7 @@ which shows a dip that a window's mean smooths over.
 import argparse
 import json
 
-from stats import lowest_run, window_means
+from benchmark.stats import lowest_run, window_means
 
 
 def windows(curve, window: int, total: int):
@@ -24,7 +24,7 @@ def windows(curve, window: int, total: int):
 def plot(summaries, episodes: int, path: str):
     """Every seed's running mean of `episodes` episodes against the step its last one ended at, one
     colour per summary, into a PNG at `path`."""
-    import plots
+    from benchmark import plots
 
     curves = {summary["script"]: [run["curve"] for run in summary["seeds"].values()] for summary in summaries}
     plots.seeds(path, None, [(f"{summaries[0]['env_id']}, every seed", curves)], episodes)

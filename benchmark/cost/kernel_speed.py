@@ -4,7 +4,7 @@ the scripts' start-up sets it, and the
 minor page faults an epoch of fwvpo_ppo.py's update on CartPole-v1 with glibc's defaults and with
 `keep_freed_memory` (each a fresh process, one iteration).
 
-    python benchmark/kernel_speed.py
+    python benchmark/cost/kernel_speed.py
 
 The figures are this machine's at the moment: compare the ratios on one line, measured together.
 """
@@ -13,13 +13,11 @@ import statistics
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import torch
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
-from fwvpo_utils import kernels  # noqa: E402
+from benchmark.runner import ROOT
+from fwvpo_utils import kernels
 
 N, B = 10, 2000  # CartPole's update: 10 weight draws of a 2,000-step rollout
 
@@ -63,12 +61,11 @@ def rows():
 
 FAULTS = """
 import os, resource, statistics, sys, tempfile, warnings
-sys.path.insert(0, {root!r})
 warnings.filterwarnings("ignore")
-os.chdir(tempfile.mkdtemp())
 import tyro
-import fwvpo_ppo
+import fwvpo_ppo  # from the working folder, the project's root
 from fwvpo_utils import kernels
+os.chdir(tempfile.mkdtemp())
 if not {keep}:
     kernels.keep_freed_memory = lambda: False  # glibc's defaults
 faults, loss = [], fwvpo_ppo.ppo_loss
@@ -86,8 +83,9 @@ print(statistics.median(b - a for a, b in zip(faults[10:], faults[11:])))
 
 def faults_per_epoch(keep: bool) -> float:
     """The median minor page faults an epoch of fwvpo_ppo.py's update on CartPole-v1 (one iteration, base paper)."""
-    code = FAULTS.format(root=str(ROOT), keep=keep)
-    return float(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()[-1])
+    code = FAULTS.format(keep=keep)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT)
+    return float(out.stdout.split()[-1])
 
 
 def main():

@@ -3,8 +3,8 @@ LipschitzCritics.set_ascent_gradients as the scripts have it, against the same r
 computed by autograd's double backward (what tests/test_fwvpo.py holds it equal to), in turn, each in
 a process of its own; the CPU seconds of each run and their ratio per round are printed.
 
-    python benchmark/critic_gradient.py --steps 10000 --rounds 3
-    python benchmark/critic_gradient.py --script fwvpo_continuous.py --env-id Hopper-v4 --steps 10240
+    python benchmark/cost/critic_gradient.py --steps 10000 --rounds 3
+    python benchmark/cost/critic_gradient.py --script fwvpo_continuous.py --env-id Hopper-v4 --steps 10240
 
 The project keeps a hand-written gradient only where it saves at least 10 % of a whole run.
 """
@@ -17,7 +17,7 @@ import subprocess
 import sys
 import tempfile
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from benchmark.runner import ROOT, load_script
 
 
 def autograd_ascent(self, x, y, eps, penalty_coef):
@@ -36,8 +36,7 @@ def autograd_ascent(self, x, y, eps, penalty_coef):
 
 def train(script: str, env_id: str, steps: int, autograd: bool):
     """One whole run in this process (the child's side)."""
-    sys.path.insert(0, ROOT)
-    module = __import__(script[:-3])
+    module = load_script(os.path.join(ROOT, script))
     if autograd:
         module.LipschitzCritics.set_ascent_gradients = autograd_ascent
     with tempfile.TemporaryDirectory() as tmp:

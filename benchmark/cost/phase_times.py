@@ -3,10 +3,10 @@ script's phases and prints each one's seconds and share of the whole run (start-
 seconds are the main thread's CPU time, so that other processes on a shared machine do not move
 them (the scripts run one torch thread; tensorboard's writer thread is left out).
 
-    python benchmark/phases.py --script fwvpo_ppo.py --env-id CartPole-v1 --steps 4000
-    python benchmark/phases.py --script fwvpo_continuous.py --env-id Hopper-v4 --steps 4096
-    python benchmark/phases.py --script fbnn_kl_ppo.py --env-id CartPole-v1 --steps 4000
-    python benchmark/phases.py --script ppo.py --env-id Hopper-v4 --steps 8192 -- --base cleanrl
+    python benchmark/cost/phase_times.py --script fwvpo_ppo.py --env-id CartPole-v1 --steps 4000
+    python benchmark/cost/phase_times.py --script fwvpo_continuous.py --env-id Hopper-v4 --steps 4096
+    python benchmark/cost/phase_times.py --script fbnn_kl_ppo.py --env-id CartPole-v1 --steps 4000
+    python benchmark/cost/phase_times.py --script ppo.py --env-id Hopper-v4 --steps 8192 -- --base cleanrl
 
 Phases nest: an indented phase runs inside the one above it, so its share is part of that one's.
 `env` is every step of a vector env (its wrappers included); `observations` the running
@@ -26,10 +26,8 @@ import warnings
 
 import torch
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from runner import load_script, split_at_dashes  # noqa: E402
+from benchmark.runner import ROOT, load_script, split_at_dashes
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # Each script's phases in the order main() reaches them, (depth, name): a module-level function of
 # the script, or `acting` and `backward`.
 FWVPO = [

@@ -1,7 +1,7 @@
 """Bit for bit: does this checkout compute exactly what another checkout computes, on this machine?
 
-    python benchmark/same_numbers.py --before ../before            # every script x env x base of the test
-    python benchmark/same_numbers.py --before ../before --cases ppo fwvpo_ppo
+    python benchmark/cost/same_numbers.py --before ../before            # every script x env x base of the test
+    python benchmark/cost/same_numbers.py --before ../before --cases ppo fwvpo_ppo
 
 Each case of tests/test_same_numbers.py (a few tiny iterations of one script on one env under one base,
 with the flags that test gives) is trained once with each checkout's scripts, in a process of its own,
@@ -19,39 +19,41 @@ import hashlib
 import io
 import json
 import os
+import runpy
 import subprocess
 import sys
 import tempfile
 from contextlib import chdir, redirect_stdout
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from benchmark.runner import ROOT, load_script
+from benchmark.scalars import read_scalars
+
 # Scalars that measure the machine, not the algorithm.
 CLOCK_TAGS = ("charts/SPS",)
 
 
+def case_settings() -> dict:
+    """The cases and flags of this checkout's tests/test_same_numbers.py, the same for both sides: the
+    test's file run for its values (the test owns them; no module of the package imports a test)."""
+    return runpy.run_path(os.path.join(ROOT, "tests", "test_same_numbers.py"))
+
+
 def fingerprint(root: str, case: str) -> dict:
     """Hashes of one case's final weights and logged scalars, trained with the scripts of `root`."""
-    sys.path.insert(0, os.path.join(ROOT, "tests"))
-    import test_same_numbers as t  # the flags of this checkout's test, the same for both sides
     import torch
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    sys.path.insert(0, root)
+    t = case_settings()
     script, env_id, base = case.split()
-    module = __import__(script)
-    own = {"ppo": {}, "bnn_kl_ppo": t.BNN_TINY, "fbnn_kl_ppo": t.FBNN_TINY}.get(script, t.FWVPO_TINY)
-    flags = dict(t.TINY, **own, **(t.CLEANRL_TINY if base == "cleanrl" else {}))
+    module = load_script(os.path.join(root, f"{script}.py"))
+    own = {"ppo": {}, "bnn_kl_ppo": t["BNN_TINY"], "fbnn_kl_ppo": t["FBNN_TINY"]}.get(script, t["FWVPO_TINY"])
+    flags = dict(t["TINY"], **own, **(t["CLEANRL_TINY"] if base == "cleanrl" else {}))
     with tempfile.TemporaryDirectory() as tmp, chdir(tmp), redirect_stdout(io.StringIO()):
         module.main(module.Args(env_id=env_id, base=base, exp_name="same", **flags))
         (model,) = glob.glob(f"runs/*/{script}.model")
         run_dir = os.path.dirname(model)
         saved = torch.load(model, weights_only=True)
         weights = saved["model"]
-        acc = EventAccumulator(run_dir, size_guidance={"scalars": 0})
-        acc.Reload()
-        scalars = {
-            tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"] if tag not in CLOCK_TAGS
-        }
+        scalars = {tag: pairs for tag, pairs in read_scalars(run_dir).items() if tag not in CLOCK_TAGS}
         files = sorted(os.path.relpath(p, run_dir) for p in glob.glob(os.path.join(run_dir, "**"), recursive=True))
         # what a run writes as JSON (its args, its evaluation), read back: the same values, in any key order
         written = {name: json.load(open(os.path.join(run_dir, name))) for name in files if name.endswith(".json")}
@@ -84,10 +86,7 @@ def main():
         return
     if opts.before is None or not os.path.isdir(opts.before):
         raise SystemExit("error: give --before DIR, a checkout of the code to compare with")
-    sys.path.insert(0, os.path.join(ROOT, "tests"))
-    import test_same_numbers as t
-
-    cases = [f"{s} {e} {b}" for s, e, b in t.CASES if opts.cases is None or s in opts.cases]
+    cases = [f"{s} {e} {b}" for s, e, b in case_settings()["CASES"] if opts.cases is None or s in opts.cases]
     differing = []
     for case in cases:
         before, after = run_case(os.path.abspath(opts.before), case), run_case(ROOT, case)

@@ -5,9 +5,9 @@ machine's measured speed. The products and their shapes are those the update ran
 profiler, one iteration); each is then replayed alone on fresh tensors of its shapes, so the
 figure is what this CPU needs for the update's floating-point work, with nothing around it.
 
-    python benchmark/arithmetic.py --script bnn_kl_ppo.py --env-id CartPole-v1
-    python benchmark/arithmetic.py --script ppo.py --env-id Hopper-v4 -- --base cleanrl
-    python benchmark/arithmetic.py --script bnn_kl_ppo.py --env-id CartPole-v1 --compile
+    python benchmark/cost/update_arithmetic.py --script bnn_kl_ppo.py --env-id CartPole-v1
+    python benchmark/cost/update_arithmetic.py --script ppo.py --env-id Hopper-v4 -- --base cleanrl
+    python benchmark/cost/update_arithmetic.py --script bnn_kl_ppo.py --env-id CartPole-v1 --compile
 
 `--compile` runs the script's loss (`ppo_loss`) under `torch.compile`, from a cold compile cache, and
 reports the wall time its first call and first backward pass take over the others' median (the
@@ -27,10 +27,8 @@ import warnings
 
 import torch
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from runner import load_script, split_at_dashes  # noqa: E402
+from benchmark.runner import ROOT, load_script, split_at_dashes
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 MATMULS = ("aten::mm", "aten::bmm", "aten::addmm", "aten::baddbmm")
 # The update's phases, module-level functions of the scripts (those a script has), and torch's own.
 UPDATE = ("mixture_log_prob", "ppo_loss", "functional_regulariser")
@@ -80,7 +78,7 @@ def main():
     args = module.resolve_args(tyro.cli(module.Args, args=flags))
     batch = args.num_steps * args.num_envs
 
-    # 1. The update's time: its phases timed as benchmark/phases.py times them.
+    # 1. The update's time: its phases timed as benchmark/cost/phase_times.py times them.
     durations, walls = collections.defaultdict(list), collections.defaultdict(list)
     running = 0
 

@@ -4,8 +4,8 @@ times in alternating order, and each is timed in the main thread's CPU seconds, 
 processes on a shared machine move neither. Prints the medians, their ratio and each round's ratio.
 
     git worktree add ../before HEAD~1
-    python benchmark/revisions.py --before ../before --script ppo.py --env-id Hopper-v4 --steps 10240
-    python benchmark/revisions.py --before ../before --script ppo.py --env-id Hopper-v4 --steps 8192 -- --base cleanrl
+    python benchmark/cost/before_after.py --before ../before --script ppo.py --env-id Hopper-v4 --steps 10240
+    python benchmark/cost/before_after.py --before ../before --script ppo.py --env-id Hopper-v4 --steps 8192 -- --base cleanrl
 
 A change for speed must leave the numbers as they were: tests/test_same_numbers.py checks that.
 Training flags for both go after `--`.
@@ -23,10 +23,7 @@ import warnings
 
 import torch
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from runner import load_script, split_at_dashes  # noqa: E402
-
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from benchmark.runner import ROOT, load_script, split_at_dashes
 
 
 def main():

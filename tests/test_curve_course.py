@@ -1,11 +1,7 @@
-"""A long run's course (benchmark/stats.py, and benchmark/windows.py's windows) on a curve whose answer is known by hand."""
+"""A long run's course (benchmark/stats.py, and benchmark/inspect_runs/curve_course.py's windows) on a curve whose answer is known by hand."""
 
-import os
-import sys
-
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmark"))
-import stats  # noqa: E402
-import windows  # noqa: E402
+from benchmark import stats
+from benchmark.inspect_runs import curve_course
 
 # (step at which an episode ended, its return)
 CURVE = [(50, 10.0), (150, 20.0), (160, 40.0), (250, 30.0), (420, 5.0)]
@@ -13,7 +9,7 @@ CURVE = [(50, 10.0), (150, 20.0), (160, 40.0), (250, 30.0), (420, 5.0)]
 
 def test_window_means_leave_out_the_first_window_and_mark_an_empty_one():
     # [100, 200): 20 and 40; [200, 300): 30; [300, 400): none; [400, 500): 5
-    assert windows.windows(CURVE, 100, 500) == [30.0, 30.0, None, 5.0]
+    assert curve_course.windows(CURVE, 100, 500) == [30.0, 30.0, None, 5.0]
 
 
 def test_lowest_running_mean_counts_only_the_means_ending_after_the_step():

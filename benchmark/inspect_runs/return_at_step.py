@@ -1,14 +1,15 @@
 """Mean return of the last 20 training episodes up to a given step, for each run matching a pattern,
 and mean ± sample std over the runs: compares runs at equal steps, including runs stopped early.
 
-    python benchmark/at_step.py --step 100000 'runs/CartPole-v1__learn_ppo_noise_*' 'runs/CartPole-v1__learn_fwvpo_ppo_noise_*'
+    python benchmark/inspect_runs/return_at_step.py --step 100000 'runs/CartPole-v1__learn_ppo_noise_*' 'runs/CartPole-v1__learn_fwvpo_ppo_noise_*'
 """
 
 import argparse
 import glob
 
 import numpy as np
-from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+from benchmark.scalars import read_scalars
 
 
 def main():
@@ -25,11 +26,9 @@ def main():
             raise SystemExit(f"error: no run folder matches {pattern}")
         lasts = []
         for run in runs:
-            acc = EventAccumulator(run, size_guidance={"scalars": 0})
-            acc.Reload()
-            events = acc.Scalars("charts/episodic_return")
-            returns = [e.value for e in events if e.step <= opts.step][-opts.last :]
-            reached = acc.Scalars("charts/SPS")[-1].step  # logged once an iteration
+            scalars = read_scalars(run)
+            returns = [v for s, v in scalars["charts/episodic_return"] if s <= opts.step][-opts.last :]
+            reached = scalars["charts/SPS"][-1][0]  # logged once an iteration
             if reached < opts.step:
                 raise SystemExit(f"error: {run} ends at step {reached}, before {opts.step}")
             lasts.append(np.mean(returns))

@@ -2,8 +2,8 @@
 function spread at the start, middle and end of each run, and the return, mean and sample std over
 the seeds of a `benchmark/learning.py` result file.
 
-    python benchmark/posterior.py benchmark/results/bnn_kl_ppo_CartPole-v1_post100k_kl.json
-    python benchmark/posterior.py benchmark/results/*_post100k*.json --markdown
+    python benchmark/inspect_runs/posterior.py benchmark/results/bnn_kl_ppo_CartPole-v1_post100k_kl.json
+    python benchmark/inspect_runs/posterior.py benchmark/results/*_post100k*.json --markdown
 
 The return is the mean of the last 20 training episodes before each of the three points; each
 term's actor gradient norm (`grad_norm/*`) is averaged over the run's second half.
@@ -14,30 +14,30 @@ import json
 import os
 
 import numpy as np
-from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from benchmark.runner import ROOT
+from benchmark.scalars import read_scalars
+
 TAGS = {"sigma": "charts/mean_weight_sigma", "log_sigma_std": "charts/log_sigma_std", "spread": "charts/function_spread"}
 
 
 def run_figures(run_dir: str, root: str) -> dict:
     """Each tag at the first, middle and last update, and the return before each of those steps."""
-    acc = EventAccumulator(os.path.join(root, run_dir), size_guidance={"scalars": 0})
-    acc.Reload()
-    tags = acc.Tags()["scalars"]
-    episodes = [(e.step, e.value) for e in acc.Scalars("charts/episodic_return")]
-    updates = [e.step for e in acc.Scalars("losses/policy_loss")]
+    scalars = read_scalars(os.path.join(root, run_dir))
+    tags = list(scalars)
+    episodes = scalars["charts/episodic_return"]
+    updates = [s for s, _ in scalars["losses/policy_loss"]]
     points = [updates[0], updates[len(updates) // 2], updates[-1]]
     figures = {"step": points}
     for name, tag in TAGS.items():
         if tag in tags:
-            by_step = {e.step: e.value for e in acc.Scalars(tag)}
+            by_step = dict(scalars[tag])
             figures[name] = [by_step[p] for p in points]
     figures["return"] = [float(np.mean([r for s, r in episodes if s <= p][-20:] or [np.nan])) for p in points]
-    figures["max_spread"] = max(e.value for e in acc.Scalars(TAGS["spread"])) if TAGS["spread"] in tags else None
+    figures["max_spread"] = max(v for _, v in scalars[TAGS["spread"]]) if TAGS["spread"] in tags else None
     # each term's pull on the actor over the run's second half: whether it acts, and how hard
     figures["grad_norms"] = {
-        t.split("/")[1]: float(np.mean([e.value for e in acc.Scalars(t)][len(acc.Scalars(t)) // 2 :]))
+        t.split("/")[1]: float(np.mean([v for _, v in scalars[t]][len(scalars[t]) // 2 :]))
         for t in tags
         if t.startswith("grad_norm/")
     }

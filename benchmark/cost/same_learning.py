@@ -6,7 +6,7 @@ two, as distributions over seeds: P(after > before) with its 95 % stratified boo
 (rliable's) and the exact permutation test's two one-sided p's. Seeds are not paired: a change that
 moves floats within rounding makes another run of the same seed.
 
-    python benchmark/same_learning.py benchmark/results/fwvpo_ppo_CartPole-v1_speed_before.json \\
+    python benchmark/cost/same_learning.py benchmark/results/fwvpo_ppo_CartPole-v1_speed_before.json \\
         benchmark/results/fwvpo_ppo_CartPole-v1_speed_after.json
 
 The learning is the same when both intervals contain 0.5; the command exits 1 when one does not, or
@@ -15,13 +15,11 @@ when the two summaries are not of the same experiment.
 
 import argparse
 import json
-import os
 import sys
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import stats  # noqa: E402
+from benchmark import stats
 
 GRID_POINTS = 50
 WINDOW = 20

@@ -1,8 +1,8 @@
 """Cost of a training script: its SPS and peak memory over a fixed number of steps, against the SPS
 of random-action stepping through the same env wrappers, measured in the same run.
 
-    python benchmark/benchmark.py --env-id Hopper-v4 --steps 20480
-    python benchmark/benchmark.py --env-id CartPole-v1 --scripts ppo.py fwvpo_ppo.py
+    python benchmark/cost/throughput.py --env-id Hopper-v4 --steps 20480
+    python benchmark/cost/throughput.py --env-id CartPole-v1 --scripts ppo.py fwvpo_ppo.py
 
 Each script trains in its own process (one torch thread, as the scripts default to), one after the
 other, `--repeats` rounds in turn, so that a change in the machine's load falls on every script alike;
@@ -15,7 +15,7 @@ Extra training flags for every script go after `--`: `... --scripts ppo.py -- --
 file kept in a folder of its own (`{env_id}`, `{steps}` and `{seed}` are filled in; it runs in a
 scratch folder with the torch threads it chooses):
 
-    python benchmark/benchmark.py --env-id Hopper-v4 --repeats 3 --scripts ppo.py \
+    python benchmark/cost/throughput.py --env-id Hopper-v4 --repeats 3 --scripts ppo.py \
         --external "cleanrl=python ../cleanrl/ppo_continuous_action.py --env-id {env_id} --total-timesteps {steps} --seed {seed} --no-cuda" \
         -- --base cleanrl
 
@@ -24,7 +24,7 @@ A script may carry flags of its own, e.g. the speed-up of several envs: `--scrip
 Every row gives the SPS over the whole process (start-up included, `wall`) and per CPU-second
 (`cpu`: user and system time of the process, so that a program using two threads is not credited
 for it), the scripts' own `charts/SPS` (start-up excluded), and the peak memory. `--phases` then
-prints where each script's time goes (benchmark/phases.py).
+prints where each script's time goes (benchmark/cost/phase_times.py).
 """
 
 import argparse
@@ -38,10 +38,8 @@ import tempfile
 import time
 import warnings
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from runner import load_script, split_at_dashes  # noqa: E402
-
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from benchmark.runner import ROOT, load_script, split_at_dashes
+from benchmark.scalars import read_scalars
 
 
 def random_action_sps(script_path, env_id, steps, seed, extra):
@@ -64,11 +62,7 @@ def random_action_sps(script_path, env_id, steps, seed, extra):
 
 
 def last_scalar(run_dir, tag):
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
-    acc = EventAccumulator(run_dir, size_guidance={"scalars": 0})
-    acc.Reload()
-    return acc.Scalars(tag)[-1].value
+    return read_scalars(run_dir)[tag][-1][1]
 
 
 def _measure(cmd, cwd, env):
@@ -138,7 +132,9 @@ def main():
         metavar="NAME=COMMAND",
         help="a program from outside the project, in the rounds with the scripts; {env_id}, {steps}, {seed} filled in",
     )
-    parser.add_argument("--phases", action="store_true", help="then where each script's time goes (benchmark/phases.py)")
+    parser.add_argument(
+        "--phases", action="store_true", help="then where each script's time goes (benchmark/cost/phase_times.py)"
+    )
     opts = parser.parse_args(argv)
     externals = {}
     for e in opts.external:
