@@ -17,7 +17,7 @@ import contextlib
 import copy
 import math
 from dataclasses import asdict, dataclass
-from typing import Annotated, Literal, Optional
+from typing import Literal, Optional
 
 import gymnasium as gym
 import numpy as np
@@ -29,31 +29,32 @@ from torch.distributions.categorical import Categorical
 from torch.distributions.normal import Normal
 
 from fwvpo_utils import flags, kernels
+from fwvpo_utils.diagnostics import actor_grad_norms, posterior_diagnostics
 from fwvpo_utils.envs import FiniteObservations, GaussianObsNoise, ObsNormalizer, make_base_env
 from fwvpo_utils.fastpath import draw_normal, linear_layers, mlp_forward
-from fwvpo_utils.flags import FROM_BASE, ContinuousActionArgs, PPOArgs, obs_noise_variances
-from fwvpo_utils.runs import RunArgs, check_stop, cli, episode_returns, start_run
+from fwvpo_utils.flags import obs_noise_variances
+from fwvpo_utils.runs import RunArgs, cli, episode_returns, start_run
 
 SCRIPT = "bnn_kl_ppo"
 
 
 @dataclass
-class Args(PPOArgs, ContinuousActionArgs, RunArgs):
+class Args(RunArgs):
     # Environment and budget
     env_id: str = "CartPole-v1"
     """the id of the environment"""
-    total_timesteps: Annotated[Optional[int], FROM_BASE] = None
-    """total timesteps of training (family default: 500k classic control, 1M MuJoCo)"""
+    total_timesteps: int = 500_000
+    """total timesteps of training"""
     num_envs: int = 1
     """the number of parallel environments"""
     paper_obs_noise: bool = False
     """if toggled, add the paper's Gaussian observation noise for this env (appendix G.2)"""
     obs_noise_var: Optional[tuple[float, ...]] = None
-    """explicit per-dimension variances of Gaussian observation noise (one value applies to all)"""
+    """explicit per-dimension variances of Gaussian observation noise (one value applies to all; None: no noise unless --paper-obs-noise)"""
 
     # Bayesian actor
-    bnn_layers: Annotated[Optional[int], FROM_BASE] = None
-    """how many of the actor's last linear layers are Bayesian, 1 to 3 (family default: 3 classic control, 2 MuJoCo)"""
+    bnn_layers: int = 3
+    """how many of the actor's last linear layers are Bayesian, 1 to 3 (three: the paper's appendix H; MUJOCO's two: G.1)"""
     num_function_samples: int = 10
     """weight draws per minibatch for the surrogate and for log pi_old"""
     sigma_init: float = 0.5
@@ -67,16 +68,95 @@ class Args(PPOArgs, ContinuousActionArgs, RunArgs):
     prior_sigma: float = 1.0
     """scale of the weight prior, per layer by fan-in: N(0, prior_sigma^2 / fan-in) for a layer's weights and biases"""
     div_coef: Optional[float] = None
-    """coefficient of the divergence, in evidence-lower-bound units (summed over weights, divided by the update's transitions; default: 0.1 for kl, 1 for w2)"""
+    """coefficient of the divergence, in evidence-lower-bound units (summed over weights, divided by the update's transitions; None: 0.1 for kl, 1 for w2)"""
 
-    # PPO: its flags are fwvpo_utils.flags.PPOArgs' (--base, --num-steps, --clip-coef, ...), each
-    # whose default is None set by --base and the env's family
+    # PPO: the paper's base, Barhate's PPO-PyTorch (appendix G.1) with the paper's Table 2; what --base cleanrl
+    # changes is CLEANRL, what a MuJoCo env changes MUJOCO (below Args)
+    base: Literal["paper", "cleanrl"] = "paper"
+    """the PPO base: `paper` is Barhate's PPO-PyTorch as the paper used it (appendix G.1), `cleanrl` is CleanRL's PPO (PRESETS)"""
+    num_steps: int = 2000
+    """steps per env per rollout"""
+    learning_rate_actor: float = 3e-4
+    """the actor's learning rate"""
+    learning_rate_critic: float = 1e-3
+    """the critic's learning rate"""
+    anneal_lr: bool = False
+    """anneal both learning rates linearly to zero"""
+    adam_eps: float = 1e-8
+    """Adam's epsilon"""
+    gamma: float = 0.99
+    """the discount factor"""
+    advantage: Literal["mc", "gae"] = "mc"
+    """`mc`: the Monte-Carlo return less the critic's current value, at every epoch (Barhate); `gae`: generalised advantage estimation"""
+    gae_lambda: float = 0.95
+    """the lambda of generalised advantage estimation (with --advantage gae)"""
+    norm_returns: bool = True
+    """normalise the Monte-Carlo returns by the batch's mean and std (needs --advantage mc)"""
+    bootstrap_truncation: bool = False
+    """bootstrap a time-limit truncation with the value of its final observation; off: it ends the episode like a termination"""
+    num_minibatches: int = 1
+    """minibatches per epoch (1: the full batch)"""
+    update_epochs: int = 80
+    """epochs per update"""
+    norm_adv: bool = False
+    """normalise advantages per minibatch"""
+    clip_coef: float = 0.2
+    """the surrogate clipping coefficient"""
+    clip_vloss: bool = False
+    """clip the value loss as the surrogate is clipped"""
+    ent_coef: float = 0.01
+    """the entropy coefficient"""
+    vf_coef: float = 1.0
+    """the coefficient of the value loss 0.5 * MSE"""
+    max_grad_norm: float = 0.0
+    """the maximum norm for gradient clipping (0: none)"""
+    target_kl: Optional[float] = None
+    """stop an update's epochs early once the approximate KL exceeds this (None: never)"""
+    orthogonal_init: bool = False
+    """orthogonal layer initialisation; off: PyTorch's default"""
+    norm_obs: bool = False
+    """normalise observations with running statistics"""
+    norm_reward: bool = False
+    """scale rewards by a running std of the discounted return and clip them to [-10, 10]"""
+    clip_action: bool = False
+    """continuous actions: clip actions to the action space before the env sees them"""
+    tanh_mean: bool = True
+    """continuous actions: squash the action mean with tanh"""
+    fixed_action_std: bool = True
+    """continuous actions: a fixed action std, 0.6 lowered by 0.05 every 250k steps to 0.1 (Barhate); off: a learned state-independent log-std"""
 
     # Run: the rest of the run's flags (evaluation, logging, checkpoints, models) are RunArgs'
     exp_name: str = SCRIPT
     """the name of this experiment, part of the run folder's name"""
     seed: int = 1
     """seed of the experiment"""
+
+
+# What a MuJoCo env (continuous actions) changes: the paper's Table 3, and CleanRL's MuJoCo total (the paper gives none).
+MUJOCO = dict(total_timesteps=1_000_000, num_steps=10240, learning_rate_critic=3e-4, update_epochs=10, bnn_layers=2)
+
+# What --base cleanrl changes: CleanRL's ppo.py on classic control.
+# fmt: off
+CLEANRL = dict(
+    anneal_lr=True, adam_eps=1e-5, advantage="gae", norm_returns=False, bootstrap_truncation=True, num_minibatches=4,
+    norm_adv=True, clip_vloss=True, vf_coef=0.5, max_grad_norm=0.5, orthogonal_init=True,
+)
+# fmt: on
+
+# What CleanRL's ppo_continuous_action.py changes beyond CLEANRL on MuJoCo.
+# fmt: off
+CLEANRL_MUJOCO = dict(
+    num_steps=2048, num_minibatches=32, ent_coef=0.0, norm_obs=True, norm_reward=True, clip_action=True, tanh_mean=False,
+    fixed_action_std=False,
+)
+# fmt: on
+
+# The values --base and the env's family change from Args' own, which are the paper's base on classic control.
+PRESETS = {
+    ("paper", "mujoco"): MUJOCO,
+    ("cleanrl", "classic"): CLEANRL,
+    ("cleanrl", "mujoco"): {**MUJOCO, **CLEANRL, **CLEANRL_MUJOCO},
+}
 
 
 # Environments -------------------------------------------------------------------------------------
@@ -349,6 +429,18 @@ def compute_gae(rewards, values, terminations, truncations, final_values, next_v
     return advantages, advantages + values
 
 
+def advantages_and_returns(agent, args, rewards, terminations, truncations, values, final_values, next_obs_raw):
+    """A rollout's advantages and returns: generalised advantage estimation's (--advantage gae), or Barhate's
+    Monte-Carlo returns, against which ppo_loss takes the advantage anew at every epoch (--advantage mc)."""
+    with torch.no_grad():
+        term, trunc = (torch.tensor(x, device=values.device) for x in (terminations, truncations))
+        if args.advantage == "gae":
+            next_value = agent.get_value(agent.obs_normalizer(next_obs_raw)).reshape(1, -1)
+            return compute_gae(rewards, values, term, trunc, final_values, next_value, args.gamma, args.gae_lambda)
+        returns = compute_mc_returns(rewards, term, trunc, final_values, args.gamma, args.norm_returns)
+        return returns - values, returns
+
+
 def mixture_log_prob(agent, obs, actions, num_draws):
     """log pi(a|s) = log E_q[varpi(a|s; theta)] (paper eq. 16), a log-mean-exp over `num_draws` draws."""
     logp, _ = agent.draw_log_probs(obs, actions, num_draws)
@@ -432,81 +524,16 @@ def ppo_loss(agent, obs, actions, logprobs, advantages, returns, values, args, o
     return loss, terms, dict(old_approx_kl=old_approx_kl, approx_kl=approx_kl, clipfrac=clipfrac, parts=parts)
 
 
-def function_spread(agent, obs, num_draws: int) -> float:
-    """What the BNN is uncertain about: the std across function draws of the logits or action means,
-    averaged over states and outputs."""
-    return agent.actor(obs, num_draws).std(0).mean().item()
-
-
-def mean_weight_sigma(actor: BNNActor) -> float:
-    """The mean sigma over all Bayesian weights and biases."""
-    return torch.cat([sigma.flatten() for layer in actor.bayesian_layers() for _, sigma in layer.mu_sigma()]).mean().item()
-
-
-def log_sigma_std(actor: BNNActor) -> float:
-    """How far the posterior has learned which weights matter: the std of log sigma across the weights
-    and biases of each Bayesian layer about that layer's mean, pooled over layers. Zero at the start
-    (every sigma of a layer starts equal), growing as the sigmas of a layer come to differ."""
-    centred = []
-    for layer in actor.bayesian_layers():
-        log_sigma = torch.cat([sigma.flatten() for _, sigma in layer.mu_sigma()]).log()
-        centred.append(log_sigma - log_sigma.mean())
-    return torch.cat(centred).square().mean().sqrt().item()
-
-
-def sigma_change(actor: BNNActor) -> tuple:
-    """How far the posterior's sigma has moved from its initial value: per Bayesian layer, the mean of
-    |sigma / sigma_0 - 1| over its weights and biases; returns the mean and the std of that over the
-    layers. Exactly 0 while sigma is frozen (--learning-rate-sigma 0): sigma_0 is computed as the layer's
-    sigma was, by the same op on a tensor of the same shape."""
-    changes = []
-    for layer in actor.bayesian_layers():
-        rhos = (layer.weight_rho, layer.bias_rho)
-        ratios = [F.softplus(rho) / F.softplus(torch.full_like(rho, layer.rho_init)) - 1 for rho in rhos]
-        changes.append(torch.cat([r.flatten() for r in ratios]).abs().mean())
-    changes = torch.stack(changes)
-    return changes.mean().item(), changes.std(correction=0).item()
-
-
-def actor_grad_norms(agent, parts: dict) -> dict:
-    """For each named part of the loss (the surrogate, each coefficient-weighted regulariser), the norm
-    of its gradient on all the actor's parameters, `grad_norm/<part>`, and on the rhos alone,
-    `grad_norm_sigma/<part>`: whether, and how hard, each term acts on q. `grad_share/<part>` is a
-    regulariser's norm over the surrogate's: below a few per cent the term hardly moves q."""
-    params, sigmas = agent.actor_parameters(), {id(p) for p in agent.actor.sigma_parameters()}
-    norms = {}
-    for name, part in parts.items():
-        if not part.requires_grad:
-            norms[f"grad_norm/{name}"] = norms[f"grad_norm_sigma/{name}"] = 0.0
-            continue
-        grads = torch.autograd.grad(part, params, retain_graph=True, allow_unused=True)
-        squares = [(g.square().sum().item(), id(p) in sigmas) for p, g in zip(params, grads) if g is not None]
-        norms[f"grad_norm/{name}"] = math.sqrt(sum(s for s, _ in squares))
-        norms[f"grad_norm_sigma/{name}"] = math.sqrt(sum(s for s, is_sigma in squares if is_sigma))
-    surrogate = norms["grad_norm/surrogate"]
-    for name in parts:
-        if name != "surrogate":
-            term = norms[f"grad_norm/{name}"]
-            norms[f"grad_share/{name}"] = 0.0 if term == 0 else term / surrogate if surrogate > 0 else math.inf
-    return norms
-
-
 # Flags, models, evaluation ------------------------------------------------------------------------
 def model_head(a: dict) -> dict:
     """The Agent's base-dependent construction arguments from a model's (or this run's) args."""
     return {name: bool(a[name]) for name in ("orthogonal_init", "tanh_mean", "fixed_action_std")}
 
 
-# Bayesian layers of the actor by env family, as the paper gives them (appendices H and G.1).
-BNN_LAYERS = {"classic": 3, "mujoco": 2}
-
-
 def resolve_args(args: Args) -> Args:
-    """Every `None` default filled from the base and the env's family and every shared flag checked
+    """PRESETS' values for --base and the env's family where no flag gives one, every shared flag checked
     (fwvpo_utils.flags), then this script's own flags."""
-    args = flags.resolve_args(args, SCRIPT)
-    if args.bnn_layers is None:
-        args.bnn_layers = BNN_LAYERS[args.family]
+    args = flags.resolve_args(args, SCRIPT, PRESETS)
     if not 1 <= args.bnn_layers <= 3:
         raise SystemExit(f"error: --bnn-layers must be 1, 2 or 3, got {args.bnn_layers}")
     positive = "positive and finite"
@@ -523,6 +550,21 @@ def resolve_args(args: Args) -> Args:
 def make_agent(obs_dim: int, action_space, a: dict) -> Agent:
     """The agent a run's (or a model file's) flags make."""
     return Agent(obs_dim, action_space, a["norm_obs"], a["bnn_layers"], a["sigma_init"], **model_head(a))
+
+
+def make_optimizer(agent: Agent, args: Args) -> optim.Adam:
+    """Adam over the actor's means and the critic, and every rho in a group of its own, with its own learning
+    rate and an eps far below its gradients."""
+    sigma_ids = {id(p) for p in agent.actor.sigma_parameters()}
+    return optim.Adam(
+        [
+            dict(params=[p for p in agent.actor_parameters() if id(p) not in sigma_ids], lr=args.learning_rate_actor),
+            dict(params=agent.critic_parameters(), lr=args.learning_rate_critic),
+            dict(params=agent.actor.sigma_parameters(), lr=args.learning_rate_sigma, eps=1e-8),
+        ],
+        eps=args.adam_eps,
+        fused=True,
+    )
 
 
 def evaluate(agent: Agent, args: Args, episodes: int, device, variant: Optional[dict] = None, seed: int = 0):
@@ -544,17 +586,7 @@ def main(args: Args):
     envs = make_vec_env(args, run.name, args.seed, args.num_envs)
     obs_dim = envs.single_observation_space.shape[0]
     agent = make_agent(obs_dim, envs.single_action_space, asdict(args)).to(device)
-    # Every rho in a group of its own, with its own learning rate and an eps far below its gradients.
-    sigma_ids = {id(p) for p in agent.actor.sigma_parameters()}
-    optimizer = optim.Adam(
-        [
-            dict(params=[p for p in agent.actor_parameters() if id(p) not in sigma_ids], lr=args.learning_rate_actor),
-            dict(params=agent.critic_parameters(), lr=args.learning_rate_critic),
-            dict(params=agent.actor.sigma_parameters(), lr=args.learning_rate_sigma, eps=1e-8),
-        ],
-        eps=args.adam_eps,
-        fused=True,
-    )
+    optimizer = make_optimizer(agent, args)
     base_lrs = [args.learning_rate_actor, args.learning_rate_critic]
 
     loss_args = flags.only(args, LOSS_FLAGS)
@@ -573,11 +605,9 @@ def main(args: Args):
 
     # What a checkpoint holds of the run, by key; --resume puts it back.
     state = dict(agent=agent, optimizer=optimizer)
-    next_obs_raw, _ = envs.reset(seed=args.seed)
-    next_obs_raw = torch.tensor(next_obs_raw, device=device)
+    next_obs_raw = torch.tensor(envs.reset(seed=args.seed)[0], device=device)
     global_step, first_iteration, next_obs_raw = run.begin(state, envs, next_obs_raw)
-    writer = run.writer
-    try:
+    with run.stopping(agent, envs):
         for iteration in range(first_iteration, num_iterations + 1):
             if args.anneal_lr:
                 frac = 1.0 - (iteration - 1.0) / num_iterations
@@ -590,7 +620,7 @@ def main(args: Args):
             final_values.zero_()  # only a truncated step sets its own below
             acting = agent.acting_weights()  # the weights stay as they are until the update
             for step in range(T):
-                check_stop()
+                run.check_stop(global_step)
                 global_step += E
                 agent.obs_normalizer.update(next_obs_raw)
                 next_obs = agent.obs_normalizer(next_obs_raw)
@@ -610,33 +640,23 @@ def main(args: Args):
                     run.log_episodes(infos["final_info"], global_step)
                 next_obs_raw = torch.from_numpy(next_obs_np.astype(np.float32)).to(device)
 
-            with torch.no_grad():
-                r, term, trunc = (torch.tensor(x, device=device) for x in (rewards, terminations, truncations))
-                if args.advantage == "gae":
-                    next_value = agent.get_value(agent.obs_normalizer(next_obs_raw)).reshape(1, -1)
-                    advantages, returns = compute_gae(
-                        r, values, term, trunc, final_values, next_value, args.gamma, args.gae_lambda
-                    )
-                else:  # ppo_loss takes the advantage against the critic's current value at every epoch
-                    returns = compute_mc_returns(r, term, trunc, final_values, args.gamma, args.norm_returns)
-                    advantages = returns - values
+            r = torch.tensor(rewards, device=device)
             run.check_rewards(r, global_step)
+            advantages, returns = advantages_and_returns(
+                agent, args, r, terminations, truncations, values, final_values, next_obs_raw
+            )
 
             # Update
-            b_obs = obs.reshape((-1, obs_dim))
-            b_actions = actions.reshape((-1,) + envs.single_action_space.shape)
+            b_obs, b_actions = obs.reshape((-1, obs_dim)), actions.reshape((-1,) + envs.single_action_space.shape)
             with torch.no_grad():  # q_old: the variational parameters as the update begins
                 b_logprobs = mixture_log_prob(agent, b_obs, b_actions, args.num_function_samples)
             old_agent = copy.deepcopy(agent) if args.ratio == "paired" else None
-            b_advantages = advantages.reshape(-1)
-            b_returns = returns.reshape(-1)
-            b_values = values.reshape(-1)
+            b_advantages, b_returns, b_values = advantages.reshape(-1), returns.reshape(-1), values.reshape(-1)
             b_inds = np.arange(batch_size)
             clipfracs = []
             for epoch in range(args.update_epochs):
                 np.random.shuffle(b_inds)
                 for start in range(0, batch_size, minibatch_size):
-                    check_stop()
                     mb = b_inds[start : start + minibatch_size]
                     minibatch = [x[mb] for x in (b_obs, b_actions, b_logprobs, b_advantages, b_returns, b_values)]
                     loss, terms, stats = ppo_loss(agent, *minibatch, loss_args, old_agent)
@@ -655,36 +675,11 @@ def main(args: Args):
                 if args.target_kl is not None and stats["approx_kl"] > args.target_kl:
                     break
 
-            y_pred, y_true = b_values.cpu().numpy(), b_returns.cpu().numpy()
-            var_y = np.var(y_true)
-            explained_var = np.nan if var_y == 0 else 1 - np.var(y_true - y_pred) / var_y
-
-            writer.add_scalar("charts/learning_rate_actor", optimizer.param_groups[0]["lr"], global_step)
-            writer.add_scalar("charts/learning_rate_critic", optimizer.param_groups[1]["lr"], global_step)
+            charts = {**grad_norms, **posterior_diagnostics(agent, b_obs, args.num_function_samples)}
             if args.fixed_action_std:
-                writer.add_scalar("charts/action_std", agent.action_std[0, 0].item(), global_step)
-            for name, value in terms.items():
-                writer.add_scalar(f"losses/{name}", value.item(), global_step)
-            writer.add_scalar("losses/old_approx_kl", stats["old_approx_kl"].item(), global_step)
-            writer.add_scalar("losses/approx_kl", stats["approx_kl"].item(), global_step)
-            writer.add_scalar("losses/clipfrac", np.mean(clipfracs), global_step)
-            writer.add_scalar("losses/explained_variance", explained_var, global_step)
-            writer.add_scalar("charts/SPS", run.sps(global_step), global_step)
-            for name, value in grad_norms.items():
-                writer.add_scalar(name, value, global_step)
-            with torch.no_grad():
-                writer.add_scalar("charts/mean_weight_sigma", mean_weight_sigma(agent.actor), global_step)
-                writer.add_scalar("charts/log_sigma_std", log_sigma_std(agent.actor), global_step)
-                change, change_spread = sigma_change(agent.actor)
-                writer.add_scalar("charts/sigma_change", change, global_step)
-                writer.add_scalar("charts/sigma_change_spread", change_spread, global_step)
-                # a spread needs two draws, whatever --num-function-samples is
-                spread = function_spread(agent, b_obs, max(2, args.num_function_samples))
-                writer.add_scalar("charts/function_spread", spread, global_step)
+                charts["charts/action_std"] = agent.action_std[0, 0].item()
+            run.log_update(global_step, optimizer, terms, stats, clipfracs, b_values, b_returns, charts)
             run.iteration_done(iteration, state, envs, global_step, next_obs_raw)
-    except KeyboardInterrupt as stop:
-        run.stopped(stop, agent, global_step, envs)
-        raise
 
     run.finish(agent, global_step, envs, evaluate)
     return agent

@@ -29,9 +29,10 @@ import torch.optim as optim
 from torch.distributions.categorical import Categorical
 
 from fwvpo_utils import flags, kernels
+from fwvpo_utils.diagnostics import actor_grad_norms, posterior_diagnostics
 from fwvpo_utils.envs import FiniteObservations, GaussianObsNoise, ObsNormalizer, make_base_env
 from fwvpo_utils.fastpath import linear_layers, mlp_forward
-from fwvpo_utils.flags import PPOArgs, obs_noise_variances
+from fwvpo_utils.flags import obs_noise_variances
 from fwvpo_utils.runs import RunArgs, check_stop, cli, episode_returns, start_run
 
 SCRIPT = "fwvpo_ppo"
@@ -40,7 +41,7 @@ FAMILY, OTHER_SCRIPT = "classic", "fwvpo_continuous"
 
 
 @dataclass
-class Args(PPOArgs, RunArgs):
+class Args(RunArgs):
     # Environment and budget
     env_id: str = "CartPole-v1"
     """the id of the environment"""
@@ -51,7 +52,7 @@ class Args(PPOArgs, RunArgs):
     paper_obs_noise: bool = False
     """if toggled, add the paper's Gaussian observation noise for this env (appendix G.2)"""
     obs_noise_var: Optional[tuple[float, ...]] = None
-    """explicit per-dimension variances of Gaussian observation noise (one value applies to all)"""
+    """explicit per-dimension variances of Gaussian observation noise (one value applies to all; None: no noise unless --paper-obs-noise)"""
 
     # Bayesian actor
     bnn_layers: int = 3
@@ -87,7 +88,7 @@ class Args(PPOArgs, RunArgs):
 
     # GP prior and measurement sets
     gp_lengthscale: Optional[float] = None
-    """the RBF kernel's lengthscale (default: the median distance between the states of each measurement set)"""
+    """the RBF kernel's lengthscale (None: the median distance between the states of each measurement set)"""
     gp_variance: float = 1.0
     """the RBF kernel's variance, the prior variance of every output of f"""
     gp_jitter: float = 1e-4
@@ -99,14 +100,72 @@ class Args(PPOArgs, RunArgs):
     pool_capacity: int = 100_000
     """the most states the pool keeps; past it, a uniform sample of all states added"""
 
-    # PPO: its flags are fwvpo_utils.flags.PPOArgs' (--base, --num-steps, --clip-coef, ...), each
-    # whose default is None set by --base and the env's family
+    # PPO: the paper's base, Barhate's PPO-PyTorch (appendix G.1) with the paper's Table 2; what --base cleanrl
+    # changes is CLEANRL (below Args)
+    base: Literal["paper", "cleanrl"] = "paper"
+    """the PPO base: `paper` is Barhate's PPO-PyTorch as the paper used it (appendix G.1), `cleanrl` is CleanRL's PPO (PRESETS)"""
+    num_steps: int = 2000
+    """steps per env per rollout"""
+    learning_rate_actor: float = 3e-4
+    """the actor's learning rate"""
+    learning_rate_critic: float = 1e-3
+    """the critic's learning rate"""
+    anneal_lr: bool = False
+    """anneal both learning rates linearly to zero"""
+    adam_eps: float = 1e-8
+    """Adam's epsilon"""
+    gamma: float = 0.99
+    """the discount factor"""
+    advantage: Literal["mc", "gae"] = "mc"
+    """`mc`: the Monte-Carlo return less the critic's current value, at every epoch (Barhate); `gae`: generalised advantage estimation"""
+    gae_lambda: float = 0.95
+    """the lambda of generalised advantage estimation (with --advantage gae)"""
+    norm_returns: bool = True
+    """normalise the Monte-Carlo returns by the batch's mean and std (needs --advantage mc)"""
+    bootstrap_truncation: bool = False
+    """bootstrap a time-limit truncation with the value of its final observation; off: it ends the episode like a termination"""
+    num_minibatches: int = 1
+    """minibatches per epoch (1: the full batch)"""
+    update_epochs: int = 80
+    """epochs per update"""
+    norm_adv: bool = False
+    """normalise advantages per minibatch"""
+    clip_coef: float = 0.2
+    """the surrogate clipping coefficient"""
+    clip_vloss: bool = False
+    """clip the value loss as the surrogate is clipped"""
+    ent_coef: float = 0.01
+    """the entropy coefficient"""
+    vf_coef: float = 1.0
+    """the coefficient of the value loss 0.5 * MSE"""
+    max_grad_norm: float = 0.0
+    """the maximum norm for gradient clipping (0: none)"""
+    target_kl: Optional[float] = None
+    """stop an update's epochs early once the approximate KL exceeds this (None: never)"""
+    orthogonal_init: bool = False
+    """orthogonal layer initialisation; off: PyTorch's default"""
+    norm_obs: bool = False
+    """normalise observations with running statistics"""
+    norm_reward: bool = False
+    """scale rewards by a running std of the discounted return and clip them to [-10, 10]"""
 
     # Run: the rest of the run's flags (evaluation, logging, checkpoints, models) are RunArgs'
     exp_name: str = SCRIPT
     """the name of this experiment, part of the run folder's name"""
     seed: int = 1
     """seed of the experiment"""
+
+
+# What --base cleanrl changes: CleanRL's ppo.py on classic control.
+# fmt: off
+CLEANRL = dict(
+    anneal_lr=True, adam_eps=1e-5, advantage="gae", norm_returns=False, bootstrap_truncation=True, num_minibatches=4,
+    norm_adv=True, clip_vloss=True, vf_coef=0.5, max_grad_norm=0.5, orthogonal_init=True,
+)
+# fmt: on
+
+# The values --base and the env's family change from Args' own, which are the paper's base on classic control.
+PRESETS = {("cleanrl", "classic"): CLEANRL}
 
 
 # Environments -------------------------------------------------------------------------------------
@@ -409,6 +468,18 @@ def compute_gae(rewards, values, terminations, truncations, final_values, next_v
     return advantages, advantages + values
 
 
+def advantages_and_returns(agent, args, rewards, terminations, truncations, values, final_values, next_obs_raw):
+    """A rollout's advantages and returns: generalised advantage estimation's (--advantage gae), or Barhate's
+    Monte-Carlo returns, against which ppo_loss takes the advantage anew at every epoch (--advantage mc)."""
+    with torch.no_grad():
+        term, trunc = (torch.tensor(x, device=values.device) for x in (terminations, truncations))
+        if args.advantage == "gae":
+            next_value = agent.get_value(agent.obs_normalizer(next_obs_raw)).reshape(1, -1)
+            return compute_gae(rewards, values, term, trunc, final_values, next_value, args.gamma, args.gae_lambda)
+        returns = compute_mc_returns(rewards, term, trunc, final_values, args.gamma, args.norm_returns)
+        return returns - values, returns
+
+
 def mixture_log_prob(agent, obs, actions, num_draws):
     """log pi(a|s) = log E_q[varpi(a|s; theta)] (paper eq. 16), a log-mean-exp over `num_draws` draws."""
     logp, _ = agent.draw_log_probs(obs, actions, num_draws)
@@ -421,10 +492,10 @@ CRITICS = ("old", "prior", "marginal")
 GRADIENT_PENALTY = 10.0
 
 
-def active_critics(alphas: dict) -> list[str]:
-    """The critics whose term of eq. (12) is on, given each one's alpha by name: an alpha of 0 drops its critic
-    and all of its work."""
-    return [name for name in CRITICS if alphas[name] > 0]
+def active_critics(args) -> list[str]:
+    """The critics whose term of eq. (12) is on: an alpha of 0 (--alpha-old, --alpha-prior, --alpha-marginal)
+    drops its critic and all of its work."""
+    return [name for name in CRITICS if getattr(args, f"alpha_{name}") > 0]
 
 
 def make_critics(names: list[str], in_dims: list[int], width: int, lr: float, device=None):
@@ -583,37 +654,47 @@ def entropy_hinge(f: torch.Tensor, prior_variance: float, rho: float) -> torch.T
     return F.relu(h_p + 1 / (2 * rho) - h_q).mean()
 
 
-def functional_regulariser(
-    agent, old_actor, critics, critic_optimizer, ms: MeasurementSet, alphas, num_draws, critic_steps, hinge
-):
-    """The regulariser of eq. (12) on the iteration's measurement set,
-    alpha1 W[q_old || q]^2 + alpha2 W[q || p0]^2 + alpha3 W_Y (`alphas` by critic name), with `num_draws`
-    functions of q, and the entropy hinge if `hinge["coef"]` > 0 (`hinge`: entropy_hinge's prior_variance
-    and rho beside it). Each critic first takes `critic_steps` steps on detached draws; each W is then its dual gap on
-    fresh draws, q's reparameterised, through which the actor gets its gradient. A squared W's
-    estimate below 0 is sampling noise, and squared it would push q away from its target, so it is
-    clamped at 0 before squaring. W_Y is not: for a BNN it is zero in expectation, and a clamped
-    zero-mean estimate has a gradient that shrinks sigma. `critics` is None when every alpha is 0.
-    Returns the regulariser, its logged terms, and each coefficient-weighted part for the gradient norms."""
-    loss, terms, parts = torch.zeros((), device=ms.states.device), {}, {}
+def functional_regulariser(agent, old_actor, critics, critic_optimizer, ms: MeasurementSet, num_draws, critic_steps, hinge):
+    """The estimates eq. (12)'s regulariser is made of, on the iteration's measurement set, with `num_draws`
+    functions of q: `w["old"]`, `w["prior"]` and `w["marginal"]`, the 1-Wasserstein distances W[q_old || q],
+    W[q || p0] and W_Y, each its critic's dual gap on fresh draws (q's reparameterised, through which the
+    actor gets its gradient) once the critic has taken `critic_steps` steps on detached draws; and
+    `w["entropy_hinge"]` if `hinge["coef"]` > 0 (`hinge`: entropy_hinge's prior_variance and rho beside it).
+    A term that is off is a zero, and no work. `critics` is None when every alpha is 0. Returns the estimates
+    and the logged terms (each W, detached, and its critic's gradient penalty)."""
+    zero = torch.zeros((), device=ms.states.device)
+    w, terms = dict(old=zero, prior=zero, marginal=zero, entropy_hinge=zero), {}
     f = agent.actor(ms.states, num_draws)
     if critics is not None:
         width = critics.mask.shape[1]
         with torch.no_grad():
             x, y = critic_samples(agent.actor(ms.states, num_draws), agent, old_actor, ms, critics.names, width)
         _, penalty = train_critics(critics, critic_optimizer, x, y, critic_steps)
-        w = dual_gap(critics, *critic_samples(f, agent, old_actor, ms, critics.names, width))
+        gap = dual_gap(critics, *critic_samples(f, agent, old_actor, ms, critics.names, width))
         for k, name in enumerate(critics.names):
-            # eq. (12) squares the W of q_old and of p0, not W_Y
-            parts[f"w_{name}"] = alphas[name] * (w[k] if name == "marginal" else w[k].clamp(min=0) ** 2)
-            loss = loss + parts[f"w_{name}"]
-            terms[f"w_{name}"] = w[k].detach()
+            w[name] = gap[k]
+            terms[f"w_{name}"] = gap[k].detach()
             terms[f"gradient_penalty_{name}"] = penalty[k]
     if hinge["coef"] > 0:
-        terms["entropy_hinge"] = entropy_hinge(f, hinge["prior_variance"], hinge["rho"])
-        parts["entropy_hinge"] = hinge["coef"] * terms["entropy_hinge"]
-        loss = loss + parts["entropy_hinge"]
-    return loss, terms, parts
+        w["entropy_hinge"] = terms["entropy_hinge"] = entropy_hinge(f, hinge["prior_variance"], hinge["rho"])
+    return w, terms
+
+
+def eq12_loss(ppo_loss: torch.Tensor, w: dict, args) -> tuple:
+    """Eq. (12), term by term: -E_q[J^PPO] (`ppo_loss`, with PPO's value and entropy terms beside it) plus each
+    alpha times its estimate from functional_regulariser (`w`; a term that is off is 0). Returns the loss
+    and each weighted term."""
+    reg = dict(
+        # alpha1 W[q_old || q]^2: an estimate below 0 is sampling noise, which squared would push q away from q_old
+        w_old=args.alpha_old * w["old"].clamp(min=0) ** 2,
+        w_prior=args.alpha_prior * w["prior"].clamp(min=0) ** 2,  # alpha2 W[q || p0]^2, clamped likewise
+        # alpha3 W_Y, signed where eq. (11) takes |W_Y|: for a BNN it is 0 in expectation, and a clamped
+        # zero-mean estimate has a gradient that shrinks sigma
+        w_marginal=args.alpha_marginal * w["marginal"],
+        # eq. (12)'s condition H(q) - H(p0) - 1/(2 rho) >= 0, which has no tractable form: a hinge proxy
+        entropy_hinge=args.entropy_hinge_coef * w["entropy_hinge"],
+    )
+    return ppo_loss + (reg["w_old"] + reg["w_prior"] + reg["w_marginal"] + reg["entropy_hinge"]), reg
 
 
 # The flags ppo_loss reads, and no other: main gives it only these (fwvpo_utils.flags.only).
@@ -660,65 +741,6 @@ def ppo_loss(agent, obs, actions, logprobs, advantages, returns, values, args, o
     return loss, terms, dict(old_approx_kl=old_approx_kl, approx_kl=approx_kl, clipfrac=clipfrac, parts=parts)
 
 
-def function_spread(agent, obs, num_draws: int) -> float:
-    """What the BNN is uncertain about: the std across function draws of the logits or action means,
-    averaged over states and outputs."""
-    return agent.actor(obs, num_draws).std(0).mean().item()
-
-
-def mean_weight_sigma(actor: BNNActor) -> float:
-    """The mean sigma over all Bayesian weights and biases."""
-    return torch.cat([sigma.flatten() for layer in actor.bayesian_layers() for _, sigma in layer.mu_sigma()]).mean().item()
-
-
-def log_sigma_std(actor: BNNActor) -> float:
-    """How far the posterior has learned which weights matter: the std of log sigma across the weights
-    and biases of each Bayesian layer about that layer's mean, pooled over layers. Zero at the start
-    (every sigma of a layer starts equal), growing as the sigmas of a layer come to differ."""
-    centred = []
-    for layer in actor.bayesian_layers():
-        log_sigma = torch.cat([sigma.flatten() for _, sigma in layer.mu_sigma()]).log()
-        centred.append(log_sigma - log_sigma.mean())
-    return torch.cat(centred).square().mean().sqrt().item()
-
-
-def sigma_change(actor: BNNActor) -> tuple:
-    """How far the posterior's sigma has moved from its initial value: per Bayesian layer, the mean of
-    |sigma / sigma_0 - 1| over its weights and biases; returns the mean and the std of that over the
-    layers. Exactly 0 while sigma is frozen (--learning-rate-sigma 0): sigma_0 is computed as the layer's
-    sigma was, by the same op on a tensor of the same shape."""
-    changes = []
-    for layer in actor.bayesian_layers():
-        rhos = (layer.weight_rho, layer.bias_rho)
-        ratios = [F.softplus(rho) / F.softplus(torch.full_like(rho, layer.rho_init)) - 1 for rho in rhos]
-        changes.append(torch.cat([r.flatten() for r in ratios]).abs().mean())
-    changes = torch.stack(changes)
-    return changes.mean().item(), changes.std(correction=0).item()
-
-
-def actor_grad_norms(agent, parts: dict) -> dict:
-    """For each named part of the loss (the surrogate, each coefficient-weighted regulariser), the norm
-    of its gradient on all the actor's parameters, `grad_norm/<part>`, and on the rhos alone,
-    `grad_norm_sigma/<part>`: whether, and how hard, each term acts on q. `grad_share/<part>` is a
-    regulariser's norm over the surrogate's: below a few per cent the term hardly moves q."""
-    params, sigmas = agent.actor_parameters(), {id(p) for p in agent.actor.sigma_parameters()}
-    norms = {}
-    for name, part in parts.items():
-        if not part.requires_grad:
-            norms[f"grad_norm/{name}"] = norms[f"grad_norm_sigma/{name}"] = 0.0
-            continue
-        grads = torch.autograd.grad(part, params, retain_graph=True, allow_unused=True)
-        squares = [(g.square().sum().item(), id(p) in sigmas) for p, g in zip(params, grads) if g is not None]
-        norms[f"grad_norm/{name}"] = math.sqrt(sum(s for s, _ in squares))
-        norms[f"grad_norm_sigma/{name}"] = math.sqrt(sum(s for s, is_sigma in squares if is_sigma))
-    surrogate = norms["grad_norm/surrogate"]
-    for name in parts:
-        if name != "surrogate":
-            term = norms[f"grad_norm/{name}"]
-            norms[f"grad_share/{name}"] = 0.0 if term == 0 else term / surrogate if surrogate > 0 else math.inf
-    return norms
-
-
 # Flags, models, evaluation ------------------------------------------------------------------------
 def model_head(a: dict) -> dict:
     """The Agent's base-dependent construction arguments from a model's (or this run's) args."""
@@ -726,8 +748,8 @@ def model_head(a: dict) -> dict:
 
 
 def resolve_args(args: Args) -> Args:
-    """Every `None` default filled from the base and the env's family and every flag checked (fwvpo_utils.flags)."""
-    return flags.check_fwvpo_flags(flags.resolve_args(args, SCRIPT, FAMILY, OTHER_SCRIPT))
+    """PRESETS' values for --base and the env's family where no flag gives one, and every flag checked (fwvpo_utils.flags)."""
+    return flags.check_fwvpo_flags(flags.resolve_args(args, SCRIPT, PRESETS, FAMILY, OTHER_SCRIPT))
 
 
 def gp_prior_flags(args: Args) -> dict:
@@ -736,14 +758,44 @@ def gp_prior_flags(args: Args) -> dict:
 
 def regulariser_flags(args: Args) -> dict:
     """functional_regulariser's values from the flags: the hinge's prior variance is the GP's marginal, jitter included."""
-    alphas = dict(old=args.alpha_old, prior=args.alpha_prior, marginal=args.alpha_marginal)
     hinge = dict(coef=args.entropy_hinge_coef, prior_variance=args.gp_variance + args.gp_jitter, rho=args.entropy_rho)
-    return dict(alphas=alphas, num_draws=args.num_function_samples, critic_steps=args.critic_steps, hinge=hinge)
+    return dict(num_draws=args.num_function_samples, critic_steps=args.critic_steps, hinge=hinge)
 
 
 def make_agent(obs_dim: int, action_space, a: dict) -> Agent:
     """The agent a run's (or a model file's) flags make."""
     return Agent(obs_dim, action_space, a["norm_obs"], a["bnn_layers"], a["sigma_init"], **model_head(a))
+
+
+def make_regulariser(args: Args, names: list[str], obs_dim: int, fresh: bool, device):
+    """FWVPO's state across iterations (Algorithm 1): the pool the measurement sets are drawn from, filled by
+    a random policy on a fresh run (a resumed run's is in its checkpoint), and the Lipschitz critics `names`
+    with their optimizer, warm-started from one iteration to the next. None for each where nothing needs it."""
+    critics = critic_optimizer = pool = None
+    if names or args.entropy_hinge_coef > 0:
+        pool = StatePool(args.pool_capacity, obs_dim, device)
+        if fresh:
+            print(f"collecting the measurement pool: {args.pool_size} states of a random policy (appendix G.1)")
+            pool.add(random_policy_states(args, args.pool_size, args.seed + 30_000).to(device))
+    if names:
+        in_dims = [args.measurement_size * (1 if name == "marginal" else 2) for name in names]  # |Y| or |S|
+        critics, critic_optimizer = make_critics(names, in_dims, args.critic_width, args.critic_lr, device)
+    return pool, critics, critic_optimizer
+
+
+def make_optimizer(agent: Agent, args: Args) -> optim.Adam:
+    """Adam over the actor's means and the critic, and every rho in a group of its own, with its own learning
+    rate and an eps far below its gradients."""
+    sigma_ids = {id(p) for p in agent.actor.sigma_parameters()}
+    return optim.Adam(
+        [
+            dict(params=[p for p in agent.actor_parameters() if id(p) not in sigma_ids], lr=args.learning_rate_actor),
+            dict(params=agent.critic_parameters(), lr=args.learning_rate_critic),
+            dict(params=agent.actor.sigma_parameters(), lr=args.learning_rate_sigma, eps=1e-8),
+        ],
+        eps=args.adam_eps,
+        fused=True,
+    )
 
 
 def evaluate(agent: Agent, args: Args, episodes: int, device, variant: Optional[dict] = None, seed: int = 0):
@@ -765,34 +817,12 @@ def main(args: Args):
     envs = make_vec_env(args, run.name, args.seed, args.num_envs)
     obs_dim = envs.single_observation_space.shape[0]
     agent = make_agent(obs_dim, envs.single_action_space, asdict(args)).to(device)
-    # Every rho in a group of its own, with its own learning rate and an eps far below its gradients.
-    sigma_ids = {id(p) for p in agent.actor.sigma_parameters()}
-    optimizer = optim.Adam(
-        [
-            dict(params=[p for p in agent.actor_parameters() if id(p) not in sigma_ids], lr=args.learning_rate_actor),
-            dict(params=agent.critic_parameters(), lr=args.learning_rate_critic),
-            dict(params=agent.actor.sigma_parameters(), lr=args.learning_rate_sigma, eps=1e-8),
-        ],
-        eps=args.adam_eps,
-        fused=True,
-    )
+    optimizer = make_optimizer(agent, args)
     base_lrs = [args.learning_rate_actor, args.learning_rate_critic]
 
-    # FWVPO's state across iterations: the pool, the warm-started critics, and a copy for q_old.
-    reg_flags = regulariser_flags(args)
-    names = active_critics(reg_flags["alphas"])
-    regularised = bool(names) or args.entropy_hinge_coef > 0
-    critics = critic_optimizer = old_actor = pool = None
-    if regularised:
-        pool = StatePool(args.pool_capacity, obs_dim, device)
-        if run.resumed is None:  # a resumed run's pool is in its checkpoint
-            print(f"collecting the measurement pool: {args.pool_size} states of a random policy (appendix G.1)")
-            pool.add(random_policy_states(args, args.pool_size, args.seed + 30_000).to(device))
-    if names:
-        in_dims = [args.measurement_size * (1 if name == "marginal" else 2) for name in names]  # |Y| or |S|
-        critics, critic_optimizer = make_critics(names, in_dims, args.critic_width, args.critic_lr, device)
-    if "old" in names:
-        old_actor = copy.deepcopy(agent.actor).requires_grad_(False)
+    # FWVPO's state across iterations: the pool of states and the warm-started critics.
+    reg_flags, names = regulariser_flags(args), active_critics(args)
+    pool, critics, critic_optimizer = make_regulariser(args, names, obs_dim, run.resumed is None, device)
 
     loss_args = flags.only(args, LOSS_FLAGS)
     batch_size = args.num_envs * args.num_steps
@@ -811,11 +841,9 @@ def main(args: Args):
 
     # What a checkpoint holds of the run, by key; --resume puts it back.
     state = dict(agent=agent, optimizer=optimizer, critics=critics, critic_optimizer=critic_optimizer, pool=pool)
-    next_obs_raw, _ = envs.reset(seed=args.seed)
-    next_obs_raw = torch.tensor(next_obs_raw, device=device)
+    next_obs_raw = torch.tensor(envs.reset(seed=args.seed)[0], device=device)
     global_step, first_iteration, next_obs_raw = run.begin(state, envs, next_obs_raw)
-    writer = run.writer
-    try:
+    with run.stopping(agent, envs):
         for iteration in range(first_iteration, num_iterations + 1):
             if args.anneal_lr:
                 frac = 1.0 - (iteration - 1.0) / num_iterations
@@ -826,7 +854,7 @@ def main(args: Args):
             final_values.zero_()  # only a truncated step sets its own below
             acting = agent.acting_weights()  # the weights stay as they are until the update
             for step in range(T):
-                check_stop()
+                run.check_stop(global_step)
                 global_step += E
                 agent.obs_normalizer.update(next_obs_raw)
                 next_obs = agent.obs_normalizer(next_obs_raw)
@@ -847,50 +875,37 @@ def main(args: Args):
                     run.log_episodes(infos["final_info"], global_step)
                 next_obs_raw = torch.from_numpy(next_obs_np.astype(np.float32)).to(device)
 
-            with torch.no_grad():
-                r, term, trunc = (torch.tensor(x, device=device) for x in (rewards, terminations, truncations))
-                if args.advantage == "gae":
-                    next_value = agent.get_value(agent.obs_normalizer(next_obs_raw)).reshape(1, -1)
-                    advantages, returns = compute_gae(
-                        r, values, term, trunc, final_values, next_value, args.gamma, args.gae_lambda
-                    )
-                else:  # ppo_loss takes the advantage against the critic's current value at every epoch
-                    returns = compute_mc_returns(r, term, trunc, final_values, args.gamma, args.norm_returns)
-                    advantages = returns - values
+            r = torch.tensor(rewards, device=device)
             run.check_rewards(r, global_step)
+            advantages, returns = advantages_and_returns(
+                agent, args, r, terminations, truncations, values, final_values, next_obs_raw
+            )
 
             # Update
-            b_obs = obs.reshape((-1, obs_dim))
-            b_actions = actions.reshape((-1,) + envs.single_action_space.shape)
+            b_obs, b_actions = obs.reshape((-1, obs_dim)), actions.reshape((-1,) + envs.single_action_space.shape)
             with torch.no_grad():  # q_old: the variational parameters as the update begins
                 b_logprobs = mixture_log_prob(agent, b_obs, b_actions, args.num_function_samples)
-            old_agent = copy.deepcopy(agent) if args.ratio == "paired" else None
-            b_advantages = advantages.reshape(-1)
-            b_returns = returns.reshape(-1)
-            b_values = values.reshape(-1)
-            if regularised:
+            # q_old's own copy, for the paired ratios and for W[q_old || q]
+            old_agent = copy.deepcopy(agent).requires_grad_(False) if args.ratio == "paired" or "old" in names else None
+            b_advantages, b_returns, b_values = advantages.reshape(-1), returns.reshape(-1), values.reshape(-1)
+            if pool is not None:
                 b_raw_obs = raw_obs.reshape((-1, obs_dim))
                 ms = draw_measurement_set(pool, b_raw_obs, agent, args.measurement_size, gp_prior_flags(args))
                 pool.add(b_raw_obs)
-            if old_actor is not None:
-                old_actor.load_state_dict(agent.actor.state_dict())
             b_inds = np.arange(batch_size)
-            clipfracs = []
-            reg_terms = {}
+            clipfracs, reg_terms = [], {}
             for epoch in range(args.update_epochs):
                 np.random.shuffle(b_inds)
                 for start in range(0, batch_size, minibatch_size):
-                    check_stop()
                     mb = b_inds[start : start + minibatch_size]
                     minibatch = [x[mb] for x in (b_obs, b_actions, b_logprobs, b_advantages, b_returns, b_values)]
                     loss, terms, stats = ppo_loss(agent, *minibatch, loss_args, old_agent)
-                    if regularised and ((epoch * batch_size + start) // minibatch_size) % args.regularise_every == 0:
-                        reg_loss, reg_terms, reg_parts = functional_regulariser(
-                            agent, old_actor, critics, critic_optimizer, ms, **reg_flags
-                        )
-                        loss = loss + reg_loss
+                    if pool is not None and ((epoch * batch_size + start) // minibatch_size) % args.regularise_every == 0:
+                        q_old = old_agent and old_agent.actor
+                        w, reg_terms = functional_regulariser(agent, q_old, critics, critic_optimizer, ms, **reg_flags)
                         terms.update(reg_terms)
-                        stats["parts"].update(reg_parts)
+                        loss, reg = eq12_loss(loss, w, args)
+                        stats["parts"].update({name: part for name, part in reg.items() if part.requires_grad})
                     # Once per update, on its last minibatch (q has moved from q_old by then): which term
                     # acts on q, and how hard. With --target-kl any epoch may be the last, so each epoch's is.
                     last_minibatch = start + minibatch_size >= batch_size
@@ -906,34 +921,9 @@ def main(args: Args):
                 if args.target_kl is not None and stats["approx_kl"] > args.target_kl:
                     break
 
-            y_pred, y_true = b_values.cpu().numpy(), b_returns.cpu().numpy()
-            var_y = np.var(y_true)
-            explained_var = np.nan if var_y == 0 else 1 - np.var(y_true - y_pred) / var_y
-
-            writer.add_scalar("charts/learning_rate_actor", optimizer.param_groups[0]["lr"], global_step)
-            writer.add_scalar("charts/learning_rate_critic", optimizer.param_groups[1]["lr"], global_step)
-            for name, value in {**terms, **reg_terms}.items():
-                writer.add_scalar(f"losses/{name}", value.item(), global_step)
-            writer.add_scalar("losses/old_approx_kl", stats["old_approx_kl"].item(), global_step)
-            writer.add_scalar("losses/approx_kl", stats["approx_kl"].item(), global_step)
-            writer.add_scalar("losses/clipfrac", np.mean(clipfracs), global_step)
-            writer.add_scalar("losses/explained_variance", explained_var, global_step)
-            writer.add_scalar("charts/SPS", run.sps(global_step), global_step)
-            for name, value in grad_norms.items():
-                writer.add_scalar(name, value, global_step)
-            with torch.no_grad():
-                writer.add_scalar("charts/mean_weight_sigma", mean_weight_sigma(agent.actor), global_step)
-                writer.add_scalar("charts/log_sigma_std", log_sigma_std(agent.actor), global_step)
-                change, change_spread = sigma_change(agent.actor)
-                writer.add_scalar("charts/sigma_change", change, global_step)
-                writer.add_scalar("charts/sigma_change_spread", change_spread, global_step)
-                # a spread needs two draws, whatever --num-function-samples is
-                spread = function_spread(agent, b_obs, max(2, args.num_function_samples))
-                writer.add_scalar("charts/function_spread", spread, global_step)
+            charts = {**grad_norms, **posterior_diagnostics(agent, b_obs, args.num_function_samples)}
+            run.log_update(global_step, optimizer, {**terms, **reg_terms}, stats, clipfracs, b_values, b_returns, charts)
             run.iteration_done(iteration, state, envs, global_step, next_obs_raw)
-    except KeyboardInterrupt as stop:
-        run.stopped(stop, agent, global_step, envs)
-        raise
 
     run.finish(agent, global_step, envs, evaluate)
     return agent

@@ -123,7 +123,7 @@ def permutation_blindness(fw, args, seed: int) -> dict:
     agent, ms = measurement_set(fw, args, seed)
     old_actor = copy.deepcopy(agent.actor).requires_grad_(False)
     flags = fw.regulariser_flags(args)
-    names = fw.active_critics(flags["alphas"])
+    names = fw.active_critics(args)
     in_dims = [args.measurement_size * (1 if name == "marginal" else 2) for name in names]
     critics, optimizer = fw.make_critics(names, in_dims, args.critic_width, args.critic_lr)
     for _ in range(args.update_epochs * args.num_minibatches):

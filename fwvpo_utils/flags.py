@@ -1,194 +1,58 @@
-"""The two PPO bases and the flag checks every script shares (DESIGN.md, "PPO base")."""
+"""The two PPO bases' machinery (their values are each script's Args and PRESETS; DESIGN.md, "PPO base") and the
+flag checks every script shares."""
 
 import math
 import os
 import re
-from dataclasses import dataclass
+from dataclasses import fields
 from types import SimpleNamespace
-from typing import Annotated, Literal, Optional
+from typing import Optional
 
 import gymnasium as gym
 import numpy as np
 import torch
-import tyro
 
-# Critic lr and epochs from the paper's Tables 2 (classic control) and 3 (MuJoCo). Neither gives a total:
-# 500k and 1M (CleanRL's MuJoCo total) are this project's; the claims' budgets set their own.
-FAMILY_DEFAULTS = {
-    "classic": dict(
-        total_timesteps=500_000,
-        learning_rate_critic=1e-3,
-        update_epochs=80,
-        norm_obs=False,
-    ),
-    "mujoco": dict(
-        total_timesteps=1_000_000,
-        learning_rate_critic=3e-4,
-        update_epochs=10,
-        norm_obs=True,
-    ),
-}
-
-
-# The two PPO bases, by env family: the value of every PPO flag left at `None` (a flag given wins).
-BASE_DEFAULTS = {
-    # Barhate's PPO-PyTorch, the paper's base (appendix G.1), with the paper's Tables 2 and 3. Table 3's
-    # "update every 5 episodes" of at most 2048 steps is Barhate's interval of 5 x the longest episode.
-    "paper": {
-        "classic": dict(
-            num_steps=2000,
-            anneal_lr=False,
-            adam_eps=1e-8,
-            advantage="mc",
-            norm_returns=True,
-            bootstrap_truncation=False,
-            num_minibatches=1,
-            norm_adv=False,
-            clip_vloss=False,
-            ent_coef=0.01,
-            vf_coef=1.0,
-            max_grad_norm=0.0,
-            orthogonal_init=False,
-            norm_obs=False,
-            norm_reward=False,
-        ),
-        "mujoco": dict(
-            num_steps=10240,
-            anneal_lr=False,
-            adam_eps=1e-8,
-            advantage="mc",
-            norm_returns=True,
-            bootstrap_truncation=False,
-            num_minibatches=1,
-            norm_adv=False,
-            clip_vloss=False,
-            ent_coef=0.01,
-            vf_coef=1.0,
-            max_grad_norm=0.0,
-            orthogonal_init=False,
-            norm_obs=False,
-            norm_reward=False,
-            clip_action=False,
-            tanh_mean=True,
-            fixed_action_std=True,
-        ),
-    },
-    # CleanRL's ppo.py and ppo_continuous_action.py.
-    "cleanrl": {
-        "classic": dict(
-            num_steps=2000,
-            anneal_lr=True,
-            adam_eps=1e-5,
-            advantage="gae",
-            norm_returns=False,
-            bootstrap_truncation=True,
-            num_minibatches=4,
-            norm_adv=True,
-            clip_vloss=True,
-            ent_coef=0.01,
-            vf_coef=0.5,
-            max_grad_norm=0.5,
-            orthogonal_init=True,
-            norm_obs=False,
-            norm_reward=False,
-        ),
-        "mujoco": dict(
-            num_steps=2048,
-            anneal_lr=True,
-            adam_eps=1e-5,
-            advantage="gae",
-            norm_returns=False,
-            bootstrap_truncation=True,
-            num_minibatches=32,
-            norm_adv=True,
-            clip_vloss=True,
-            ent_coef=0.0,
-            vf_coef=0.5,
-            max_grad_norm=0.5,
-            orthogonal_init=True,
-            norm_obs=True,
-            norm_reward=True,
-            clip_action=True,
-            tanh_mean=False,
-            fixed_action_std=False,
-        ),
-    },
-}
+# The flags a PPO base sets, each script's values of them in its Args and PRESETS: printed at a run's start, and
+# taken from a model file with its base. A continuous-action family's base also sets CONTINUOUS_FLAGS.
+BASE_FLAGS = (
+    "num_steps",
+    "anneal_lr",
+    "adam_eps",
+    "advantage",
+    "norm_returns",
+    "bootstrap_truncation",
+    "num_minibatches",
+    "norm_adv",
+    "clip_vloss",
+    "ent_coef",
+    "vf_coef",
+    "max_grad_norm",
+    "orthogonal_init",
+    "norm_obs",
+    "norm_reward",
+)
+CONTINUOUS_FLAGS = ("clip_action", "tanh_mean", "fixed_action_std")
+BASES, FAMILIES = ("paper", "cleanrl"), ("classic", "mujoco")
 
 
-# --help shows a flag's default as None where --base and the env's family set it: say so instead.
-FROM_BASE = tyro.conf.arg(help_behavior_hint="(default: by --base and the env's family)")
+def base_flags(family: str) -> tuple:
+    return BASE_FLAGS + (CONTINUOUS_FLAGS if family == "mujoco" else ())
 
 
-@dataclass
-class PPOArgs:
-    """PPO's flags, the same in every script, which each script's Args extends: a default of None is
-    the value of --base for the env's family (BASE_DEFAULTS, FAMILY_DEFAULTS)."""
+class RecordsGiven(type):
+    """The metaclass of every script's Args: an instance remembers the fields its caller named (a command line
+    names only the flags it gives, runs.parse_args), so that a preset applies where no flag was given, even
+    where a given value equals Args' own default. `dataclasses.replace` names every field: a copy it makes
+    takes no preset."""
 
-    # PPO: each flag whose default is None takes its value from --base and the env's family
-    base: Literal["paper", "cleanrl"] = "paper"
-    """the PPO base: `paper` is Barhate's PPO-PyTorch as the paper used it (appendix G.1), `cleanrl` is CleanRL's PPO"""
-    num_steps: Annotated[Optional[int], FROM_BASE] = None
-    """steps per env per rollout (paper: 2000 classic control, 10240 MuJoCo; cleanrl: 2000, 2048)"""
-    learning_rate_actor: float = 3e-4
-    """the actor's learning rate"""
-    learning_rate_critic: Annotated[Optional[float], FROM_BASE] = None
-    """the critic's learning rate (both bases: 1e-3 classic control, 3e-4 MuJoCo)"""
-    anneal_lr: Annotated[Optional[bool], FROM_BASE] = None
-    """anneal both learning rates linearly to zero (paper: off; cleanrl: on)"""
-    adam_eps: Annotated[Optional[float], FROM_BASE] = None
-    """Adam's epsilon (paper: 1e-8, PyTorch's default; cleanrl: 1e-5)"""
-    gamma: float = 0.99
-    """the discount factor"""
-    advantage: Annotated[Optional[Literal["mc", "gae"]], FROM_BASE] = None
-    """`mc`: the Monte-Carlo return less the critic's current value, at every epoch (Barhate); `gae`: generalised
-    advantage estimation (paper: mc; cleanrl: gae)"""
-    gae_lambda: float = 0.95
-    """the lambda of generalised advantage estimation (with --advantage gae)"""
-    norm_returns: Annotated[Optional[bool], FROM_BASE] = None
-    """normalise the Monte-Carlo returns by the batch's mean and std (paper: on; cleanrl: off; needs --advantage mc)"""
-    bootstrap_truncation: Annotated[Optional[bool], FROM_BASE] = None
-    """bootstrap a time-limit truncation with the value of its final observation; off: it ends the episode like a
-    termination (paper: off; cleanrl: on)"""
-    num_minibatches: Annotated[Optional[int], FROM_BASE] = None
-    """minibatches per epoch (paper: 1, full batch; cleanrl: 4 classic control, 32 MuJoCo)"""
-    update_epochs: Annotated[Optional[int], FROM_BASE] = None
-    """epochs per update (both bases: 80 classic control, 10 MuJoCo)"""
-    norm_adv: Annotated[Optional[bool], FROM_BASE] = None
-    """normalise advantages per minibatch (paper: off; cleanrl: on)"""
-    clip_coef: float = 0.2
-    """the surrogate clipping coefficient"""
-    clip_vloss: Annotated[Optional[bool], FROM_BASE] = None
-    """clip the value loss as the surrogate is clipped (paper: off; cleanrl: on)"""
-    ent_coef: Annotated[Optional[float], FROM_BASE] = None
-    """the entropy coefficient (paper: 0.01; cleanrl: 0.01 classic control, 0.0 MuJoCo)"""
-    vf_coef: Annotated[Optional[float], FROM_BASE] = None
-    """the coefficient of the value loss 0.5 * MSE (paper: 1.0; cleanrl: 0.5)"""
-    max_grad_norm: Annotated[Optional[float], FROM_BASE] = None
-    """the maximum norm for gradient clipping, 0 for none (paper: 0; cleanrl: 0.5)"""
-    target_kl: Optional[float] = None
-    """stop an update's epochs early once the approximate KL exceeds this"""
-    orthogonal_init: Annotated[Optional[bool], FROM_BASE] = None
-    """orthogonal layer initialisation; off: PyTorch's default (paper: off; cleanrl: on)"""
-    norm_obs: Annotated[Optional[bool], FROM_BASE] = None
-    """normalise observations with running statistics (paper: off; cleanrl: off classic control, on MuJoCo)"""
-    norm_reward: Annotated[Optional[bool], FROM_BASE] = None
-    """scale rewards by a running std of the discounted return and clip them to [-10, 10] (paper: off; cleanrl: off
-    classic control, on MuJoCo)"""
+    def __call__(cls, *args, **kwargs):
+        obj = super().__call__(*args, **kwargs)
+        obj.__dict__["given"] = frozenset(kwargs) | {f.name for f in fields(cls)[: len(args)]}
+        return obj
 
 
-@dataclass
-class ContinuousActionArgs:
-    """PPO's flags for a Gaussian policy, in the Args of a script that trains continuous actions."""
-
-    # PPO
-    clip_action: Annotated[Optional[bool], FROM_BASE] = None
-    """continuous actions: clip actions to the action space before the env sees them (paper: off; cleanrl: on)"""
-    tanh_mean: Annotated[Optional[bool], FROM_BASE] = None
-    """continuous actions: squash the action mean with tanh (paper: on; cleanrl: off)"""
-    fixed_action_std: Annotated[Optional[bool], FROM_BASE] = None
-    """continuous actions: a fixed action std, 0.6 lowered by 0.05 every 250k steps to 0.1 (Barhate); off: a learned
-    state-independent log-std (paper: on; cleanrl: off)"""
+def given_names(args) -> frozenset:
+    return args.__dict__.get("given", frozenset())
 
 
 # Diagonal noise covariances of the paper's appendix G.2, by env family.
@@ -227,18 +91,24 @@ def newer_env_version(env_id: str) -> Optional[str]:
     return newest.id if spec.version is not None and newest.version > spec.version else None
 
 
-def resolve_base(args, family: str):
-    """Fill every `None` PPO flag from the base for this env's family and check the PPO flags."""
+def resolve_base(args, family: str, presets: dict):
+    """A fresh run's flags: the script's PRESETS for --base and this env's family where no flag gives a value
+    (a resumed run's or a model's flags, resolved already, stay as they are); then the PPO flags checked."""
+    if args.family is None:
+        given = given_names(args)
+        if family == "classic":
+            wrong = [name for name in CONTINUOUS_FLAGS if name in given]
+            if wrong:
+                flag = "--" + wrong[0].replace("_", "-")
+                raise SystemExit(f"error: {flag} applies to continuous actions; {args.env_id} has discrete ones")
+        for name, value in presets.get((args.base, family), {}).items():
+            if name not in given:
+                setattr(args, name, value)
+        if family == "classic":  # no Gaussian head: its flags have no value
+            for name in CONTINUOUS_FLAGS:
+                if hasattr(args, name):
+                    setattr(args, name, None)
     args.family = family
-    for name, value in BASE_DEFAULTS[args.base][family].items():
-        if getattr(args, name) is None:
-            setattr(args, name, value)
-    if family == "classic":
-        for name in ("clip_action", "tanh_mean", "fixed_action_std"):
-            if getattr(args, name, None) is not None:
-                raise SystemExit(
-                    f"error: --{name.replace('_', '-')} applies to continuous actions; {args.env_id} has discrete ones"
-                )
     if args.norm_returns and args.advantage == "gae":
         raise SystemExit("error: --norm-returns needs --advantage mc; GAE's returns are the critic's own targets")
     if args.checkpoint_every < 0:
@@ -270,9 +140,10 @@ def check_sizes_and_rates(args):
         raise SystemExit(f"error: --target-kl must be positive and finite, got {args.target_kl}")
 
 
-def resolve_args(args, script: str, family_only: Optional[str] = None, other_script: Optional[str] = None):
-    """Fill every `None` default from the base and the env's family and check the input, before any training.
-    A script that trains one family names it (`family_only`) and the script that trains the other."""
+def resolve_args(args, script: str, presets: dict, family_only: Optional[str] = None, other_script: Optional[str] = None):
+    """The script's `presets` (its values by base and env family, as {(base, family): {flag: value}}) applied and
+    the input checked, before any training. A script that trains one family names it (`family_only`) and the
+    script that trains the other."""
     if not SAFE_NAME.fullmatch(args.exp_name):
         raise SystemExit(
             f"error: --exp-name {args.exp_name!r} must be 1-100 letters, digits, '.', '_' or '-' (it names a folder under runs/)"
@@ -296,10 +167,7 @@ def resolve_args(args, script: str, family_only: Optional[str] = None, other_scr
     if family_only is not None and family != family_only:
         kind = "continuous" if family == "mujoco" else "discrete"
         raise SystemExit(f"error: {args.env_id} has {kind} actions, which {script}.py does not train; use {other_script}.py")
-    resolve_base(args, family)
-    for name, value in FAMILY_DEFAULTS[family].items():
-        if getattr(args, name) is None:
-            setattr(args, name, value)
+    resolve_base(args, family, presets)
 
     for name in ("total_timesteps", "num_envs", "num_steps", "num_minibatches", "update_epochs", "num_threads"):
         if getattr(args, name) <= 0:
@@ -357,9 +225,9 @@ def obs_noise_variances(args, obs_dim: int) -> Optional[np.ndarray]:
 def adopt_base(args, a: dict):
     """Evaluate a loaded model as it was trained: its base and every value that base set replace this
     run's, and so does its observation noise unless this command gives one."""
-    if a.get("base") not in BASE_DEFAULTS or a.get("family") not in BASE_DEFAULTS[a["base"]]:
+    if a.get("base") not in BASES or a.get("family") not in FAMILIES:
         raise ValueError(f"unknown base {a.get('base')!r} or family {a.get('family')!r}")
-    for name in ["base", "family", *BASE_DEFAULTS[a["base"]][a["family"]]]:
+    for name in ["base", "family", *base_flags(a["family"])]:
         setattr(args, name, a[name])
     if not args.paper_obs_noise and args.obs_noise_var is None:
         args.paper_obs_noise, args.obs_noise_var = a["paper_obs_noise"], a["obs_noise_var"]

@@ -28,7 +28,7 @@ import tyro
 from tensorboard.summary.writer.event_file_writer import _AsyncWriterThread
 from torch.utils.tensorboard import SummaryWriter
 
-from fwvpo_utils import kernels
+from fwvpo_utils import flags, kernels
 from fwvpo_utils.checkpoints import (
     env_state,
     finite,
@@ -43,11 +43,11 @@ from fwvpo_utils.checkpoints import (
     write_json,
 )
 from fwvpo_utils.envs import VARIANTS
-from fwvpo_utils.flags import BASE_DEFAULTS, EVALUATION_FLAGS, env_family, newer_env_version
+from fwvpo_utils.flags import EVALUATION_FLAGS, base_flags, env_family, newer_env_version
 
 
 @dataclass
-class RunArgs:
+class RunArgs(metaclass=flags.RecordsGiven):
     """The flags of a run that are no part of its algorithm: each script's Args extends these."""
 
     # Evaluation
@@ -70,15 +70,15 @@ class RunArgs:
     wandb_project_name: str = "fwvpo"
     """the Weights and Biases project"""
     wandb_entity: Optional[str] = None
-    """the Weights and Biases entity (team)"""
+    """the Weights and Biases entity (team; None: your default entity)"""
     save_model: bool = False
     """if toggled, save weights, observation statistics and args to `runs/<run_name>/<script>.model`"""
     load_model: Optional[str] = None
-    """skip training: load this model file and only evaluate it"""
+    """skip training: load this model file and only evaluate it (None: train)"""
     checkpoint_every: int = 10
     """write the whole training state to `runs/<run>/checkpoint.pt` every this many iterations and at the end (0: never)"""
     resume: Optional[str] = None
-    """go on with the run in this folder from its checkpoint, with the run's own flags, in the same folder and log"""
+    """go on with the run in this folder from its checkpoint, with the run's own flags, in the same folder and log (None: a new run)"""
 
     family: tyro.conf.Suppress[Optional[str]] = None
     """set from the env: `classic` (discrete actions) or `mujoco` (continuous actions)"""
@@ -195,16 +195,10 @@ def signal_name(stop: KeyboardInterrupt) -> str:
     return signal.Signals(stop.args[0]).name if isinstance(stop, Stopped) else "SIGINT"
 
 
-# The flags named on the command line (set by `cli`); None when a script's main is called from Python,
-# where the flags given are those whose value is not the default.
-COMMAND_LINE_FLAGS: Optional[set] = None
-
-
 def given_flags(args, Args) -> dict:
-    if COMMAND_LINE_FLAGS is not None:
-        return {f.name: getattr(args, f.name) for f in fields(args) if f.name in COMMAND_LINE_FLAGS}
-    defaults = Args()
-    return {k: v for k, v in asdict(args).items() if v != getattr(defaults, k)}
+    """The flags a command line (or, from Python, the caller) gave, with their values (flags.given_names)."""
+    names = flags.given_names(args)
+    return {f.name: getattr(args, f.name) for f in fields(args) if f.name in names}
 
 
 def num_iterations(args) -> int:
@@ -229,6 +223,8 @@ class Run:
     writer: Optional[LogWriter] = None
     # The last 20 episodes' returns, for the progress line.
     recent_returns: list = field(default_factory=list)
+    # The step training has reached (check_stop keeps it), for the stop line.
+    global_step: int = 0
 
     @property
     def num_iterations(self) -> int:
@@ -256,6 +252,7 @@ class Run:
                 global_step, first_iteration = resumed["global_step"], resumed["iteration"] + 1
                 restore_rng_state(resumed["rng"])
             print(f"resumed at step {global_step}, iteration {first_iteration} of {self.num_iterations}")
+        self.global_step = global_step
         self.open_log()
         self.clock = dict(start=time.time(), start_step=global_step, last=time.time(), last_step=global_step)
         return global_step, first_iteration, next_obs_raw
@@ -296,7 +293,7 @@ class Run:
         """The run's tensorboard log (and Weights and Biases run), opened once a resumed run's state is put
         back: a checkpoint that does not fit leaves nothing written."""
         args, run_dir, resumed = self.args, self.dir, self.resumed
-        base_values = ", ".join(f"{k}={getattr(args, k)}" for k in BASE_DEFAULTS[args.base][args.family])
+        base_values = ", ".join(f"{k}={getattr(args, k)}" for k in base_flags(args.family))
         if args.track:
             import wandb
 
@@ -355,11 +352,47 @@ class Run:
                 f"error: {self.args.env_id} returned a non-finite reward before step {global_step}; {self.last_good()}"
             )
 
+    def check_stop(self, global_step: int):
+        """Stops the run here, between two steps, once a signal asked it to (`stopping` then writes its files)."""
+        self.global_step = global_step
+        check_stop()
+
+    @contextlib.contextmanager
+    def stopping(self, agent, envs):
+        """Training's loop, which a signal stops at a check (check_stop, check_losses): the run's last words
+        (`stopped`), then the stop goes on up to `cli`, which exits with the signal's status."""
+        try:
+            yield
+        except KeyboardInterrupt as stop:
+            self.stopped(stop, agent, self.global_step, envs)
+            raise
+
     def check_losses(self, terms: dict, global_step: int):
-        """Every term of a minibatch's loss finite, or one line naming the first that is not."""
+        """A minibatch's stop check (check_stop), then every term of its loss finite, or one line naming the
+        first that is not."""
+        self.check_stop(global_step)
         bad = next((name for name, value in terms.items() if not torch.isfinite(value)), None)
         if bad is not None:
             raise SystemExit(f"error: non-finite {bad} at step {global_step}; {self.last_good()}")
+
+    def log_update(self, global_step: int, optimizer, losses: dict, stats: dict, clipfracs: list, values, returns, charts):
+        """An update's scalars as CleanRL logs them (the learning rates, each loss term, the KL estimates, the
+        clip fraction, the critic's explained variance, the speed), and the script's own `charts` by tag."""
+        y_pred, y_true = values.cpu().numpy(), returns.cpu().numpy()
+        var_y = np.var(y_true)
+        explained_var = np.nan if var_y == 0 else 1 - np.var(y_true - y_pred) / var_y
+        writer = self.writer
+        writer.add_scalar("charts/learning_rate_actor", optimizer.param_groups[0]["lr"], global_step)
+        writer.add_scalar("charts/learning_rate_critic", optimizer.param_groups[1]["lr"], global_step)
+        for name, value in losses.items():
+            writer.add_scalar(f"losses/{name}", value.item(), global_step)
+        writer.add_scalar("losses/old_approx_kl", stats["old_approx_kl"].item(), global_step)
+        writer.add_scalar("losses/approx_kl", stats["approx_kl"].item(), global_step)
+        writer.add_scalar("losses/clipfrac", np.mean(clipfracs), global_step)
+        writer.add_scalar("losses/explained_variance", explained_var, global_step)
+        writer.add_scalar("charts/SPS", self.sps(global_step), global_step)
+        for tag, value in charts.items():
+            writer.add_scalar(tag, value, global_step)
 
     def close_logs(self):
         if self.writer is None:
@@ -466,7 +499,7 @@ def start_run(args, Args, script: str, resolve: Callable, make_agent: Callable) 
     # Argument checks on every distribution built in the hot loops cost more than the networks.
     torch.distributions.Distribution.set_default_validate_args(False)
     run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    base_values = ", ".join(f"{k}={getattr(args, k)}" for k in BASE_DEFAULTS[args.base][args.family])
+    base_values = ", ".join(f"{k}={getattr(args, k)}" for k in base_flags(args.family))
     print(f"{script}.py on {args.env_id}, base {args.base}")
     print("flags given: " + (", ".join(f"{flag_names([k])} {v}" for k, v in given.items()) or "none"))
     print(f"base {args.base}: {base_values}")
@@ -618,67 +651,48 @@ def _sections(Args) -> list:
     return own[:at] + block + [(title, members) for title, members in own[at:] if title not in shared]
 
 
-def _tri_state(annotation) -> bool:
-    """Optional[bool] set by --base when not given: on the command line a --x/--no-x pair."""
-    return typing.get_origin(annotation) is typing.Union and set(typing.get_args(annotation)) == {bool, type(None)}
-
-
 def _grouped(Args):
     """A dataclass of one nested dataclass per section of Args, their flags unprefixed: the same flags as
-    Args, in --help by section. Returns it and the names of the tri-state booleans."""
+    Args, in --help by section."""
     types = typing.get_type_hints(Args, include_extras=True)
     defaults = {f.name: f for f in fields(Args)}
-    groups, tri = [], set()
+    groups = []
     for i, (title, members) in enumerate(_sections(Args)):
         spec = []
         for name, doc in members:
-            annotation, hint = types[name], None
+            annotation = types[name]
             if typing.get_origin(annotation) is typing.Annotated:
-                extras = annotation.__metadata__
-                if any(getattr(e, "__name__", "") == "Suppress" or "Suppress" in repr(e) for e in extras):
+                if any(getattr(e, "__name__", "") == "Suppress" or "Suppress" in repr(e) for e in annotation.__metadata__):
                     continue
-                hint = next((e.help_behavior_hint for e in extras if getattr(e, "help_behavior_hint", None)), None)
                 annotation = typing.get_args(annotation)[0]
-            default, metavar = defaults[name].default, None
-            if _tri_state(annotation) and default is None:
-                annotation, default = bool, False
-                tri.add(name)
-            elif hint is not None and typing.get_origin(annotation) is typing.Union:  # None means "by the base"
-                inner = next(a for a in typing.get_args(annotation) if a is not type(None))
-                choices = typing.get_args(inner) if typing.get_origin(inner) is typing.Literal else None
-                metavar = "{" + ",".join(choices) + "}" if choices else inner.__name__.upper()
-            config = tyro.conf.arg(help=doc, help_behavior_hint=hint, metavar=metavar)
-            spec.append((name, Annotated[annotation, config], field(default=default)))
+            spec.append((name, Annotated[annotation, tyro.conf.arg(help=doc)], field(default=defaults[name].default)))
         group = make_dataclass(f"Group{i}", spec)
         spec_field = Annotated[group, tyro.conf.OmitArgPrefixes, tyro.conf.arg(name=title)]
         groups.append((f"group{i}", spec_field, field(default_factory=group)))
-    return make_dataclass("Flags", groups), tri
+    return make_dataclass("Flags", groups)
 
 
 def parse_args(Args, argv, description=None):
     """Args from a command line, --help by section (env and budget, the algorithm's, PPO's, the run's)."""
-    view, tri = _grouped(Args)
-    parsed = tyro.cli(view, args=argv, description=description)
+    parsed = tyro.cli(_grouped(Args), args=argv, description=description)
     named = _named_flags(argv)
     values = {}
     for group in fields(parsed):
         for f in fields(getattr(parsed, group.name)):
-            value = getattr(getattr(parsed, group.name), f.name)
-            values[f.name] = value if f.name not in tri or f.name in named else None
-    return Args(**values)
+            values[f.name] = getattr(getattr(parsed, group.name), f.name)
+    # only the flags named: those not named are Args' defaults, and given_names tells the two apart
+    return Args(**{name: value for name, value in values.items() if name in named})
 
 
 def cli(main: Callable, Args):
     """`python <script>.py ...`: the flags parsed, Ctrl-C and SIGTERM caught between steps, and the exit
     status a shell gives a process its signal ended (128 + its number)."""
-    global COMMAND_LINE_FLAGS
     # gymnasium warns, in colour, at every make of an older env version; main says it once, plainly
     warnings.filterwarnings("ignore", message=".*is out of date.*", category=DeprecationWarning)
     signal.signal(signal.SIGINT, stop_on_signal)
     signal.signal(signal.SIGTERM, stop_on_signal)
     try:
         args = parse_args(Args, sys.argv[1:], sys.modules[main.__module__].__doc__)
-        COMMAND_LINE_FLAGS = _named_flags(sys.argv[1:]) & {f.name for f in fields(Args)}
         main(args)
     except KeyboardInterrupt as stop:
         if not getattr(stop, "reported", False):  # stopped while setting up or evaluating, not training

@@ -249,6 +249,24 @@ def test_paper_is_the_default_base_and_every_flag_overrides_it():
     assert {k: getattr(args, k) for k in flags} == flags
 
 
+@pytest.mark.parametrize("command_line", [False, True])
+def test_a_given_flag_wins_over_the_preset_even_at_args_own_value(command_line):
+    """--base cleanrl anneals, a MuJoCo env takes 10,240 steps: a flag given at Args' own value (no annealing,
+    2,000 steps) is still given, from code and from a command line alike."""
+    from fwvpo_utils.runs import parse_args
+
+    for script in scripts_for("mujoco"):
+        given = dict(anneal_lr=False, update_epochs=script.Args().update_epochs, fixed_action_std=True)
+        if command_line:
+            argv = ["--env-id", "Hopper-v4", "--base", "cleanrl", "--no-anneal-lr", "--fixed-action-std"]
+            args = parse_args(script.Args, argv + ["--update-epochs", str(given["update_epochs"])])
+        else:
+            args = script.Args(env_id="Hopper-v4", base="cleanrl", **given)
+        args = script.resolve_args(args)
+        assert {k: getattr(args, k) for k in given} == given, script.__name__
+        assert args.num_steps == 2048 and args.adam_eps == 1e-5, script.__name__  # the preset, where no flag is given
+
+
 @pytest.mark.parametrize(
     "kwargs, message",
     [

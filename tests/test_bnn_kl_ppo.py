@@ -15,6 +15,7 @@ from torch.distributions import Normal, kl_divergence
 
 import bnn_kl_ppo
 import ppo
+from fwvpo_utils import diagnostics
 from fwvpo_utils.checkpoints import save_model
 
 CARTPOLE_TINY = dict(num_steps=200, num_minibatches=2, update_epochs=2, total_timesteps=400, eval_episodes=0)
@@ -123,13 +124,13 @@ def test_sigma_init_is_a_fraction_of_each_layers_prior_scale_and_the_logged_sigm
             torch.testing.assert_close(sigma, torch.full_like(sigma, 0.4 / math.sqrt(fan_in)))
     n = [4 * 64 + 64, 64 * 64 + 64, 64 * 2 + 2]
     expected = (n[0] * 0.4 / 2 + (n[1] + n[2]) * 0.4 / 8) / sum(n)
-    assert bnn_kl_ppo.mean_weight_sigma(agent.actor) == pytest.approx(expected, rel=1e-5)
+    assert diagnostics.mean_weight_sigma(agent.actor) == pytest.approx(expected, rel=1e-5)
     # every sigma of a layer equal: no spread of log sigma yet, though the layers differ
-    assert bnn_kl_ppo.log_sigma_std(agent.actor) < 1e-6
+    assert diagnostics.log_sigma_std(agent.actor) < 1e-6
     with torch.no_grad():
         layer = agent.actor.bayesian_layers()[1]
         layer.weight_rho.copy_(torch.log(torch.expm1(torch.rand_like(layer.weight_rho) * 0.2 + 0.01)))
-    assert bnn_kl_ppo.log_sigma_std(agent.actor) > 0.1
+    assert diagnostics.log_sigma_std(agent.actor) > 0.1
 
 
 @pytest.mark.parametrize("env_id, bnn_layers", [("CartPole-v1", 3), ("Hopper-v4", 2)])
@@ -195,7 +196,7 @@ def test_acting_draws_fresh_weights_every_call():
     obs = torch.randn(4, obs_dim)
     first, second = agent.actor(obs, 1), agent.actor(obs, 1)
     assert not torch.allclose(first, second)
-    assert bnn_kl_ppo.function_spread(agent, obs, 10) > 0.1
+    assert diagnostics.function_spread(agent, obs, 10) > 0.1
 
 
 @pytest.mark.parametrize("env_id, bnn_layers", [("CartPole-v1", 3), ("Hopper-v4", 2)])
@@ -254,7 +255,7 @@ def test_with_every_sigma_zero_the_loss_is_ppos(env_id, bnn_layers, base):
                 target.bias_rho.fill_(-math.inf)
             else:
                 target.load_state_dict(source.state_dict())
-    assert bnn_kl_ppo.mean_weight_sigma(agent.actor) == 0.0
+    assert diagnostics.mean_weight_sigma(agent.actor) == 0.0
     obs, actions, _, advantages, returns, values = random_batch(obs_dim, action_space)
     with torch.no_grad():
         _, ref_logprob, _, _ = reference.get_action_and_value(obs, actions)
@@ -302,7 +303,7 @@ def test_minimising_the_divergence_alone_shrinks_sigma_towards_a_small_prior_but
         sigmas = [s for layer in agent.actor.bayesian_layers() for _, s in layer.mu_sigma()]
         assert all((s > 0).all() for s in sigmas)
     assert bnn_kl_ppo.weight_divergence(agent.actor, kind, prior_sigma, 1).item() < start
-    assert bnn_kl_ppo.mean_weight_sigma(agent.actor) < 0.01
+    assert diagnostics.mean_weight_sigma(agent.actor) < 0.01
 
 
 def actor_grads(agent, loss):
@@ -330,7 +331,7 @@ def test_the_loss_gradient_is_the_surrogates_plus_coefficient_times_the_divergen
     torch.testing.assert_close(actor_grads(agent, loss) - actor_grads(agent, loss_off), expected, rtol=1e-4, atol=1e-7)
     # the logged parts are the same terms
     torch.testing.assert_close(actor_grads(agent, stats["parts"][divergence]), expected, rtol=1e-5, atol=1e-8)
-    norms = bnn_kl_ppo.actor_grad_norms(agent, stats["parts"])
+    norms = diagnostics.actor_grad_norms(agent, stats["parts"])
     assert norms[f"grad_norm/{divergence}"] == pytest.approx(expected.norm().item(), rel=1e-4)
 
 

@@ -14,6 +14,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 import fbnn_kl_ppo
 import ppo
+from fwvpo_utils import diagnostics
 
 
 def cosine(a: torch.Tensor, b: torch.Tensor) -> float:
@@ -305,7 +306,7 @@ def test_the_functional_kl_alone_moves_the_function_spread_towards_the_gp_priors
         eps=1e-5,
     )
     with torch.no_grad():
-        start, start_sigma = fbnn_kl_ppo.function_spread(agent, ms, 200), fbnn_kl_ppo.mean_weight_sigma(agent.actor)
+        start, start_sigma = diagnostics.function_spread(agent, ms, 200), diagnostics.mean_weight_sigma(agent.actor)
     for _ in range(150):
         f = agent.actor(ms, args.kl_function_samples)
         surrogate, _ = fbnn_kl_ppo.functional_kl_surrogate(f.permute(2, 0, 1), chol, None, args.ssge_eig_ratio)
@@ -313,7 +314,7 @@ def test_the_functional_kl_alone_moves_the_function_spread_towards_the_gp_priors
         (args.kl_coef * surrogate).backward()
         optimizer.step()
     with torch.no_grad():
-        end, end_sigma = fbnn_kl_ppo.function_spread(agent, ms, 200), fbnn_kl_ppo.mean_weight_sigma(agent.actor)
+        end, end_sigma = diagnostics.function_spread(agent, ms, 200), diagnostics.mean_weight_sigma(agent.actor)
     assert (end > 1.5 * start) if direction == "up" else (end < start / 1.5), (start, end)
     assert (end_sigma > start_sigma) if direction == "up" else (end_sigma < start_sigma), (start_sigma, end_sigma)
 

@@ -4,7 +4,6 @@ and short trainings of both scripts. Run from the repository root: python -m pyt
 """
 
 import copy
-import dataclasses
 import json
 import math
 
@@ -17,6 +16,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 import fwvpo_continuous
 import fwvpo_ppo
 import ppo
+from fwvpo_utils import diagnostics
 from fwvpo_utils.envs import VARIANTS
 
 SPACES = {fwvpo_ppo: gym.spaces.Discrete(2), fwvpo_continuous: gym.spaces.Box(-1, 1, (3,))}
@@ -109,7 +109,7 @@ def measurement_set(fw, num_states=32):
 
 def regulariser_setup(fw, agent, num_states, **alphas):
     args = fw.Args(**{f"alpha_{k}": alphas.get(k, 0.0) for k in ("old", "prior", "marginal")})
-    names = fw.active_critics(fw.regulariser_flags(args)["alphas"])
+    names = fw.active_critics(args)
     in_dims = [num_states // 2 if n == "marginal" else num_states for n in names]
     critics, optimizer = fw.make_critics(names, in_dims, args.critic_width, args.critic_lr) if names else (None, None)
     old_actor = copy.deepcopy(agent.actor) if "old" in names else None
@@ -124,7 +124,7 @@ def test_w_marginal_is_zero_when_both_groups_come_from_q():
     args.num_function_samples = 50
     w_prior, w_marginal = [], []
     for _ in range(40):  # q stays as it is: both of W_Y's groups are draws of one q
-        _, terms, _ = fw.functional_regulariser(agent, old_actor, critics, optimizer, ms, **fw.regulariser_flags(args))
+        _, terms = fw.functional_regulariser(agent, old_actor, critics, optimizer, ms, **fw.regulariser_flags(args))
         w_prior.append(terms["w_prior"].item())
         w_marginal.append(terms["w_marginal"].item())
     # the same critics and draws tell q from the prior, but not q on (Y, U) restricted to Y from q on Y
@@ -168,14 +168,17 @@ def test_sigma_zero_and_alphas_zero_give_ppo_loss(fw, bnn_layers, base):
     ppo_args = ppo.resolve_args(ppo.Args(env_id=env_id, base=base))
     expected, _, _ = ppo.ppo_loss(ppo_agent, obs, actions, logprobs, advantages, returns, values, ppo_args)
     args, critics, optimizer, old_actor = regulariser_setup(fw, agent, 32)
-    args = fw.resolve_args(dataclasses.replace(args, env_id=env_id, base=base, ratio="mixture"))
+    # a new Args, not dataclasses.replace, which names (gives) every flag: the base's preset would then set none
+    args = fw.resolve_args(
+        fw.Args(alpha_old=0.0, alpha_prior=0.0, alpha_marginal=0.0, env_id=env_id, base=base, ratio="mixture")
+    )
     assert critics is None and old_actor is None
     loss, _, _ = fw.ppo_loss(agent, obs, actions, logprobs, advantages, returns, values, args)
-    reg, terms, _ = fw.functional_regulariser(
+    w, terms = fw.functional_regulariser(
         agent, old_actor, critics, optimizer, measurement_set(fw), **fw.regulariser_flags(args)
     )
     assert terms == {}
-    torch.testing.assert_close(loss + reg, expected)
+    torch.testing.assert_close(fw.eq12_loss(loss, w, args)[0], expected)
 
 
 @pytest.mark.parametrize("fw,bnn_layers", [(fwvpo_ppo, 3), (fwvpo_continuous, 2)])
@@ -187,7 +190,8 @@ def test_regulariser_sends_gradient_to_every_mu_and_rho(fw, bnn_layers):
             p.add_(0.2 * torch.randn_like(p))
     ms = measurement_set(fw)
     for _ in range(5):
-        reg, terms, _ = fw.functional_regulariser(agent, old_actor, critics, optimizer, ms, **fw.regulariser_flags(args))
+        w, terms = fw.functional_regulariser(agent, old_actor, critics, optimizer, ms, **fw.regulariser_flags(args))
+    reg, _ = fw.eq12_loss(torch.zeros(()), w, args)
     assert terms["w_prior"] > 0 and terms["w_old"] > 0
     agent.zero_grad()
     reg.backward()
@@ -224,7 +228,8 @@ def test_the_regulariser_gradient_is_each_alpha_times_its_ws_term_by_term(fw, mo
     num, width = args.num_function_samples, critics.mask.shape[1]
     for seed in range(20):  # the first seed whose W_Y estimate is negative
         torch.manual_seed(seed)
-        reg, terms, parts = fw.functional_regulariser(agent, old_actor, critics, optimizer, ms, **fw.regulariser_flags(args))
+        estimates, terms = fw.functional_regulariser(agent, old_actor, critics, optimizer, ms, **fw.regulariser_flags(args))
+        reg, parts = fw.eq12_loss(torch.zeros(()), estimates, args)
         torch.manual_seed(seed)
         f = agent.actor(ms.states, num)
         with torch.no_grad():
@@ -284,14 +289,15 @@ def test_w_to_the_gp_prior_alone_moves_the_function_spread_towards_the_priors(gp
         eps=1e-5,
     )
     with torch.no_grad():
-        start = fw.function_spread(agent, states, 200)
+        start = diagnostics.function_spread(agent, states, 200)
     for _ in range(300):
-        reg, _, _ = fw.functional_regulariser(agent, old_actor, critics, critic_optimizer, ms, **fw.regulariser_flags(args))
+        w, _ = fw.functional_regulariser(agent, old_actor, critics, critic_optimizer, ms, **fw.regulariser_flags(args))
+        reg, _ = fw.eq12_loss(torch.zeros(()), w, args)
         optimizer.zero_grad()
         reg.backward()
         optimizer.step()
     with torch.no_grad():
-        end = fw.function_spread(agent, states, 200)
+        end = diagnostics.function_spread(agent, states, 200)
     assert (end > 1.5 * start) if direction == "up" else (end < 0.9 * start), (start, end)
 
 
@@ -316,7 +322,7 @@ def test_alpha_zero_removes_its_critic_and_its_work(off):
         ms.prior_chol = None  # a prior draw would fail on it
     actor_forward = agent.actor.forward
     agent.actor.forward = lambda x, n: calls.append(len(x)) or actor_forward(x, n)
-    _, terms, _ = fw.functional_regulariser(agent, old_actor, critics, optimizer, ms, **fw.regulariser_flags(args))
+    _, terms = fw.functional_regulariser(agent, old_actor, critics, optimizer, ms, **fw.regulariser_flags(args))
     assert f"w_{off}" not in terms and f"gradient_penalty_{off}" not in terms
     assert all(f"w_{k}" in terms and f"gradient_penalty_{k}" in terms for k in critics.names)
     # q on Y alone is drawn (for the critics' steps, then for the actor's) only for W_Y

@@ -15,6 +15,7 @@ import fwvpo_continuous
 import fwvpo_ppo
 from benchmark import mechanism
 from benchmark.scalars import read_scalars
+from fwvpo_utils import diagnostics
 
 BNN_SCRIPTS = [bnn_kl_ppo, fbnn_kl_ppo, fwvpo_ppo, fwvpo_continuous]
 SIGMA_INIT = 0.5
@@ -33,7 +34,7 @@ def hand_sigma_change(actor, sigma_init=SIGMA_INIT):
 @pytest.mark.parametrize("script", BNN_SCRIPTS, ids=lambda m: m.__name__)
 def test_sigma_change_is_zero_at_the_start_and_each_layers_mean_relative_move_after(script):
     actor = script.BNNActor(4, 2, 3, SIGMA_INIT)
-    assert script.sigma_change(actor) == (0.0, 0.0)
+    assert diagnostics.sigma_change(actor) == (0.0, 0.0)
     moves = [0.1, 0.3, 0.2]
     with torch.no_grad():
         for layer, c in zip(actor.bayesian_layers(), moves):
@@ -42,7 +43,7 @@ def test_sigma_change_is_zero_at_the_start_and_each_layers_mean_relative_move_af
             layer.weight_rho.fill_(rho)
             layer.bias_rho.fill_(rho)
             layer.weight_rho[0, 0] = math.log(math.expm1(sigma_0 * (1 - c)))  # a move down counts as much
-    mean, spread = script.sigma_change(actor)
+    mean, spread = diagnostics.sigma_change(actor)
     assert mean == pytest.approx(np.mean(moves), abs=1e-5) and spread == pytest.approx(np.std(moves), abs=1e-5)
     assert (mean, spread) == pytest.approx(hand_sigma_change(actor), abs=1e-6)
     # the stored results' reader computes the same from a saved state dict
@@ -54,7 +55,7 @@ def test_a_terms_share_is_its_gradient_norm_over_the_surrogates_and_zero_when_it
     actor = script.BNNActor(4, 2, 2, SIGMA_INIT)
     agent = SimpleNamespace(actor=actor, actor_parameters=lambda: list(actor.parameters()))
     out = actor(torch.randn(5, 4), 3).square().mean()
-    norms = script.actor_grad_norms(agent, dict(surrogate=out, w_old=3.0 * out, kl=0.0 * out))
+    norms = diagnostics.actor_grad_norms(agent, dict(surrogate=out, w_old=3.0 * out, kl=0.0 * out))
     assert norms["grad_share/w_old"] == pytest.approx(3.0, rel=1e-5)
     assert norms["grad_share/kl"] == 0.0
     assert "grad_share/surrogate" not in norms

@@ -116,7 +116,7 @@ def test_a_signal_is_only_recorded_by_the_handler_and_raised_between_steps(monke
     monkeypatch.setattr(fwvpo_utils.runs, "STOP_SIGNAL", [])
     stop_on_signal(signal.SIGTERM, None)  # raises nothing where the run is: it may hold a library's lock
     with pytest.raises(Stopped) as stop:
-        ppo.check_stop()
+        fwvpo_utils.runs.check_stop()
     assert stop.value.args[0] == signal.SIGTERM
 
 

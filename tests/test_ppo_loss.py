@@ -47,7 +47,7 @@ def batch():
 
 
 def args(**overrides):
-    fields = dict(clip_coef=0.2, norm_adv=False, clip_vloss=True, ent_coef=0.01, vf_coef=0.5)
+    fields = dict(advantage="gae", clip_coef=0.2, norm_adv=False, clip_vloss=True, ent_coef=0.01, vf_coef=0.5)
     return dataclasses.replace(ppo.Args(), **{**fields, **overrides})
 
 

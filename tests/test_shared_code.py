@@ -23,6 +23,7 @@ SHARED = {
             "layer_init",
             "compute_gae",
             "compute_mc_returns",
+            "advantages_and_returns",
         )
     },
     **{
@@ -30,11 +31,6 @@ SHARED = {
         for name in (
             "BayesianLinear",
             "BNNActor",
-            "function_spread",
-            "mean_weight_sigma",
-            "log_sigma_std",
-            "sigma_change",
-            "actor_grad_norms",
             "evaluate",
         )
     },
@@ -56,16 +52,23 @@ SHARED = {
             "critic_samples",
             "entropy_hinge",
             "functional_regulariser",
+            "eq12_loss",
             "draw_measurement_set",
             "gp_prior_cholesky",
             "ppo_loss",
             "LOSS_FLAGS",
             "gp_prior_flags",
             "regulariser_flags",
+            "make_regulariser",
         )
     },
     "make_agent": BNN,
-    "BNN_LAYERS": ["bnn_kl_ppo.py", "fbnn_kl_ppo.py"],
+    "make_optimizer": BNN,
+    # The PPO bases' values: what --base cleanrl changes, on classic control and on MuJoCo.
+    "CLEANRL": TRAINING,
+    "CLEANRL_MUJOCO": [*BOTH, CONTINUOUS],
+    "MUJOCO": ["bnn_kl_ppo.py", "fbnn_kl_ppo.py"],  # ppo.py's has no Bayesian layers
+    "PRESETS": BOTH,
     # Family code: a FWVPO script holds the copy of its own family only.
     **{name: [*BOTH, CONTINUOUS] for name in ("action_std_at", "make_env", "make_vec_env", "model_head")},
     "mixture_log_prob": BNN,
@@ -103,6 +106,7 @@ def _module(script):
 def test_no_script_holds_a_copy_of_the_run_machinery():
     """What fwvpo_utils holds lives there once: a script that defines one of its names again has forked it."""
     import fwvpo_utils.checkpoints
+    import fwvpo_utils.diagnostics
     import fwvpo_utils.envs
     import fwvpo_utils.fastpath
     import fwvpo_utils.flags
@@ -112,6 +116,7 @@ def test_no_script_holds_a_copy_of_the_run_machinery():
     machinery = set()
     shared = (
         fwvpo_utils.checkpoints,
+        fwvpo_utils.diagnostics,
         fwvpo_utils.envs,
         fwvpo_utils.fastpath,
         fwvpo_utils.flags,
@@ -128,11 +133,83 @@ def test_no_script_holds_a_copy_of_the_run_machinery():
 def test_fwvpo_main_differs_between_the_families_only_by_the_action_std_schedule():
     schedule = (
         "            if args.fixed_action_std:\n                agent.action_std.fill_(action_std_at(global_step))\n",
-        "            if args.fixed_action_std:\n"
-        '                writer.add_scalar("charts/action_std", agent.action_std[0, 0].item(), global_step)\n',
+        '            if args.fixed_action_std:\n                charts["charts/action_std"] = agent.action_std[0, 0].item()\n',
     )
     continuous = DEFINITIONS[CONTINUOUS]["main"]
     assert all(continuous.count(block) == 1 for block in schedule)
     for block in schedule:
         continuous = continuous.replace(block, "")
     assert continuous == DEFINITIONS[DISCRETE]["main"]
+
+
+def args_section(script: str, title: str) -> str:
+    """The source of one section of a script's Args, from its `# Title` comment to the next blank line."""
+    source = DEFINITIONS[script]["Args"]
+    start = source.index(f"\n    # {title}")
+    return source[start : source.index("\n\n", start + 1)]
+
+
+def field_docs(script: str, section: str) -> dict:
+    """Each field of the section: its line (name, type, default) and its docstring."""
+    lines = [line.strip() for line in args_section(script, section).splitlines()[1:] if not line.strip().startswith("#")]
+    return {lines[i].split(":")[0]: (lines[i], lines[i + 1]) for i in range(0, len(lines), 2)}
+
+
+def test_ppo_flags_are_the_same_in_every_script():
+    """Name, type, default and docstring of each PPO flag: the same in every script that trains its family by
+    default; fwvpo_continuous.py, whose Args are MuJoCo's, differs only in the values MUJOCO changes."""
+    reference = field_docs("ppo.py", "PPO")
+    for script in BNN:
+        own = field_docs(script, "PPO")
+        if script == DISCRETE:  # no Gaussian head
+            reference_here = {k: v for k, v in reference.items() if k not in ("clip_action", "tanh_mean", "fixed_action_std")}
+        else:
+            reference_here = reference
+        assert own.keys() == reference_here.keys(), script
+        for name, (line, doc) in own.items():
+            assert doc == reference_here[name][1], (script, name)
+            if script != CONTINUOUS:
+                assert line == reference_here[name][0], (script, name)
+    ppo, continuous = _module("ppo.py"), _module(CONTINUOUS)
+    mujoco = {**{k: getattr(ppo.Args(), k) for k in reference}, **ppo.MUJOCO}
+    assert {k: getattr(continuous.Args(), k) for k in reference} == {k: mujoco[k] for k in reference}
+    assert continuous.Args().total_timesteps == ppo.MUJOCO["total_timesteps"]
+
+
+def help_entries(text: str) -> dict:
+    """Each flag's entry in a --help of one column: its first line and those under it, joined."""
+    entries, name = {}, None
+    for raw in text.splitlines():
+        body = raw.lstrip("│")  # a box's border where the output is a terminal
+        indent, line = len(body) - len(body.lstrip()), body.strip("│ ")
+        if line.startswith("--") and indent <= 2:  # a flag's first line; the lines under it are indented further
+            name = line.split()[0].rstrip(",")
+            entries[name] = line
+        elif name is not None and line and indent > 2:
+            entries[name] += " " + line
+        else:
+            name = None
+    return {name: " ".join(entry.split()) for name, entry in entries.items()}
+
+
+@pytest.mark.parametrize("script", TRAINING + ["gmm_toy.py"])
+def test_help_shows_a_value_for_every_default(script, monkeypatch, capsys):
+    """--help names each flag's default as a value; a default of None says in its docstring what None does."""
+    from dataclasses import fields
+
+    import tyro
+
+    from fwvpo_utils.runs import parse_args
+
+    module = _module(script)
+    monkeypatch.setenv("COLUMNS", "100")  # one column
+    with pytest.raises(SystemExit):
+        tyro.cli(module.Args, args=["--help"]) if script == "gmm_toy.py" else parse_args(module.Args, ["--help"])
+    entries = help_entries(capsys.readouterr().out)
+    for f in fields(module.Args):
+        if f.name == "family":  # set from the env, not a flag
+            continue
+        entry = entries["--" + f.name.replace("_", "-")]
+        assert "(default: " in entry and "by --base" not in entry, (script, entry)
+        if f.default is None:  # a value too, where the docstring says what it does
+            assert "None: " in entry, (script, entry)

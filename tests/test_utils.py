@@ -238,7 +238,10 @@ def test_the_command_line_reads_args_by_section_with_flat_names(script, capsys):
     assert parse_args(module.Args, []) == module.Args()
     args = parse_args(module.Args, ["--seed", "3", "--no-anneal-lr", "--adam-eps", "1e-5", "--save-model", "--norm-obs"])
     expected = module.Args(seed=3, anneal_lr=False, adam_eps=1e-5, save_model=True, norm_obs=True)
-    assert args == expected and args.norm_adv is None  # a base-set flag not given stays the base's to set
+    # the flags named are given, at Args' own value too (--no-anneal-lr); a preset sets only the others
+    from fwvpo_utils.flags import given_names
+
+    assert args == expected and given_names(args) == {"seed", "anneal_lr", "adam_eps", "save_model", "norm_obs"}
     with pytest.raises(SystemExit):
         parse_args(module.Args, ["--help"])
     out = capsys.readouterr().out
