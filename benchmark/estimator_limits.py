@@ -38,7 +38,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from benchmark.runner import ROOT, git_commit, load_script, package_versions
+from benchmark.runner import ROOT, git_commit, load_script, package_versions, script_args
 
 OUTPUT = os.path.join(ROOT, "benchmark", "results", "estimator_limits.json")
 # (b)'s pairs of Gaussians, q (the critic's x side) against p: per output dimension mean + sd L z, z ~ N(0, I)
@@ -90,12 +90,10 @@ def closed_forms(problem: dict, n: int, chol=None) -> dict:
 
 def load_scripts():
     """Both scripts as modules, with their CartPole-v1 defaults under --base paper resolved."""
-    import tyro
-
     fw = load_script(os.path.join(ROOT, "fwvpo_ppo.py"))
-    fw_args = fw.resolve_args(tyro.cli(fw.Args, args=["--env-id", "CartPole-v1", "--base", "paper"]))
+    fw_args = fw.resolve_args(script_args(fw, ["--env-id", "CartPole-v1", "--base", "paper"]))
     fb = load_script(os.path.join(ROOT, "fbnn_kl_ppo.py"))
-    fb_args = fb.resolve_args(tyro.cli(fb.Args, args=["--env-id", "CartPole-v1", "--base", "paper"]))
+    fb_args = fb.resolve_args(script_args(fb, ["--env-id", "CartPole-v1", "--base", "paper"]))
     return fw, fw_args, fb, fb_args
 
 

@@ -260,6 +260,13 @@ def load_script(path: str, name: Optional[str] = None):
     return module
 
 
+def script_args(module, argv: List[str]):
+    """A loaded script's Args from a command line, as `python <script>.py` parses it: by the parse_args of its
+    own checkout's fwvpo_utils.runs (reached through the script's `cli`: cost/before_after.py holds two
+    checkouts' packages at once), which records the flags named, so that --base's presets fill the others."""
+    return module.cli.__globals__["parse_args"](module.Args, argv)
+
+
 # ----------------------------------------------------------------------------- executing one run
 
 

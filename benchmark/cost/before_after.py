@@ -13,6 +13,7 @@ Training flags for both go after `--`.
 
 import argparse
 import contextlib
+import copy
 import io
 import os
 import statistics
@@ -23,7 +24,7 @@ import warnings
 
 import torch
 
-from benchmark.runner import ROOT, load_script, split_at_dashes
+from benchmark.runner import ROOT, load_script, script_args, split_at_dashes
 
 
 def main():
@@ -43,13 +44,13 @@ def main():
     for root in (opts.before, ROOT):
         if not os.path.isfile(os.path.join(root, opts.script)):
             raise SystemExit(f"error: no {opts.script} in {root}")
-    import tyro
-
     torch.set_num_threads(1)
-    modules = {
-        "before": load_script(os.path.join(os.path.abspath(opts.before), opts.script), "before_" + opts.script[:-3]),
-        "after": load_script(os.path.join(ROOT, opts.script), "after_" + opts.script[:-3]),
-    }
+    flags = ["--env-id", opts.env_id, "--total-timesteps", str(opts.steps), "--eval-episodes", "0", "--checkpoint-every", "0"]
+    modules = {}
+    for name, root in (("before", os.path.abspath(opts.before)), ("after", ROOT)):
+        module = load_script(os.path.join(root, opts.script), f"{name}_{opts.script[:-3]}")
+        # parsed while its checkout's fwvpo_utils is the one imported: a parser may read that package's classes
+        modules[name] = module, script_args(module, [*flags, "--exp-name", name, *extra])
     # the optimiser's first construction imports torch._dynamo, seconds of start-up that are not training
     torch.optim.Adam([torch.zeros(1, requires_grad=True)])
     os.chdir(tempfile.mkdtemp())  # the runs' logs go to a scratch folder
@@ -57,9 +58,8 @@ def main():
     for round_ in range(opts.rounds):
         # the order alternates, so that a drift of the machine's speed within a round favours neither
         for name in ("before", "after") if round_ % 2 == 0 else ("after", "before"):
-            module = modules[name]
-            flags = ["--env-id", opts.env_id, "--total-timesteps", str(opts.steps), "--eval-episodes", "0"]
-            args = tyro.cli(module.Args, args=[*flags, "--checkpoint-every", "0", "--exp-name", name, *extra])
+            module, parsed = modules[name]
+            args = copy.deepcopy(parsed)  # a run resolves its args in place: each starts from the command line's
             start = time.thread_time()
             with contextlib.redirect_stdout(io.StringIO()):
                 module.main(args)

@@ -62,9 +62,9 @@ def rows():
 FAULTS = """
 import os, resource, statistics, sys, tempfile, warnings
 warnings.filterwarnings("ignore")
-import tyro
 import fwvpo_ppo  # from the working folder, the project's root
 from fwvpo_utils import kernels
+from fwvpo_utils.runs import parse_args
 os.chdir(tempfile.mkdtemp())
 if not {keep}:
     kernels.keep_freed_memory = lambda: False  # glibc's defaults
@@ -75,7 +75,7 @@ def counted(*args, **kwargs):
 fwvpo_ppo.ppo_loss = counted
 flags = ["--total-timesteps", "2000", "--eval-episodes", "0", "--checkpoint-every", "0"]
 sys.stdout = open(os.devnull, "w")
-fwvpo_ppo.main(tyro.cli(fwvpo_ppo.Args, args=flags))
+fwvpo_ppo.main(parse_args(fwvpo_ppo.Args, flags))
 sys.stdout = sys.__stdout__
 print(statistics.median(b - a for a, b in zip(faults[10:], faults[11:])))
 """

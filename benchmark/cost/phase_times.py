@@ -26,7 +26,7 @@ import warnings
 
 import torch
 
-from benchmark.runner import ROOT, load_script, split_at_dashes
+from benchmark.runner import ROOT, load_script, script_args, split_at_dashes
 
 # Each script's phases in the order main() reaches them, (depth, name): a module-level function of
 # the script, or `acting` and `backward`.
@@ -124,10 +124,8 @@ def main():
             setattr(module, name, timed(name, getattr(module, name)))
     torch.set_num_threads(1)
     os.chdir(tempfile.mkdtemp())  # the run's logs go to a scratch folder
-    import tyro
-
     flags = ["--env-id", opts.env_id, "--total-timesteps", str(opts.steps), "--eval-episodes", "0", *extra]
-    args = tyro.cli(module.Args, args=flags)
+    args = script_args(module, flags)
     # the optimiser's first construction imports torch._dynamo, seconds of start-up that are not training
     torch.optim.Adam([torch.zeros(1, requires_grad=True)])
     start = time.thread_time()

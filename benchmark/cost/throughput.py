@@ -38,16 +38,14 @@ import tempfile
 import time
 import warnings
 
-from benchmark.runner import ROOT, load_script, split_at_dashes
+from benchmark.runner import ROOT, load_script, script_args, split_at_dashes
 from benchmark.scalars import read_scalars
 
 
 def random_action_sps(script_path, env_id, steps, seed, extra):
     """SPS of random actions through the script's own training wrappers (`make_vec_env`)."""
     module = load_script(script_path)
-    import tyro
-
-    args = module.resolve_args(tyro.cli(module.Args, args=["--env-id", env_id, "--seed", str(seed), *extra]))
+    args = module.resolve_args(script_args(module, ["--env-id", env_id, "--seed", str(seed), *extra]))
     envs = module.make_vec_env(args, "benchmark", seed, args.num_envs)
     envs.reset(seed=seed)
     envs.action_space.seed(seed)

@@ -27,7 +27,7 @@ import warnings
 
 import torch
 
-from benchmark.runner import ROOT, load_script, split_at_dashes
+from benchmark.runner import ROOT, load_script, script_args, split_at_dashes
 
 MATMULS = ("aten::mm", "aten::bmm", "aten::addmm", "aten::baddbmm")
 # The update's phases, module-level functions of the scripts (those a script has), and torch's own.
@@ -71,11 +71,9 @@ def main():
         raise SystemExit(f"error: no script {opts.script}")
     torch.set_num_threads(1)
     os.chdir(tempfile.mkdtemp())  # the runs' logs go to a scratch folder
-    import tyro
-
     module = load_script(os.path.join(ROOT, opts.script))
     flags = ["--env-id", opts.env_id, "--eval-episodes", "0", "--checkpoint-every", "0", *extra]
-    args = module.resolve_args(tyro.cli(module.Args, args=flags))
+    args = module.resolve_args(script_args(module, flags))
     batch = args.num_steps * args.num_envs
 
     # 1. The update's time: its phases timed as benchmark/cost/phase_times.py times them.
@@ -113,7 +111,7 @@ def main():
     torch.Tensor.backward = timed("backward", backward)
     torch.optim.Adam.step = timed("optimizer", step)
     torch.optim.Adam([torch.zeros(1, requires_grad=True)])  # torch._dynamo's import, start-up
-    module.main(tyro.cli(module.Args, args=[*flags, "--total-timesteps", str(opts.iterations * batch)]))
+    module.main(script_args(module, [*flags, "--total-timesteps", str(opts.iterations * batch)]))
     torch.Tensor.backward, torch.optim.Adam.step = backward, step
     seconds = {name: sum(d) for name, d in durations.items()}
     compile_s = 0.0
@@ -126,7 +124,7 @@ def main():
     # 2. The products one update runs: those on the batch's rows (acting runs one row at a time).
     module = load_script(os.path.join(ROOT, opts.script))
     with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU], record_shapes=True) as prof:
-        module.main(tyro.cli(module.Args, args=[*flags, "--total-timesteps", str(batch)]))
+        module.main(script_args(module, [*flags, "--total-timesteps", str(batch)]))
     calls, others = collections.Counter(), collections.Counter()
     for event in prof.events():
         shapes = [tuple(s) for s in event.input_shapes]
