@@ -641,7 +641,7 @@ BUDGETS: Dict[str, Budget] = {
             {"classic": 3_000_000, "mujoco": 1_000_000, "fig9:classic": 2_000_000},
             reduced_envs=True,
             note="the classic envs to 3M steps (fig9 to its 2M), Hopper-v4 only of the MuJoCo envs to 1M, 3 seeds; "
-            "tens of core-hours per claim (a seed of FWVPO on CartPole-v1 to 3M is about 3): run it in the "
+            "tens of core-hours per claim (a seed of FWVPO on CartPole-v1 to 3M is about 2.5): run it in the "
             "background, or with --ray on a cluster; the 1M and 3M runs of benchmark/learning.py enter it by "
             "benchmark/adopt.py",
         ),
@@ -694,17 +694,20 @@ def envs_of(claim: Claim, budget: Budget) -> Tuple[str, ...]:
 
 # Core-hours of one run per million steps, at one torch thread on a quiet machine: CPU steps per
 # second of each script beside fwvpo_ppo.py's on CartPole-v1 (benchmark/results/README.md, "Cost,
-# quiet machine"), scaled so that it is the 1 core-hour per 1M steps its long runs took. A loaded
-# machine takes up to twice as long.
+# quiet machine"), scaled so that it is the 1 core-hour per 1M steps its long runs took; then each
+# divided by its whole-process speed-up from the update's kernels (same README, "The update's kernels":
+# fwvpo_ppo.py 1.22, bnn_kl_ppo.py 1.19 and fbnn_kl_ppo.py 1.26 on CartPole-v1, fwvpo_continuous.py 1.05
+# and bnn_kl_ppo.py 1.18 on Hopper-v4; ppo.py's code is unchanged, fbnn_kl_ppo.py's Hopper-v4 cost not
+# re-measured). A loaded machine takes up to twice as long.
 CORE_HOURS_PER_MILLION = {
     ("classic", "ppo.py"): 0.32,
-    ("classic", "bnn_kl_ppo.py"): 0.77,
-    ("classic", "fbnn_kl_ppo.py"): 1.3,
-    ("classic", "fwvpo_ppo.py"): 1.0,
+    ("classic", "bnn_kl_ppo.py"): 0.65,
+    ("classic", "fbnn_kl_ppo.py"): 1.03,
+    ("classic", "fwvpo_ppo.py"): 0.82,
     ("mujoco", "ppo.py"): 0.23,
-    ("mujoco", "bnn_kl_ppo.py"): 0.29,
+    ("mujoco", "bnn_kl_ppo.py"): 0.25,
     ("mujoco", "fbnn_kl_ppo.py"): 0.31,
-    ("mujoco", "fwvpo_continuous.py"): 0.33,
+    ("mujoco", "fwvpo_continuous.py"): 0.31,
 }
 
 

@@ -18,7 +18,7 @@ After a change that is meant to change the numbers, record them again and say so
     OMP_NUM_THREADS=1 python tests/test_same_numbers.py --write
 
 A refactor must leave the numbers identical, bit for bit, on the machine it runs on: there compare
-the checkouts themselves, `python benchmark/same_numbers.py --before ../before`.
+the checkouts themselves, `python benchmark/cost/same_numbers.py --before ../before`.
 
 And a speed-up a user with more cores reaches for, several envs (`--num-envs`), must keep working.
 """
