@@ -467,4 +467,4 @@ def main(args: Args):
 
 
 if __name__ == "__main__":
-    cli(main, Args)
+    cli(main, Args, PRESETS)

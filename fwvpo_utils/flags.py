@@ -83,6 +83,17 @@ def env_family(env_id: str) -> str:
     return env_id.split("/")[-1].split("-")[0]
 
 
+def action_family(env_id: str) -> Optional[str]:
+    """`classic` for discrete actions, `mujoco` for a flat Box; None where the env cannot be made here."""
+    try:
+        probe = gym.make(env_id)
+    except (ImportError, gym.error.Error):  # an unknown id, a missing extra: resolve_args says which
+        return None
+    space = probe.action_space
+    probe.close()
+    return "classic" if isinstance(space, gym.spaces.Discrete) else "mujoco" if isinstance(space, gym.spaces.Box) else None
+
+
 def newer_env_version(env_id: str) -> Optional[str]:
     """The id of the newest registered version of this env, if it is newer than env_id."""
     spec = gym.spec(env_id)

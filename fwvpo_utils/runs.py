@@ -651,9 +651,9 @@ def _sections(Args) -> list:
     return own[:at] + block + [(title, members) for title, members in own[at:] if title not in shared]
 
 
-def _grouped(Args):
+def _grouped(Args, shown: dict):
     """A dataclass of one nested dataclass per section of Args, their flags unprefixed: the same flags as
-    Args, in --help by section."""
+    Args, in --help by section, with the defaults `shown` in place of Args' own."""
     types = typing.get_type_hints(Args, include_extras=True)
     defaults = {f.name: f for f in fields(Args)}
     groups = []
@@ -665,16 +665,35 @@ def _grouped(Args):
                 if any(getattr(e, "__name__", "") == "Suppress" or "Suppress" in repr(e) for e in annotation.__metadata__):
                     continue
                 annotation = typing.get_args(annotation)[0]
-            spec.append((name, Annotated[annotation, tyro.conf.arg(help=doc)], field(default=defaults[name].default)))
+            default = shown.get(name, defaults[name].default)
+            spec.append((name, Annotated[annotation, tyro.conf.arg(help=doc)], field(default=default)))
         group = make_dataclass(f"Group{i}", spec)
         spec_field = Annotated[group, tyro.conf.OmitArgPrefixes, tyro.conf.arg(name=title)]
         groups.append((f"group{i}", spec_field, field(default_factory=group)))
     return make_dataclass("Flags", groups)
 
 
-def parse_args(Args, argv, description=None):
-    """Args from a command line, --help by section (env and budget, the algorithm's, PPO's, the run's)."""
-    parsed = tyro.cli(_grouped(Args), args=argv, description=description)
+def _preset_shown(Args, argv, presets: dict) -> dict:
+    """What --help shows in place of Args' defaults: the preset of the --base and --env-id of the command
+    line (a two-family script's MuJoCo values under --env-id Hopper-v4), none where the env cannot be made."""
+
+    def given(flag: str, default: str) -> str:
+        for i, token in enumerate(argv):
+            if token == flag and i + 1 < len(argv):
+                return argv[i + 1]
+            if token.startswith(flag + "="):
+                return token.split("=", 1)[1]
+        return default
+
+    defaults = Args()
+    return presets.get((given("--base", defaults.base), flags.action_family(given("--env-id", defaults.env_id))), {})
+
+
+def parse_args(Args, argv, description=None, presets: Optional[dict] = None):
+    """Args from a command line, --help by section (env and budget, the algorithm's, PPO's, the run's),
+    its defaults those `presets` (the script's PRESETS) give the command line's base and env."""
+    shown = _preset_shown(Args, argv, presets) if presets and {"-h", "--help"} & set(argv) else {}
+    parsed = tyro.cli(_grouped(Args, shown), args=argv, description=description)
     named = _named_flags(argv)
     values = {}
     for group in fields(parsed):
@@ -684,15 +703,16 @@ def parse_args(Args, argv, description=None):
     return Args(**{name: value for name, value in values.items() if name in named})
 
 
-def cli(main: Callable, Args):
-    """`python <script>.py ...`: the flags parsed, Ctrl-C and SIGTERM caught between steps, and the exit
-    status a shell gives a process its signal ended (128 + its number)."""
+def cli(main: Callable, Args, presets: dict):
+    """`python <script>.py ...`: the flags parsed (--help shows `presets`' values for the command line's base
+    and env), Ctrl-C and SIGTERM caught between steps, and the exit status a shell gives a process its signal
+    ended (128 + its number)."""
     # gymnasium warns, in colour, at every make of an older env version; main says it once, plainly
     warnings.filterwarnings("ignore", message=".*is out of date.*", category=DeprecationWarning)
     signal.signal(signal.SIGINT, stop_on_signal)
     signal.signal(signal.SIGTERM, stop_on_signal)
     try:
-        args = parse_args(Args, sys.argv[1:], sys.modules[main.__module__].__doc__)
+        args = parse_args(Args, sys.argv[1:], sys.modules[main.__module__].__doc__, presets)
         main(args)
     except KeyboardInterrupt as stop:
         if not getattr(stop, "reported", False):  # stopped while setting up or evaluating, not training

@@ -213,3 +213,23 @@ def test_help_shows_a_value_for_every_default(script, monkeypatch, capsys):
         assert "(default: " in entry and "by --base" not in entry, (script, entry)
         if f.default is None:  # a value too, where the docstring says what it does
             assert "None: " in entry, (script, entry)
+
+
+@pytest.mark.parametrize(
+    "argv, steps, anneal",
+    [
+        ([], "2000", "False"),
+        (["--env-id", "Hopper-v4"], "10240", "False"),
+        (["--env-id", "Hopper-v4", "--base", "cleanrl"], "2048", "True"),
+    ],
+)
+def test_help_shows_the_preset_of_the_command_lines_base_and_env(argv, steps, anneal):
+    """`python ppo.py --env-id Hopper-v4 --help` shows the values the run would take (MUJOCO's), not classic control's."""
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, COLUMNS="100")
+    out = subprocess.run([sys.executable, str(ROOT / "ppo.py"), *argv, "--help"], capture_output=True, text=True, env=env)
+    entries = help_entries(out.stdout)
+    assert f"(default: {steps})" in entries["--num-steps"] and f"(default: {anneal})" in entries["--anneal-lr"]
