@@ -461,8 +461,9 @@ def advantages_and_returns(agent, args, rewards, terminations, truncations, valu
         return returns - values, returns
 
 
+@torch.no_grad()
 def mixture_log_prob(agent, obs, actions, num_draws):
-    """log pi(a|s) = log E_q[varpi(a|s; theta)] (paper eq. 16), a log-mean-exp over `num_draws` draws."""
+    """log pi(a|s) = log E_q[varpi(a|s; theta)] (paper eq. 16), a log-mean-exp over `num_draws` draws: the ratio's constant."""
     logp, _ = agent.draw_log_probs(obs, actions, num_draws)
     return torch.logsumexp(logp, 0) - math.log(num_draws)
 
@@ -580,7 +581,7 @@ LOSS_FLAGS = (
 def ppo_loss(agent, obs, actions, logprobs, advantages, returns, values, args, measurement_obs=None, old_agent=None):
     """The clipped PPO loss (Schulman et al. 2017, eq. 7; `args`: LOSS_FLAGS' values) averaged over `num_function_samples`
     reparameterised weight draws (paper eq. 18), the ratio of draw i being varpi(a|s; theta_i) /
-    pi_old(a|s) (`--ratio mixture`, `logprobs`) or / varpi(a|s; theta_old,i), theta_old,i drawn from
+    pi_old(a|s) (`--ratio mixture`, `logprobs`; None under paired) or / varpi(a|s; theta_old,i), theta_old,i drawn from
     `old_agent` with theta_i's noise (`--ratio paired`), with clipped value loss, entropy bonus and the functional KL to the GP prior on the
     measurement set `measurement_obs` (used when kl_coef > 0), on one minibatch of normalised
     observations. Returns the loss, its logged terms and statistics."""
@@ -714,9 +715,7 @@ def main(args: Args):
     obs = torch.zeros((T, E, obs_dim), device=device)
     actions = torch.zeros((T, E) + envs.single_action_space.shape, device=device)
     # What the env returns stays in numpy until the rollout ends: one conversion, not one a step.
-    rewards = np.zeros((T, E), dtype=np.float32)
-    terminations = np.zeros((T, E), dtype=np.float32)
-    truncations = np.zeros((T, E), dtype=np.float32)
+    rewards, terminations, truncations = (np.zeros((T, E), dtype=np.float32) for _ in range(3))
     final_values = torch.zeros((T, E), device=device)
     values = torch.zeros((T, E), device=device)
 
@@ -765,10 +764,12 @@ def main(args: Args):
 
             # Update
             b_obs, b_actions = obs.reshape((-1, obs_dim)), actions.reshape((-1,) + envs.single_action_space.shape)
-            with torch.no_grad():  # q_old: the variational parameters as the update begins
-                b_logprobs = mixture_log_prob(agent, b_obs, b_actions, args.num_function_samples)
+            b_logprobs = (  # pi_old(a|s) for the mixture ratio; the paired one draws q_old's own in ppo_loss
+                mixture_log_prob(agent, b_obs, b_actions, args.num_function_samples) if args.ratio == "mixture" else None
+            )
             old_agent = copy.deepcopy(agent) if args.ratio == "paired" else None
             b_advantages, b_returns, b_values = advantages.reshape(-1), returns.reshape(-1), values.reshape(-1)
+            batch = (b_obs, b_actions, b_logprobs, b_advantages, b_returns, b_values)
             b_inds = np.arange(batch_size)
             clipfracs, num_eigs = [], []
             for epoch in range(args.update_epochs):
@@ -777,7 +778,7 @@ def main(args: Args):
                     mb = b_inds[start : start + minibatch_size]
                     sizes = (args.measurement_min, args.measurement_max, args.measurement_geom_p)
                     measurement_obs = b_obs[draw_measurement_set(batch_size, *sizes)] if args.kl_coef > 0 else None
-                    minibatch = [x[mb] for x in (b_obs, b_actions, b_logprobs, b_advantages, b_returns, b_values)]
+                    minibatch = [x if x is None else x[mb] for x in batch]
                     loss, terms, stats = ppo_loss(agent, *minibatch, loss_args, measurement_obs, old_agent)
                     # Once per update, on its last minibatch (q has moved from q_old by then): which term
                     # acts on q, and how hard. With --target-kl any epoch may be the last, so each epoch's is.

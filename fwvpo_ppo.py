@@ -480,8 +480,9 @@ def advantages_and_returns(agent, args, rewards, terminations, truncations, valu
         return returns - values, returns
 
 
+@torch.no_grad()
 def mixture_log_prob(agent, obs, actions, num_draws):
-    """log pi(a|s) = log E_q[varpi(a|s; theta)] (paper eq. 16), a log-mean-exp over `num_draws` draws."""
+    """log pi(a|s) = log E_q[varpi(a|s; theta)] (paper eq. 16), a log-mean-exp over `num_draws` draws: the ratio's constant."""
     logp, _ = agent.draw_log_probs(obs, actions, num_draws)
     return torch.logsumexp(logp, 0) - math.log(num_draws)
 
@@ -704,7 +705,7 @@ LOSS_FLAGS = "advantage norm_adv clip_coef clip_vloss ent_coef vf_coef num_funct
 def ppo_loss(agent, obs, actions, logprobs, advantages, returns, values, args, old_agent=None):
     """The clipped PPO loss (Schulman et al. 2017, eq. 7; `args`: LOSS_FLAGS' values) averaged over `num_function_samples`
     reparameterised weight draws (paper eq. 18), the ratio of draw i being varpi(a|s; theta_i) /
-    pi_old(a|s) (`--ratio mixture`, `logprobs`) or / varpi(a|s; theta_old,i), theta_old,i drawn from
+    pi_old(a|s) (`--ratio mixture`, `logprobs`; None under paired) or / varpi(a|s; theta_old,i), theta_old,i drawn from
     `old_agent` with theta_i's noise (`--ratio paired`), with clipped value loss and entropy bonus, on one minibatch of normalised
     observations: -E_q[J^PPO] of eq. (12). Returns the loss and its logged terms."""
     if args.ratio == "paired":
@@ -833,9 +834,7 @@ def main(args: Args):
     raw_obs = torch.zeros((T, E, obs_dim), device=device)
     actions = torch.zeros((T, E) + envs.single_action_space.shape, device=device)
     # What the env returns stays in numpy until the rollout ends: one conversion, not one a step.
-    rewards = np.zeros((T, E), dtype=np.float32)
-    terminations = np.zeros((T, E), dtype=np.float32)
-    truncations = np.zeros((T, E), dtype=np.float32)
+    rewards, terminations, truncations = (np.zeros((T, E), dtype=np.float32) for _ in range(3))
     final_values = torch.zeros((T, E), device=device)
     values = torch.zeros((T, E), device=device)
 
@@ -883,11 +882,13 @@ def main(args: Args):
 
             # Update
             b_obs, b_actions = obs.reshape((-1, obs_dim)), actions.reshape((-1,) + envs.single_action_space.shape)
-            with torch.no_grad():  # q_old: the variational parameters as the update begins
-                b_logprobs = mixture_log_prob(agent, b_obs, b_actions, args.num_function_samples)
+            b_logprobs = (  # pi_old(a|s) for the mixture ratio; the paired one draws q_old's own in ppo_loss
+                mixture_log_prob(agent, b_obs, b_actions, args.num_function_samples) if args.ratio == "mixture" else None
+            )
             # q_old's own copy, for the paired ratios and for W[q_old || q]
             old_agent = copy.deepcopy(agent).requires_grad_(False) if args.ratio == "paired" or "old" in names else None
             b_advantages, b_returns, b_values = advantages.reshape(-1), returns.reshape(-1), values.reshape(-1)
+            batch = (b_obs, b_actions, b_logprobs, b_advantages, b_returns, b_values)
             if pool is not None:
                 b_raw_obs = raw_obs.reshape((-1, obs_dim))
                 ms = draw_measurement_set(pool, b_raw_obs, agent, args.measurement_size, gp_prior_flags(args))
@@ -898,7 +899,7 @@ def main(args: Args):
                 np.random.shuffle(b_inds)
                 for start in range(0, batch_size, minibatch_size):
                     mb = b_inds[start : start + minibatch_size]
-                    minibatch = [x[mb] for x in (b_obs, b_actions, b_logprobs, b_advantages, b_returns, b_values)]
+                    minibatch = [x if x is None else x[mb] for x in batch]
                     loss, terms, stats = ppo_loss(agent, *minibatch, loss_args, old_agent)
                     if pool is not None and ((epoch * batch_size + start) // minibatch_size) % args.regularise_every == 0:
                         q_old = old_agent and old_agent.actor

@@ -385,9 +385,7 @@ def main(args: Args):
     actions = torch.zeros((T, E) + envs.single_action_space.shape, device=device)
     logprobs = torch.zeros((T, E), device=device)
     # What the env returns stays in numpy until the rollout ends: one conversion, not one a step.
-    rewards = np.zeros((T, E), dtype=np.float32)
-    terminations = np.zeros((T, E), dtype=np.float32)
-    truncations = np.zeros((T, E), dtype=np.float32)
+    rewards, terminations, truncations = (np.zeros((T, E), dtype=np.float32) for _ in range(3))
     final_values = torch.zeros((T, E), device=device)
     values = torch.zeros((T, E), device=device)
 

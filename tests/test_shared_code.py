@@ -233,3 +233,26 @@ def test_help_shows_the_preset_of_the_command_lines_base_and_env(argv, steps, an
     out = subprocess.run([sys.executable, str(ROOT / "ppo.py"), *argv, "--help"], capture_output=True, text=True, env=env)
     entries = help_entries(out.stdout)
     assert f"(default: {steps})" in entries["--num-steps"] and f"(default: {anneal})" in entries["--anneal-lr"]
+
+
+# A few tiny iterations of each Bayesian script: enough for two updates, no more.
+TINY_BNN = dict(total_timesteps=256, num_steps=128, update_epochs=1, eval_episodes=0, num_function_samples=2)
+TINY_OWN = {
+    "fbnn_kl_ppo.py": dict(measurement_max=64),
+    "fwvpo_ppo.py": dict(measurement_size=8, pool_size=64, critic_steps=1),
+    "fwvpo_continuous.py": dict(measurement_size=8, pool_size=64, critic_steps=1),
+}
+
+
+@pytest.mark.parametrize("script", BNN)
+def test_only_the_mixture_ratio_computes_the_mixtures_log_probs(script, tmp_path, monkeypatch):
+    """The paired ratio takes q_old's own draws in ppo_loss: the update computes no mixture log-probs for it."""
+    monkeypatch.chdir(tmp_path)
+    module = importlib.import_module(script[:-3])
+    calls = []
+    plain = module.mixture_log_prob
+    monkeypatch.setattr(module, "mixture_log_prob", lambda *a: calls.append(1) or plain(*a))
+    env_id = "Hopper-v4" if script == CONTINUOUS else "CartPole-v1"
+    for ratio in ("paired", "mixture"):
+        module.main(module.Args(env_id=env_id, ratio=ratio, exp_name=ratio, **TINY_BNN, **TINY_OWN.get(script, {})))
+        assert len(calls) == {"paired": 0, "mixture": 2}[ratio], (ratio, len(calls))
