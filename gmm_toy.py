@@ -30,6 +30,8 @@ import torch
 import torch.nn as nn
 import tyro
 
+from fwvpo_utils.runs import pipe_closed_quietly
+
 
 @dataclass
 class Args:
@@ -278,4 +280,6 @@ def main(args: Args) -> list:
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    with pipe_closed_quietly():
+        args = tyro.cli(Args)
+    main(args)

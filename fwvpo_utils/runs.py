@@ -703,6 +703,17 @@ def parse_args(Args, argv, description=None, presets: Optional[dict] = None):
     return Args(**{name: value for name, value in values.items() if name in named})
 
 
+@contextlib.contextmanager
+def pipe_closed_quietly():
+    """`--help | head`: a reader who closes the pipe, having read what they wanted, gets exit status 1 and no
+    traceback."""
+    try:
+        yield
+    except BrokenPipeError:
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # Python's flush at exit would fail again
+        raise SystemExit(1)
+
+
 def cli(main: Callable, Args, presets: dict):
     """`python <script>.py ...`: the flags parsed (--help shows `presets`' values for the command line's base
     and env), Ctrl-C and SIGTERM caught between steps, and the exit status a shell gives a process its signal
@@ -712,7 +723,8 @@ def cli(main: Callable, Args, presets: dict):
     signal.signal(signal.SIGINT, stop_on_signal)
     signal.signal(signal.SIGTERM, stop_on_signal)
     try:
-        args = parse_args(Args, sys.argv[1:], sys.modules[main.__module__].__doc__, presets)
+        with pipe_closed_quietly():
+            args = parse_args(Args, sys.argv[1:], sys.modules[main.__module__].__doc__, presets)
         main(args)
     except KeyboardInterrupt as stop:
         if not getattr(stop, "reported", False):  # stopped while setting up or evaluating, not training

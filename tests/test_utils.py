@@ -393,3 +393,14 @@ def test_only_gives_the_named_flags_and_refuses_any_other():
     assert picked.clip_coef == 0.3 and sorted(vars(picked)) == sorted(ppo.LOSS_FLAGS)
     with pytest.raises(AttributeError):
         picked.learning_rate_actor
+
+
+@pytest.mark.parametrize("script", ["ppo.py", "gmm_toy.py"])
+def test_help_into_a_closed_pipe_ends_without_a_traceback(script):
+    """`python ppo.py --help | head` is a reader's way to page the flags: the pipe closing early is no error to report."""
+    proc = subprocess.Popen(
+        [sys.executable, script, "--help"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+    proc.stdout.close()  # before the first line is written: every write of the help meets a closed pipe
+    err = proc.stderr.read()
+    assert proc.wait() == 1 and err == "", err

@@ -29,7 +29,7 @@ import torch
 from benchmark.runner import ROOT, load_script, script_args, split_at_dashes
 
 # Each script's phases in the order main() reaches them, (depth, name): a module-level function of
-# the script, or `acting` and `backward`.
+# the script, or `acting` and `backward`; mixture_log_prob runs under `--ratio mixture` only.
 FWVPO = [
     (0, "env"),
     (0, "observations"),

@@ -1,6 +1,6 @@
 """A script's update against the arithmetic it has to do: trains a few iterations, times the update
-(every pass over the batch: the loss, its backward, the optimiser's step, and the per-update
-log-probabilities of q_old), and compares it with the time its matrix products alone take at this
+(every pass over the batch: the loss, its backward, the optimiser's step, and under `--ratio mixture`
+the per-update log-probabilities of q_old), and compares it with the time its matrix products alone take at this
 machine's measured speed. The products and their shapes are those the update ran (torch's
 profiler, one iteration); each is then replayed alone on fresh tensors of its shapes, so the
 figure is what this CPU needs for the update's floating-point work, with nothing around it.
