@@ -276,6 +276,7 @@ MECHANISM_QUESTIONS = (
     (FIXED_NOISE.label, "PPO", "does weight noise alone keep the late level?"),
     (LEARNED_SIGMA.label, FIXED_NOISE.label, "does learning sigma add to fixed weight noise?"),
     ("FWVPO", LEARNED_SIGMA.label, "do the W terms add to a learned sigma?"),
+    ("FWVPO", FIXED_NOISE.label, "do a learned sigma and the W terms together add to fixed weight noise?"),
     ("FWVPO", "fBNN-KL-PPO", "functional W against functional KL"),
     ("FWVPO", "BNN-W-PPO", "functional against parametric W"),
 )

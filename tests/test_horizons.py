@@ -317,7 +317,7 @@ def test_the_mechanism_comparisons_not_run_say_what_is_left_and_run_ones_their_s
         "then `python benchmark/adopt.py benchmark/results/fwvpo_ppo_CartPole-v1_ctrl_fixednoise3m.json --budget long`."
     ) in text
     assert f"| does weight noise alone keep the late level? | P({FIXED_NOISE.label} > PPO) on each 500k window's mean" in text
-    assert text.count("| not run yet |") == 10  # five questions, two statistics each
+    assert text.count("| not run yet |") == 12  # six questions, two statistics each
     assert "- BNN-W-PPO, seeds 1, 2, 3" in text and "- fBNN-KL-PPO, seeds 1, 2, 3" in text
     assert (
         "- PPO, seeds 4 and 5" not in text and "- PPO, seeds 4, 5: about" in text and "--tag paper3m_s45 --seeds 4 5" in text
@@ -329,6 +329,9 @@ def test_the_mechanism_comparisons_not_run_say_what_is_left_and_run_ones_their_s
     assert len(computed) == 2 and all("= 1.00 [1.00, 1.00] (greater), 3 against 3 seeds" in line for line in computed)
     assert all("p = 0.05 for above" in line and line.endswith("| holds |") for line in computed)
     assert text.count("| not run yet |") == 8 and "--tag ctrl_fixednoise3m" not in text
+    # FWVPO at 470 throughout, level with fixed weight noise: its comparison is computed, and not a "holds"
+    together = [line for line in text.splitlines() if line.startswith("| do a learned sigma and the W terms together add")]
+    assert len(together) == 2 and all("3 against 3 seeds" in line and not line.endswith("| holds |") for line in together)
 
 
 def test_what_each_arm_is_comes_from_its_stored_numbers(tmp_path):
