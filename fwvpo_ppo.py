@@ -234,16 +234,16 @@ class BayesianLinear(nn.Module):
             torch.randn((num_draws, 1) + self.bias_mu.shape, device=device),
         )
 
-    def forward(self, x: torch.Tensor, num_draws: int, mu_sigma=None) -> torch.Tensor:
-        """x: [B, in] (shared by all draws) or [N, B, in]; returns [N, B, out]. `mu_sigma`: `mu_sigma()`
-        computed beforehand (see BNNActor.posterior)."""
+    def forward(self, x: torch.Tensor, num_draws: int, mu_sigma=None, tanh: bool = False) -> torch.Tensor:
+        """x: [B, in] (shared by all draws) or [N, B, in]; returns [N, B, out], or its tanh if `tanh`, in one kernel.
+        `mu_sigma`: `mu_sigma()` computed beforehand (see BNNActor.posterior)."""
         (weight_mu, weight_sigma), (bias_mu, bias_sigma) = self.mu_sigma() if mu_sigma is None else mu_sigma
         weight_eps, bias_eps = self.draw_noise(num_draws, x.device) if self.noise is None else self.noise
         weight = torch.addcmul(weight_mu, weight_sigma, weight_eps)
         bias = torch.addcmul(bias_mu, bias_sigma, bias_eps)
         if x.dim() == 2:
             x = x.expand(num_draws, *x.shape)
-        return kernels.baddbmm(bias, x, weight)
+        return (kernels.tanh_baddbmm if tanh else kernels.baddbmm)(bias, x, weight)
 
 
 class BNNActor(nn.Module):
@@ -267,9 +267,9 @@ class BNNActor(nn.Module):
         for k, layer in enumerate(self.layers):
             # `.forward`, not the call: no hooks are set, and nn.Module's per-call dispatch costs a
             # rollout step, on one observation, as much as the arithmetic
-            x = layer.forward(x, num_draws, next(mu_sigmas, None)) if isinstance(layer, BayesianLinear) else layer.forward(x)
-            if k < len(self.layers) - 1:
-                x = kernels.tanh(x)
+            bayesian, hidden = isinstance(layer, BayesianLinear), k < len(self.layers) - 1
+            x = layer.forward(x, num_draws, next(mu_sigmas, None), tanh=hidden) if bayesian else layer.forward(x)
+            x = kernels.tanh(x) if hidden and not bayesian else x  # a Bayesian layer's tanh is in its kernel
         return x
 
     def bayesian_layers(self):

@@ -91,6 +91,40 @@ def baddbmm(bias: torch.Tensor, x: torch.Tensor, weight: torch.Tensor) -> torch.
     return _NarrowBaddbmm.apply(bias, x, weight)
 
 
+class _TanhBaddbmm(torch.autograd.Function):
+    """tanh(bias + x @ weight) as 2 sigmoid(2 bias + x @ (2 weight)) - 1: the 2 goes into the bias and weight
+    [N, in, out], which scales every product and sum by a power of two, without rounding, and the sigmoid
+    runs in place on the product's own output. The backward is tanh's (torch's, from the output), then
+    the three products autograd takes for baddbmm."""
+
+    @staticmethod
+    def forward(ctx, bias, x, weight):
+        y = torch.sigmoid_(torch.baddbmm(bias * 2, x, weight * 2)).mul_(2).sub_(1)
+        ctx.save_for_backward(x, weight, y)
+        return y
+
+    @staticmethod
+    def backward(ctx, grad):
+        x, weight, y = ctx.saved_tensors
+        grad = torch.ops.aten.tanh_backward(grad, y)
+        grad_bias = grad.sum(1, keepdim=True) if ctx.needs_input_grad[0] else None
+        grad_x = grad.bmm(weight.mT) if ctx.needs_input_grad[1] else None
+        grad_weight = x.mT.bmm(grad) if ctx.needs_input_grad[2] else None
+        return grad_bias, grad_x, grad_weight
+
+
+def tanh_baddbmm(bias: torch.Tensor, x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """`tanh(baddbmm(bias, x, weight))` (this module's two), a hidden Bayesian layer's output: the same
+    numbers, bit for bit, with one pass fewer over the [N, B, out] output, as the pre-activation is never
+    doubled apart (its forward ~1.1-1.4x on the updates' shapes, its backward the same ops). Where either
+    op would take another path (a narrow output, a rollout step's few elements) it is those two ops."""
+    if weight.shape[-1] <= NARROW or x.shape[0] * x.shape[1] * weight.shape[-1] < SMALL:
+        return tanh(baddbmm(bias, x, weight))
+    if not (torch.is_grad_enabled() and (bias.requires_grad or x.requires_grad or weight.requires_grad)):
+        return torch.sigmoid_(torch.baddbmm(bias * 2, x, weight * 2)).mul_(2).sub_(1)
+    return _TanhBaddbmm.apply(bias, x, weight)
+
+
 # glibc's mallopt parameters (malloc.h).
 M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
 
