@@ -112,11 +112,14 @@ def label(sigma_change: float, shares: dict):
     """What an arm is when its name says more: a posterior that moved less than SIGMA_MOVED and terms whose
     median share stayed under SHARE_ACTS is PPO with fixed weight noise; a posterior that moved with such
     terms is a learned posterior without its regularisers; a posterior that hardly moved under terms that act is
-    those terms on fixed weight noise. None: the arm is what it names."""
+    those terms on fixed weight noise; with no term at all (every alpha 0), a learned posterior and no regulariser.
+    None: the arm is what it names."""
     acting = any(share >= SHARE_ACTS for share in shares.values())
     if acting:
         return None if sigma_change >= SIGMA_MOVED else "its terms on fixed weight noise (sigma moved < 5 %)"
-    return "PPO with fixed weight noise" if sigma_change < SIGMA_MOVED else "a learned posterior, its terms negligible"
+    if sigma_change < SIGMA_MOVED:
+        return "PPO with fixed weight noise"
+    return "a learned posterior, its terms negligible" if shares else "a learned posterior, no regulariser"
 
 
 def arm_row(stored_runs: list) -> dict:

@@ -891,8 +891,8 @@ def _share(v):
 
 
 def _percent(v):
-    """Two significant digits: a sigma that moved 0.013 % is not 0.0 %."""
-    return f"{v * 100:.2g}%"
+    """Two significant digits: a sigma that moved 0.013 % is not 0.0 %; one that moved 119 % is not 1.2e+02 %."""
+    return f"{v * 100:.0f}%" if v >= 1 else f"{v * 100:.2g}%"
 
 
 def arms_table(analyses):

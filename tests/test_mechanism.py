@@ -142,7 +142,9 @@ def test_an_arm_with_sigma_frozen_and_no_share_is_labelled_ppo_with_fixed_weight
     frozen = mechanism.arm_row([stored(0.0, {"w_old": 0.0}), stored(0.0, {"w_old": 0.0})])
     assert frozen["label"] == "PPO with fixed weight noise" and frozen["measured"] == 2
     moving = mechanism.arm_row([stored(0.4, {"w_old": 0.0})])
-    assert moving["label"] != "PPO with fixed weight noise" and moving["sigma_change"][0] == pytest.approx(0.4)
+    assert moving["label"] == "a learned posterior, its terms negligible" and moving["sigma_change"][0] == pytest.approx(0.4)
+    no_term = mechanism.arm_row([stored(1.19, {}), stored(0.92, {})])
+    assert no_term["label"] == "a learned posterior, no regulariser" and no_term["sigma_change"][0] == pytest.approx(1.055)
     acting = mechanism.arm_row([stored(0.0, {"w_old": 0.01}), stored(0.3, {"w_old": 0.2})])
     assert acting["label"] is None and acting["shares"] == {"w_old": 0.2}
     frozen_acting = mechanism.arm_row([stored(0.001, {"w_prior": 0.13, "w_old": 0.0})])
@@ -175,3 +177,9 @@ def test_a_stored_result_gets_the_numbers_of_a_run_only_when_its_curve_is_that_r
         and row["sigma_change"] == pytest.approx((0.2, 0.01))
         and row["shares"]["w_old"] == pytest.approx(0.3)
     )
+
+
+def test_a_change_is_a_percentage_with_two_digits_below_100_and_whole_past_it():
+    from benchmark.reproduce import _percent
+
+    assert (_percent(0.00013), _percent(0.5), _percent(1.19), _percent(0.0)) == ("0.013%", "50%", "119%", "0%")
