@@ -861,6 +861,19 @@ def mechanism_lines(analyses):
                 f"| {t.says[len(MECHANISM) :]} | P({t.x} > {t.y}) on {t.x_stat.describe()}: not run yet, "
                 f"{' and '.join(lacking)} not stored (left below) | not run yet |"
             )
+    # an arm compared under its name whose stored numbers make it something else: said beside the verdicts
+    named = {arm for t in claim.tests if t.says.startswith(MECHANISM) for arm in (t.x, t.y)}
+    named -= {FIXED_NOISE.label, LEARNED_SIGMA.label, "PPO"}  # the controls are what they are run for; PPO has no posterior
+    relabelled = [
+        (arm, row["label"]) for e, arm, _, row in (a["arms_are"] if a else ()) if e == env and arm in named and row["label"]
+    ]
+    if relabelled:
+        lines += [
+            "",
+            'By their stored numbers ("What each arm is"), '
+            + "; ".join(f"{arm} here is {label}" for arm, label in relabelled)
+            + ": a comparison with it is one with that, not with its regulariser at work.",
+        ]
     if left:
         lines += ["", "Left to run for it (3M steps each; `learning.py` goes on from its checkpoints when stopped):", ""]
         for arm, need in left.items():

@@ -368,3 +368,26 @@ def test_what_each_arm_is_comes_from_its_stored_numbers(tmp_path):
     assert rows["FWVPO"].endswith("| 3 of 3 | 40% (20%) | old 20%, prior 1% | as named |")
     assert rows["BNN-PPO"].endswith("| 0 of 3 | – | – | not measured |")
     assert rows["PPO"].endswith("| PPO: no Bayesian layer |")
+
+
+def test_an_arm_compared_by_name_whose_numbers_say_otherwise_is_labelled_beside_the_verdicts(tmp_path):
+    def numbers(sigma, share):
+        return dict(
+            mechanism=dict(
+                source="logged",
+                sigma_change=[[1000, 0.0, 0.0], [3_000_000, sigma, sigma / 2]],
+                share={name: [[1000, v], [3_000_000, v]] for name, v in share.items()},
+            )
+        )
+
+    store_runs(tmp_path, "long", "PPO", lambda s: 480)
+    store_claim_runs(tmp_path, FIG5, "long", FIXED_NOISE.label, lambda s: 470, numbers(0.0, {"old": 0.0}))
+    store_claim_runs(tmp_path, FIG5, "long", "FWVPO", lambda s: 470, numbers(0.4, {"old": 0.2}))
+    store_claim_runs(tmp_path, FIG5, "long", "BNN-W-PPO", lambda s: 460, numbers(0.86, {"w2": 0.03}))
+    text = mechanism_report(tmp_path, [analyse(tmp_path, "long")])
+    said = [line for line in text.splitlines() if line.startswith("By their stored numbers")]
+    # the control's label is what it is run for, and FWVPO's terms act: only BNN-W-PPO is named
+    assert said == [
+        'By their stored numbers ("What each arm is"), BNN-W-PPO here is a learned posterior, its terms negligible: '
+        "a comparison with it is one with that, not with its regulariser at work."
+    ]
