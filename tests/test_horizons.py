@@ -298,6 +298,17 @@ def test_the_controls_summaries_are_stored_as_fig5s_control_arms(tmp_path):
         adopt.adopt(partial, BUDGETS["long"], str(results), claim="fig5")
 
 
+def numbers(sigma, share):
+    """A stored run's mechanism numbers: sigma's change `sigma` at 3M (spread sigma / 2), each term's share constant."""
+    return dict(
+        mechanism=dict(
+            source="logged",
+            sigma_change=[[1000, 0.0, 0.0], [3_000_000, sigma, sigma / 2]],
+            share={name: [[1000, v], [3_000_000, v]] for name, v in share.items()},
+        )
+    )
+
+
 def mechanism_report(tmp_path, analyses):
     report = tmp_path / "R.md"
     reproduce.report(str(report), analyses, str(tmp_path))
@@ -335,15 +346,6 @@ def test_the_mechanism_comparisons_not_run_say_what_is_left_and_run_ones_their_s
 
 
 def test_what_each_arm_is_comes_from_its_stored_numbers(tmp_path):
-    def numbers(sigma, share):
-        return dict(
-            mechanism=dict(
-                source="logged",
-                sigma_change=[[1000, 0.0, 0.0], [3_000_000, sigma, sigma / 2]],
-                share={name: [[1000, v], [3_000_000, v]] for name, v in share.items()},
-            )
-        )
-
     store_runs(tmp_path, "long", "PPO", lambda s: 480)
     store_claim_runs(tmp_path, FIG5, "long", FIXED_NOISE.label, lambda s: 470, numbers(0.0, {"old": 0.0}))
     store_claim_runs(tmp_path, FIG5, "long", "FWVPO", lambda s: 470, numbers(0.4, {"old": 0.2, "prior": 0.01}))
@@ -371,15 +373,6 @@ def test_what_each_arm_is_comes_from_its_stored_numbers(tmp_path):
 
 
 def test_an_arm_compared_by_name_whose_numbers_say_otherwise_is_labelled_beside_the_verdicts(tmp_path):
-    def numbers(sigma, share):
-        return dict(
-            mechanism=dict(
-                source="logged",
-                sigma_change=[[1000, 0.0, 0.0], [3_000_000, sigma, sigma / 2]],
-                share={name: [[1000, v], [3_000_000, v]] for name, v in share.items()},
-            )
-        )
-
     store_runs(tmp_path, "long", "PPO", lambda s: 480)
     store_claim_runs(tmp_path, FIG5, "long", FIXED_NOISE.label, lambda s: 470, numbers(0.0, {"old": 0.0}))
     store_claim_runs(tmp_path, FIG5, "long", "FWVPO", lambda s: 470, numbers(0.4, {"old": 0.2}))
