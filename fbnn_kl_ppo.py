@@ -509,10 +509,10 @@ def ssge_score(
     leading dimensions. Returns the estimate [..., P, d] and the number of eigenpairs kept [...]."""
     n = samples.shape[-2]
     sq = squared_distances(samples, samples)
-    distinct = ~torch.eye(n, dtype=torch.bool, device=samples.device)
+    i, j = torch.triu_indices(n, n, 1, device=samples.device)  # each pair of distinct samples once
     # All draws equal (zero spread) give h = 0; the floor makes that a zero score rather than NaN.
-    h2 = sq[..., distinct].median(-1).values.clamp_min(1e-30)[..., None, None]
-    gram = torch.exp(-sq / (2 * h2))
+    h2 = sq[..., i, j].median(-1).values.clamp_min(1e-30)[..., None, None]
+    gram = sq.div_(-2 * h2).exp_()  # in place: sq is not read again
     eigvals, eigvecs = torch.linalg.eigh(gram)  # ascending: the largest are at the right end
     if num_eigs is None:
         descending = eigvals.flip(-1)
@@ -520,10 +520,13 @@ def ssge_score(
         num_kept = (~reached).sum(-1).add(1).clamp(max=n)
     else:
         num_kept = torch.full(eigvals.shape[:-1], min(num_eigs, n), device=samples.device)
-    rank_from_top = torch.arange(n - 1, -1, -1, device=samples.device)
-    inv_eigvals = torch.where(rank_from_top < num_kept[..., None], 1 / eigvals, torch.zeros_like(eigvals))
-    cross = gram if points is None else torch.exp(-squared_distances(points, samples) / (2 * h2))
-    psi = math.sqrt(n) * (cross @ eigvecs) * inv_eigvals[..., None, :]
+    kept = torch.arange(n - 1, -1, -1, device=samples.device) < num_kept[..., None]  # rank from the top
+    inv_eigvals = torch.where(kept, 1 / eigvals, torch.zeros_like(eigvals))
+    if points is None:  # at the samples gram @ u_j = lambda_j u_j, so psi_j(x_n) = sqrt(N) u_nj (beta_j = 0 if not kept)
+        psi = math.sqrt(n) * eigvecs
+    else:
+        cross = torch.exp(-squared_distances(points, samples) / (2 * h2))
+        psi = math.sqrt(n) * (cross @ eigvecs) * inv_eigvals[..., None, :]
     # mean over n of grad_{x_n} k(x_n, x_m) = sum_n k(x_n, x_m) (x_m - x_n) / (N h^2), for each m
     mean_grad_gram = (gram.sum(-2)[..., :, None] * samples - gram @ samples) / (n * h2)
     beta = -math.sqrt(n) * (eigvecs.mT @ mean_grad_gram) * inv_eigvals[..., :, None]

@@ -91,6 +91,18 @@ def test_ssge_eigenvalue_ratio_picks_how_many():
     assert counts == sorted(counts) and counts[2] < counts[3]
 
 
+def test_ssge_at_the_samples_is_its_nystrom_extension_there():
+    """At the samples the estimate takes psi_j(x_n) = sqrt(N) u_nj (gram @ u_j = lambda_j u_j) instead of
+    the Nystrom extension's product: the same estimate as the extension evaluated at the samples."""
+    x, _ = gaussian_samples(20, 256, seed=3)
+    x = torch.stack([x, 0.3 * x.flip(0)])  # batched, as the script calls it: [outputs, draws, |S|]
+    for num_eigs in (None, 7):
+        at_samples, kept = fbnn_kl_ppo.ssge_score(x, num_eigs=num_eigs)
+        extended, kept_too = fbnn_kl_ppo.ssge_score(x, x, num_eigs=num_eigs)
+        assert torch.equal(kept, kept_too)
+        torch.testing.assert_close(at_samples, extended, rtol=1e-9, atol=1e-9 * float(extended.abs().max()))
+
+
 def test_ssge_nystrom_extension_off_the_samples():
     """The Nystrom extension estimates the score at points that are not samples too."""
     samples, score = gaussian_samples(5, 140, seed=2)
