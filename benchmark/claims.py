@@ -699,11 +699,12 @@ def envs_of(claim: Claim, budget: Budget) -> Tuple[str, ...]:
 # divided by its whole-process speed-up from the update's kernels (same README, "The update's kernels":
 # fwvpo_ppo.py 1.22, bnn_kl_ppo.py 1.19 and fbnn_kl_ppo.py 1.26 on CartPole-v1, fwvpo_continuous.py 1.05
 # and bnn_kl_ppo.py 1.18 on Hopper-v4; ppo.py's code is unchanged, fbnn_kl_ppo.py's Hopper-v4 cost not
-# re-measured). A loaded machine takes up to twice as long.
+# re-measured), fbnn_kl_ppo.py's on CartPole-v1 again by 1/0.955 for its SSGE at the samples (same README,
+# "SSGE at the samples"). A loaded machine takes up to twice as long.
 CORE_HOURS_PER_MILLION = {
     ("classic", "ppo.py"): 0.32,
     ("classic", "bnn_kl_ppo.py"): 0.65,
-    ("classic", "fbnn_kl_ppo.py"): 1.03,
+    ("classic", "fbnn_kl_ppo.py"): 0.98,
     ("classic", "fwvpo_ppo.py"): 0.82,
     ("mujoco", "ppo.py"): 0.23,
     ("mujoco", "bnn_kl_ppo.py"): 0.25,
