@@ -181,7 +181,14 @@ def main():
     if opts.phases:
         for s in opts.scripts:
             script = shlex.split(s)[0]
-            cmd = [sys.executable, os.path.join(ROOT, "benchmark", "cost", "phase_times.py"), "--script", script, "--env-id", opts.env_id]
+            cmd = [
+                sys.executable,
+                os.path.join(ROOT, "benchmark", "cost", "phase_times.py"),
+                "--script",
+                script,
+                "--env-id",
+                opts.env_id,
+            ]
             cmd += ["--steps", str(opts.steps), "--", *extra, *shlex.split(s)[1:]]
             subprocess.run(cmd, env=dict(os.environ, OMP_NUM_THREADS="1"), check=True)
 
