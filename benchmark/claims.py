@@ -30,7 +30,7 @@ names (`with_tuned`).
 """
 
 from dataclasses import dataclass, field, replace
-from typing import Dict, Optional, Tuple
+from typing import Dict, Optional, Set, Tuple
 
 from benchmark.tuned import TUNE_DIR, tuned_flags
 
@@ -213,7 +213,7 @@ class Claim:
 @dataclass(frozen=True)
 class Budget:
     name: str
-    seeds: Dict[str, Tuple[int, ...]]  # "default" and per-claim overrides
+    seeds: Dict[str, Tuple[int, ...]]  # "default", per-claim overrides and per-arm ones ("claim:arm")
     steps: Dict[str, int]  # family, or "claim:family"
     flags: Tuple[str, ...] = ()  # added to every training run
     script_flags: Dict[str, Tuple[str, ...]] = field(default_factory=dict)
@@ -226,8 +226,12 @@ class Budget:
     reps: int = 10000  # bootstrap resamples
     note: str = ""
 
-    def seeds_for(self, claim: str) -> Tuple[int, ...]:
-        return self.seeds.get(claim, self.seeds["default"])
+    def seeds_for(self, claim: str, arm: Optional[str] = None) -> Tuple[int, ...]:
+        """The seeds of a claim's arm (of the claim's first-listed seeds when arm is None)."""
+        return self.seeds.get(f"{claim}:{arm}", self.seeds.get(claim, self.seeds["default"]))
+
+    def all_seeds(self) -> Set[int]:
+        return {s for seeds in self.seeds.values() for s in seeds}
 
     def steps_for(self, claim: str, env_id: str) -> int:
         return self.steps.get(f"{claim}:{family(env_id)}", self.steps[family(env_id)])
@@ -295,9 +299,9 @@ LONG_TAGS = {
     "BNN-W-PPO": "bnnw3m",
     "fBNN-KL-PPO": "fbnnkl3m",
 }
-# Seeds past the long budget's 1-3 that the mechanism question asks of PPO and FWVPO: the budget's
-# seeds are per claim, so these are run by learning.py and stored once fig5's long seeds hold them.
-EXTRA_SEEDS = {"PPO": ((4, 5), "paper3m_s45"), "FWVPO": ((4, 5), "paper3m_s45")}
+# The mechanism question asks seeds 4 and 5 of PPO and FWVPO too (the long budget's fig5 seeds of those two
+# arms): learning.py's tag for those seeds, since their seeds 1-3 ran under LONG_TAGS'.
+EXTRA_TAGS = {"PPO": "paper3m_s45", "FWVPO": "paper3m_s45"}
 LEARNING_TESTS_CLASSIC = (
     Test("PPO", "BNN-PPO", score="auc", says="BNN-PPO had a slow convergence rate compared with PPO"),
     Test("BNN-W-PPO", "BNN-PPO", says="BNN-W-PPO was better than both of them"),
@@ -638,10 +642,11 @@ BUDGETS: Dict[str, Budget] = {
         ),
         Budget(
             "long",
-            {"default": (1, 2, 3)},
+            {"default": (1, 2, 3), **{f"fig5:{arm}": (1, 2, 3, 4, 5) for arm in EXTRA_TAGS}},
             {"classic": 3_000_000, "mujoco": 1_000_000, "fig9:classic": 2_000_000},
             reduced_envs=True,
-            note="the classic envs to 3M steps (fig9 to its 2M), Hopper-v4 only of the MuJoCo envs to 1M, 3 seeds; "
+            note="the classic envs to 3M steps (fig9 to its 2M), Hopper-v4 only of the MuJoCo envs to 1M, 3 seeds "
+            "(fig5's PPO and FWVPO 5); "
             "tens of core-hours per claim (a seed of FWVPO on CartPole-v1 to 3M is about 2.5): run it in the "
             "background, or with --ray on a cluster; the 1M and 3M runs of benchmark/learning.py enter it by "
             "benchmark/adopt.py",

@@ -22,6 +22,7 @@ A run interrupted (Ctrl-C) leaves no result; the next invocation goes on from it
 
 import argparse
 import json
+import math
 import os
 import signal
 import sys
@@ -826,13 +827,14 @@ def learning_commands(claim, arm_label, env, budget, seeds, tag):
 def mechanism_lines(analyses):
     """What keeps FWVPO's late level: fig5's mechanism comparisons at `long`, each with its statistic or,
     where its runs are not stored, the runs left, their cost and commands."""
-    from benchmark.claims import EXTRA_SEEDS, FIXED_NOISE, LEARNED_SIGMA, LONG_TAGS, MECHANISM, NO_TERMS
+    from benchmark.claims import EXTRA_TAGS, FIXED_NOISE, LEARNED_SIGMA, LONG_TAGS, MECHANISM, NO_TERMS
 
     claim, budget, env = CLAIMS["fig5"], BUDGETS["long"], "CartPole-v1"
     a = next((a for a in analyses if a["claim"].name == claim.name and a["budget"] == budget and a["base"] == "paper"), None)
     # the seeds stored of an arm: those with their course (windows), which every run of 3M steps has
     stored = lambda arm: {w["seed"] for w in (a["windows"] if a else ()) if w["env"] == env and w["arm"] == arm}  # noqa: E731
     seeds = budget.seeds_for(claim.name)
+    many = len(budget.seeds_for(claim.name, next(iter(EXTRA_TAGS))))
     lines = [
         f"## The mechanism at {_steps(budget.steps_for(claim.name, env))} (fig5, {env}, budget `{budget.name}`, base paper)",
         "",
@@ -841,7 +843,10 @@ def mechanism_lines(analyses):
         f"its default rate ({LEARNED_SIGMA.label}: `fwvpo_ppo.py {' '.join(NO_TERMS)}`), set beside PPO, FWVPO, "
         "fBNN-KL-PPO and BNN-W-PPO, all at their default values (none tuned). Each comparison reads fig5's statistics "
         "after 2e6 steps (each 500k window's mean and the lowest 100-episode running mean over 2M–3M) and is reported "
-        "only; each seed's windows are in fig5's section at `long`.",
+        "only; each seed's windows are in fig5's section at `long`. "
+        f"{' and '.join(EXTRA_TAGS)} have seeds {', '.join(map(str, budget.seeds_for(claim.name, next(iter(EXTRA_TAGS)))))}"
+        f" here, the other arms {', '.join(map(str, seeds))}: the least exact p of {many} seeds against {len(seeds)} is "
+        f"1/{math.comb(many + len(seeds), len(seeds))}, of {many} against {many} 1/{math.comb(2 * many, many)}.",
         "",
         "| question | statistic | verdict |",
         "|---|---|---|",
@@ -853,10 +858,12 @@ def mechanism_lines(analyses):
         rows = [r for r in (a["tests"] if a else ()) if r["key"][0] == i]
         for r in rows:
             lines.append(f"| {t.says[len(MECHANISM) :]} | {r['text']} | {r['verdict']} |")
+        for arm in (t.x, t.y):
+            need = [s for s in budget.seeds_for(claim.name, arm) if s not in stored(arm)]
+            if need:
+                left.setdefault(arm, need)
         if not rows:
             lacking = [arm for arm in (t.x, t.y) if len(stored(arm)) < MIN_SEEDS]
-            for arm in lacking:
-                left.setdefault(arm, [s for s in seeds if s not in stored(arm)])
             lines.append(
                 f"| {t.says[len(MECHANISM) :]} | P({t.x} > {t.y}) on {t.x_stat.describe()}: not run yet, "
                 f"{' and '.join(lacking)} not stored (left below) | not run yet |"
@@ -877,25 +884,13 @@ def mechanism_lines(analyses):
     if left:
         lines += ["", "Left to run for it (3M steps each; `learning.py` goes on from its checkpoints when stopped):", ""]
         for arm, need in left.items():
-            learn, store = learning_commands(claim, arm, env, budget, need, LONG_TAGS[arm])
+            # seeds past the budget's first ones ran under a tag of their own
+            tag = EXTRA_TAGS[arm] if arm in EXTRA_TAGS and not set(need) & set(seeds) else LONG_TAGS[arm]
+            learn, store = learning_commands(claim, arm, env, budget, need, tag)
             hours = len(need) * core_hours(claim.arm(arm).script_for(env), env, budget.steps_for(claim.name, env))
             lines.append(
                 f"- {arm}, seeds {', '.join(map(str, need))}: about {hours:.1f} core-hours; `{learn}`, then `{store}`."
             )
-    extra = []
-    for arm, (more, tag) in EXTRA_SEEDS.items():
-        learn, store = learning_commands(claim, arm, env, budget, more, tag)
-        hours = len(more) * core_hours(claim.arm(arm).script_for(env), env, budget.steps_for(claim.name, env))
-        extra.append(f"- {arm}, seeds {', '.join(map(str, more))}: about {hours:.1f} core-hours; `{learn}`.")
-    lines += [
-        "",
-        f"Also left: seeds {' and '.join(map(str, sorted({s for more, _ in EXTRA_SEEDS.values() for s in more})))} "
-        f"of {' and '.join(EXTRA_SEEDS)} at 3M, for more than {len(seeds)} seeds an arm. The budget's seeds are one list per "
-        f"claim (fig5 at `{budget.name}`: {', '.join(map(str, seeds))}), so `adopt.py` stores these once that list holds "
-        "them (every other arm of fig5 then lacks them too):",
-        "",
-        *extra,
-    ]
     return lines
 
 
@@ -926,14 +921,16 @@ def arms_table(analyses):
         "| budget | claim | env | arm | seeds measured | σ's change (spread over layers) | terms' share | what it is |",
         "|---|---|---|---|---|---|---|---|",
     ]
-    seen = set()  # one row per training: a summary adopted by two claims (fig5's and fig8's FWVPO) is listed once
+    # one row per training: a summary adopted by two claims (fig5's and fig8's FWVPO, whose seeds are fig5's
+    # first three) is listed once
+    seen = []
     for a in analyses:
         if a["base"] != "paper":
             continue
         for env, arm, commands, row in a["arms_are"]:
-            if commands in seen:
+            if any(commands <= s for s in seen):
                 continue
-            seen.add(commands)
+            seen.append(commands)
             sigma = (
                 "–"
                 if row["sigma_change"] is None
@@ -1059,6 +1056,13 @@ def report(path, analyses, results_dir):
     for a in analyses:
         c, b = a["claim"], a["budget"]
         base_opt = "" if a["base"] == "none" else f" --base {a['base']}"
+        owner = c.runs_from or c.name
+        # arms whose seeds at this budget are not the claim's
+        more = [
+            f"{x.label} {', '.join(map(str, b.seeds_for(owner, x.label)))}"
+            for x in c.arms
+            if b.seeds_for(owner, x.label) != b.seeds_for(owner)
+        ]
         lines += [
             "",
             f"## {c.name}: {c.figure}, budget `{b.name}`" + ("" if a["base"] == "none" else f", base `{a['base']}`"),
@@ -1069,7 +1073,9 @@ def report(path, analyses, results_dir):
             f"Command: `python benchmark/reproduce.py {c.name} --budget {b.name}{base_opt}`"
             + (f" (its runs are {c.runs_from}'s)" if c.runs_from else ""),
             "",
-            f"Budget `{b.name}`: seeds {', '.join(map(str, b.seeds_for(c.runs_from or c.name)))}; "
+            f"Budget `{b.name}`: seeds {', '.join(map(str, b.seeds_for(c.runs_from or c.name)))}"
+            + (f" ({'; '.join(more)})" if more else "")
+            + "; "
             + (
                 ""
                 if c.kind == "toy"

@@ -89,7 +89,7 @@ def runs_of(claim, budget, bases) -> List[Run]:
             for arm_label in [a.label for a in claim.arms]:
                 arm = owner.arm(arm_label)
                 script = arm.script_for(env_id)
-                for seed in budget.seeds_for(owner.name):
+                for seed in budget.seeds_for(owner.name, arm_label):
                     if script == "gmm_toy.py":
                         args = ("--seed", str(seed), *budget.toy_flags)
                         run_base = "none"

@@ -52,7 +52,7 @@ def test_the_noise_is_the_training_scripts():
     assert np.all(first != 0) and np.array_equal(env.reset(7) - clean.reset(7), first)
     assert not np.array_equal(env.reset(8) - clean.reset(8), first)
     # seeds disjoint from every training and tuning run's
-    used = {s for b in claims.BUDGETS.values() for c in claims.CLAIMS for s in b.seeds_for(c)} | set(tune.TUNE_SEEDS)
+    used = {s for b in claims.BUDGETS.values() for s in b.all_seeds()} | set(tune.TUNE_SEEDS)
     assert min(direct_search.SEARCH_SEED, direct_search.EVAL_SEED, direct_search.SELECT_SEED) > max(used) + 100
 
 

@@ -179,7 +179,7 @@ def test_a_variants_comparison_on_runs_without_the_evaluations_says_so_and_is_de
     fig7 = CLAIMS["fig7"]
     names = ["original", "v1", "v2", "v3", "v4", "v5"]
     for budget in ("long", "local"):
-        for r in runner.runs_of(fig7, BUDGETS[budget], ["paper"]):
+        for r in (r for r in runner.runs_of(fig7, BUDGETS[budget], ["paper"]) if r.seed <= 3):  # every arm's first 3
             ev = {n: dict(mean=400.0 - 10 * j + r.seed) for j, n in enumerate(names)}
             if budget == "long" and r.arm == "PPO":
                 ev = {"original": ev["original"]}  # trained without --eval-variants
@@ -343,6 +343,18 @@ def test_the_mechanism_comparisons_not_run_say_what_is_left_and_run_ones_their_s
     # FWVPO at 470 throughout, level with fixed weight noise: its comparison is computed, and not a "holds"
     together = [line for line in text.splitlines() if line.startswith("| do a learned sigma and the W terms together add")]
     assert len(together) == 2 and all("3 against 3 seeds" in line and not line.endswith("| holds |") for line in together)
+    # PPO's and FWVPO's seeds at this budget are 1-5, the others' 1-3: PPO's seeds 4 and 5 stored, its comparisons
+    # read 3 against 5 seeds and reach 1/56; FWVPO's 4 and 5 are still left, under their own tag
+    assert {r.seed for r in runner.runs_of(FIG5, BUDGETS["long"], ["paper"]) if r.arm == "PPO"} == {1, 2, 3, 4, 5}
+    assert {r.seed for r in runner.runs_of(FIG5, BUDGETS["long"], ["paper"]) if r.arm == "fBNN-KL-PPO"} == {1, 2, 3}
+    store_runs(tmp_path, "long", "PPO", lambda s: 480 if s < 2_000_000 else 380, seeds=(4, 5))
+    text = mechanism_report(tmp_path, [analyse(tmp_path, "long")])
+    computed = [line for line in text.splitlines() if line.startswith("| does weight noise alone keep the late level? |")]
+    assert len(computed) == 2 and all("3 against 5 seeds" in line and "p = 0.018 for above" in line for line in computed)
+    assert "the least exact p of 5 seeds against 3 is 1/56, of 5 against 5 1/252" in text
+    assert "- PPO, seeds" not in text and (
+        "- FWVPO, seeds 4, 5: about" in text and "adopt.py benchmark/results/fwvpo_ppo_CartPole-v1_paper3m_s45.json" in text
+    )
 
 
 def test_what_each_arm_is_comes_from_its_stored_numbers(tmp_path):
@@ -367,7 +379,7 @@ def test_what_each_arm_is_comes_from_its_stored_numbers(tmp_path):
     assert [line.split(" | ")[3] for line in lines if line.startswith("| `long` | fig8 |")] == ["no prior (alpha-prior 0)"]
     rows = {line.split(" | ")[3]: line for line in lines if line.startswith("| `long` | fig5 |")}
     assert rows[FIXED_NOISE.label].endswith("| 3 of 3 | 0% (0%) | old 0% | PPO with fixed weight noise |")
-    assert rows["FWVPO"].endswith("| 3 of 3 | 40% (20%) | old 20%, prior 1% | as named |")
+    assert rows["FWVPO"].endswith("| 5 of 5 | 40% (20%) | old 20%, prior 1% | as named |")  # fig5 holds 5 seeds of it
     assert rows["BNN-PPO"].endswith("| 0 of 3 | – | – | not measured |")
     assert rows["PPO"].endswith("| PPO: no Bayesian layer |")
 

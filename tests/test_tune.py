@@ -159,9 +159,9 @@ def test_an_interrupted_trial_runs_again_with_its_values(fake):
 
 
 def test_tuning_and_evaluation_seeds_are_disjoint():
-    from benchmark.claims import BUDGETS, CLAIMS
+    from benchmark.claims import BUDGETS
 
-    verdict_seeds = {s for b in BUDGETS.values() for c in CLAIMS for s in b.seeds_for(c)}
+    verdict_seeds = {s for b in BUDGETS.values() for s in b.all_seeds()}
     assert verdict_seeds and not verdict_seeds & set(tune.TUNE_SEEDS)
     for name in ("local", "smoke"):
         for label in tune.SPACES:
