@@ -227,10 +227,11 @@ class Budget:
     note: str = ""
 
     def seeds_for(self, claim: str, arm: Optional[str] = None) -> Tuple[int, ...]:
-        """The seeds of a claim's arm (of the claim's first-listed seeds when arm is None)."""
+        """The seeds of a claim's runs at this budget, or of one arm's where the budget gives that arm its own."""
         return self.seeds.get(f"{claim}:{arm}", self.seeds.get(claim, self.seeds["default"]))
 
     def all_seeds(self) -> Set[int]:
+        """Every seed any run of this budget trains with."""
         return {s for seeds in self.seeds.values() for s in seeds}
 
     def steps_for(self, claim: str, env_id: str) -> int:
