@@ -834,7 +834,8 @@ def mechanism_lines(analyses):
     # the seeds stored of an arm: those with their course (windows), which every run of 3M steps has
     stored = lambda arm: {w["seed"] for w in (a["windows"] if a else ()) if w["env"] == env and w["arm"] == arm}  # noqa: E731
     seeds = budget.seeds_for(claim.name)
-    many = len(budget.seeds_for(claim.name, next(iter(EXTRA_TAGS))))
+    extra = budget.seeds_for(claim.name, next(iter(EXTRA_TAGS)))  # the seeds of PPO and FWVPO here
+    many = len(extra)
     lines = [
         f"## The mechanism at {_steps(budget.steps_for(claim.name, env))} (fig5, {env}, budget `{budget.name}`, base paper)",
         "",
@@ -844,7 +845,7 @@ def mechanism_lines(analyses):
         "fBNN-KL-PPO and BNN-W-PPO, all at their default values (none tuned). Each comparison reads fig5's statistics "
         "after 2e6 steps (each 500k window's mean and the lowest 100-episode running mean over 2M–3M) and is reported "
         "only; each seed's windows are in fig5's section at `long`. "
-        f"{' and '.join(EXTRA_TAGS)} have seeds {', '.join(map(str, budget.seeds_for(claim.name, next(iter(EXTRA_TAGS)))))}"
+        f"{' and '.join(EXTRA_TAGS)} have seeds {', '.join(map(str, extra))}"
         f" here, the other arms {', '.join(map(str, seeds))}: the least exact p of {many} seeds against {len(seeds)} is "
         f"1/{math.comb(many + len(seeds), len(seeds))}, of {many} against {many} 1/{math.comb(2 * many, many)}.",
         "",
@@ -1073,7 +1074,7 @@ def report(path, analyses, results_dir):
             f"Command: `python benchmark/reproduce.py {c.name} --budget {b.name}{base_opt}`"
             + (f" (its runs are {c.runs_from}'s)" if c.runs_from else ""),
             "",
-            f"Budget `{b.name}`: seeds {', '.join(map(str, b.seeds_for(c.runs_from or c.name)))}"
+            f"Budget `{b.name}`: seeds {', '.join(map(str, b.seeds_for(owner)))}"
             + (f" ({'; '.join(more)})" if more else "")
             + "; "
             + (
