@@ -538,11 +538,19 @@ def check_tracking(timeout: float = 5.0):
         raise SystemExit("error: --track needs the wandb package (pip install wandb)")
     if os.environ.get("WANDB_MODE") in ("offline", "disabled", "dryrun"):
         return
+    from wandb.sdk import wandb_setup
+    from wandb.sdk.lib import wbauth
+
+    # wandb.setup and wandb.login start wandb's service process (login asks it for the user's name from the
+    # server), whose teardown at exit can wait on a server that does not answer: the check starts neither
+    base_url = wandb_setup.singleton().settings.base_url  # with WANDB_BASE_URL, as wandb.init reads it
     try:
-        wandb.login(verify=False)
-    except wandb.errors.UsageError:  # no key, and no terminal to ask for one
+        key = wbauth.authenticate_session(host=base_url, source="--track", prompt=False, update_session=False)
+    except wandb.errors.AuthenticationError as e:
+        raise SystemExit(f"error: --track: {e}")
+    if key is None:  # the environment, ~/.netrc and wandb's settings, where wandb.init looks
         raise SystemExit(f"error: --track: no Weights and Biases API key (run `wandb login` or set WANDB_API_KEY), {OFFLINE}")
-    url = urllib.parse.urlsplit(wandb.setup().settings.base_url)  # with WANDB_BASE_URL, as wandb.init reads it
+    url = urllib.parse.urlsplit(base_url)
     answer = {}
 
     def connect():

@@ -1,5 +1,6 @@
 """--track that cannot reach Weights and Biases (issue 44, row 16): with no key, or a key and a server
-that does not answer, one line saying what to do, within seconds, and no run folder left."""
+that does not answer, one line saying what to do, within seconds, and no run folder left. The check starts no
+wandb service process (its log would be under HOME): a service's teardown at exit can wait on the server."""
 
 import os
 import subprocess
@@ -22,7 +23,9 @@ def _track(tmp_path, **env):
         [sys.executable, os.path.join(ROOT, "ppo.py"), "--track", *TINY],
         cwd=tmp_path, env=env, stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=100,
     )  # fmt: skip
-    return out, time.time() - begin
+    took = time.time() - begin
+    assert not os.path.exists(tmp_path / ".cache" / "wandb"), "the check started wandb's service"
+    return out, took
 
 
 def test_track_with_no_key_is_one_line_and_leaves_no_run_folder(tmp_path):
@@ -44,3 +47,11 @@ def test_track_with_a_server_that_does_not_answer_fails_fast_and_leaves_no_run_f
         "WANDB_MODE=offline to log to the run folder and `wandb sync` it later"
     )
     assert took < 60 and not os.path.exists(tmp_path / "runs")
+
+
+def test_track_with_a_malformed_key_says_so_in_one_line(tmp_path):
+    out, _ = _track(tmp_path, WANDB_API_KEY="abc", WANDB_BASE_URL="http://127.0.0.1:9")
+    assert out.returncode == 1 and "Traceback" not in out.stderr
+    (line,) = out.stderr.strip().splitlines()
+    assert line == "error: --track: WANDB_API_KEY invalid: API key must have 40+ characters, has 3."
+    assert not os.path.exists(tmp_path / "runs")
