@@ -399,8 +399,8 @@ class LipschitzCritics(nn.Module):
     batched network: critic k is a two-hidden-layer softplus MLP, as Tran et al. (2022) use, with
     weights [K, in, width] so that one baddbmm a layer runs all K. A critic reads one function draw's
     values on the measurement set for one output dimension (shared across dimensions, as Tran et al.);
-    one with fewer inputs (W_Y's, on Y) reads the first `in_dims[k]` of zero-padded inputs, its first
-    layer masked so that the padding moves neither its output nor its gradient."""
+    one with fewer inputs (W_Y's, on Y) reads the first `in_dims[k]` of zero-padded inputs: the rows of its
+    first layer past them start at 0 and stay 0 (their gradient is exactly 0, as their inputs are)."""
 
     def __init__(self, names: list[str], in_dims: list[int], width: int):
         super().__init__()
@@ -418,54 +418,50 @@ class LipschitzCritics(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """phi_k(x) for x [K, B, in]: [K, B]."""
-        a1 = torch.baddbmm(self.b1, x, self.w1 * self.mask)
+        a1 = torch.baddbmm(self.b1, x, self.w1)
         a2 = torch.baddbmm(self.b2, F.softplus(a1), self.w2)
         return torch.baddbmm(self.b3, F.softplus(a2), self.w3).squeeze(-1)
 
     @torch.no_grad()
-    def set_ascent_gradients(self, x: torch.Tensor, y: torch.Tensor, eps: torch.Tensor, penalty_coef: float):
-        """Sets each weight's .grad to the gradient of penalty_coef * P_k - G_k summed over critics, where
-        G_k = E[phi_k(x)] - E[phi_k(y)] is the dual gap (eq. 7) and P_k = E[(|grad_x phi_k(x_hat)| - 1)^2]
-        the WGAN-GP penalty (Gulrajani et al. 2017) at x_hat = eps x + (1 - eps) y. x, y: [K, B, in],
-        eps: [K, B, 1]. The penalty's input gradient and both terms' weight gradients are the chain rule
-        written out (softplus' = sigmoid, sigmoid' = sigmoid (1 - sigmoid)): the same numbers as autograd's
-        double backward (a test checks), without its per-operation cost, which dominates on these few
-        rows. Returns G and P, [K] each."""
-        K, B = x.shape[0], x.shape[1]
-        rows = torch.cat([x, y, eps * x + (1 - eps) * y], 1)  # one forward pass for the gap and the penalty
-        w1, w2t, w3t = self.w1 * self.mask, self.w2.transpose(1, 2), self.w3.transpose(1, 2)
-        a1 = torch.baddbmm(self.b1, rows, w1)
+    def set_ascent_gradients(self, rows: torch.Tensor, dout: torch.Tensor, eps: torch.Tensor, penalty_coef: float):
+        """Sets each weight's .grad to the gradient of penalty_coef * P_k - G_k summed over critics, where G_k = E[phi_k(x)] -
+        E[phi_k(y)] is the dual gap (eq. 7) and P_k = E[(|grad_x phi_k(x_hat)| - 1)^2] the WGAN-GP penalty (Gulrajani et al.
+        2017) at x_hat = eps x + (1 - eps) y, written into the last third of `rows` (rows, dout: as train_critics makes them;
+        eps: [K, B, 1]). The penalty's input gradient and both terms' weight gradients are the chain rule written out
+        (softplus' = sigmoid, sigmoid' = sigmoid (1 - sigmoid)): the same numbers as autograd's double backward (a test
+        checks), without its per-operation cost, which dominates on these few rows. Returns P, [K] (`dual_gap` computes G)."""
+        B = rows.shape[1] // 3
+        torch.add(eps * rows[:, :B], (1 - eps) * rows[:, B : 2 * B], out=rows[:, 2 * B :])  # x_hat: one forward pass for all
+        w2t, w3t = self.w2.transpose(1, 2), self.w3.transpose(1, 2)
+        a1 = torch.baddbmm(self.b1, rows, self.w1)
         s1, h1 = torch.sigmoid(a1), F.softplus(a1)
         a2 = torch.baddbmm(self.b2, h1, self.w2)
         s2, h2 = torch.sigmoid(a2), F.softplus(a2)
-        out = torch.baddbmm(self.b3, h2, self.w3).squeeze(-1)
-        gap = out[:, :B].mean(1) - out[:, B : 2 * B].mean(1)
         # grad_x phi at the interpolates, g = ((s2 * w3^T) w2^T * s1) w1^T, and the penalty on its norm
         s1h, s2h = s1[:, 2 * B :], s2[:, 2 * B :]
         u = s2h * w3t
         v = torch.bmm(u, w2t)
         z = v * s1h
-        g = torch.bmm(z, w1.transpose(1, 2))
+        g = torch.bmm(z, self.w1.transpose(1, 2))
         norm = (g.square().sum(-1, keepdim=True) + 1e-12).sqrt()
-        penalty = (norm - 1).square().mean((1, 2))
+        off = norm - 1
+        penalty = off.square().mean((1, 2))
         # backward: the penalty through g, then both terms through the forward pass
-        dg = (2 * penalty_coef / B) * (norm - 1) / norm * g
-        dz = torch.bmm(dg, w1)
+        dg = (2 * penalty_coef / B) * off / norm * g
+        dz = torch.bmm(dg, self.w1)
         dv = dz * s1h
         du = torch.bmm(dv, self.w2)
-        # d(-G)/d phi: -1/B on x's rows, +1/B on y's, nothing on the interpolates'
-        dout = torch.cat([x.new_full((B,), -1 / B), x.new_full((B,), 1 / B), x.new_zeros(B)])[None, :, None]
         da2 = dout * w3t * s2
         da2[:, 2 * B :] += du * w3t * s2h * (1 - s2h)
         da1 = torch.bmm(da2, w2t) * s1
         da1[:, 2 * B :] += dz * v * s1h * (1 - s1h)
-        self.w1.grad = (torch.bmm(rows.transpose(1, 2), da1) + torch.bmm(dg.transpose(1, 2), z)) * self.mask
+        self.w1.grad = torch.bmm(rows.transpose(1, 2), da1) + torch.bmm(dg.transpose(1, 2), z)
         self.b1.grad = da1.sum(1, keepdim=True)
         self.w2.grad = torch.bmm(h1.transpose(1, 2), da2) + torch.bmm(dv.transpose(1, 2), u)
         self.b2.grad = da2.sum(1, keepdim=True)
-        self.w3.grad = torch.bmm(h2.transpose(1, 2), dout.expand(K, -1, -1)) + (du * s2h).sum(1)[..., None]
+        self.w3.grad = torch.bmm(h2.transpose(1, 2), dout.expand(rows.shape[0], -1, -1)) + (du * s2h).sum(1)[..., None]
         self.b3.grad = torch.zeros_like(self.b3)  # a constant cancels in the gap and has no input gradient
-        return gap, penalty
+        return penalty
 
 
 # Algorithm ----------------------------------------------------------------------------------------
@@ -659,12 +655,15 @@ def train_critics(critics: LipschitzCritics, optimizer, x: torch.Tensor, y: torc
     """`steps` steps of gradient ascent on each critic's dual gap, less GRADIENT_PENALTY times its
     gradient penalty at fresh random interpolates of paired samples (WGAN-GP), on fixed detached
     samples x, y [K, B, in] (Algorithm 1, lines 10-12). The critics share no weight, so one optimiser
-    over the batched weights trains each on its own. Returns the last step's gaps and penalties, [K] each."""
+    over the batched weights trains each on its own. Returns the last step's penalties, [K]."""
+    B = x.shape[1]  # every step reads x's rows, y's, then the interpolates' it writes; and d(-G)/d phi on them
+    rows = torch.cat([x, y, y], 1)
+    dout = torch.cat([x.new_full((B,), -1 / B), x.new_full((B,), 1 / B), x.new_zeros(B)])[None, :, None]
     for _ in range(steps):
         eps = torch.rand(x.shape[0], x.shape[1], 1, device=x.device)
-        gap, penalty = critics.set_ascent_gradients(x, y, eps, GRADIENT_PENALTY)
+        penalty = critics.set_ascent_gradients(rows, dout, eps, GRADIENT_PENALTY)
         optimizer.step()
-    return gap, penalty
+    return penalty
 
 
 def critic_samples(f, agent, old_actor, ms: MeasurementSet, names, width: int):
@@ -712,7 +711,7 @@ def functional_regulariser(agent, old_actor, critics, critic_optimizer, ms: Meas
         width = critics.mask.shape[1]
         with torch.no_grad():
             x, y = critic_samples(agent.actor(ms.states, num_draws), agent, old_actor, ms, critics.names, width)
-        _, penalty = train_critics(critics, critic_optimizer, x, y, critic_steps)
+        penalty = train_critics(critics, critic_optimizer, x, y, critic_steps)
         gap = dual_gap(critics, *critic_samples(f, agent, old_actor, ms, critics.names, width))
         for k, name in enumerate(critics.names):
             w[name] = gap[k]

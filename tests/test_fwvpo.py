@@ -65,9 +65,13 @@ def test_critic_ascent_gradients_are_autograds_double_backward():
     expected = {name: p.grad.clone() for name, p in critics.named_parameters()}
     assert grad[1, :, 3:].abs().max() == 0  # the padded inputs of the shorter critic are ignored
     critics.zero_grad()
-    got_gap, got_penalty = critics.set_ascent_gradients(x, y, eps, 10.0)
-    torch.testing.assert_close(got_gap, gap.detach())
+    rows = torch.cat([x, y, torch.full_like(y, float("nan"))], 1)  # the interpolates' third is written by the step
+    dout = torch.cat([torch.full((5,), -1 / 5), torch.full((5,), 1 / 5), torch.zeros(5)])[None, :, None]
+    got_penalty = critics.set_ascent_gradients(rows, dout, eps, 10.0)
+    torch.testing.assert_close(rows[:, 10:], x_hat.detach())
     torch.testing.assert_close(got_penalty, penalty.detach())
+    # the shorter critic's padded rows of w1 start at 0 and get an exact 0 gradient, so they stay 0 without a mask
+    assert critics.w1[1, 3:].abs().max() == 0 and critics.w1.grad[1, 3:].abs().max() == 0
     assert penalty.min() > 0.01 and expected["w2"].abs().max() > 0.01  # the penalty's gradient matters
     for name, p in critics.named_parameters():
         torch.testing.assert_close(p.grad, expected[name], msg=name)
@@ -202,9 +206,7 @@ def test_regulariser_sends_gradient_to_every_mu_and_rho(fw, bnn_layers):
 
 def fixed_critics(fw, monkeypatch):
     """train_critics made a no-op: the critics stay as they are, so a test can redo the regulariser's draws."""
-    monkeypatch.setattr(
-        fw, "train_critics", lambda critics, opt, x, y, steps: (torch.zeros(x.shape[0]), torch.zeros(x.shape[0]))
-    )
+    monkeypatch.setattr(fw, "train_critics", lambda critics, opt, x, y, steps: torch.zeros(x.shape[0]))
 
 
 def actor_grads(agent, loss):

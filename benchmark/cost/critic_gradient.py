@@ -20,8 +20,10 @@ import tempfile
 from benchmark.runner import ROOT, load_script
 
 
-def autograd_ascent(self, x, y, eps, penalty_coef):
+def autograd_ascent(self, rows, dout, eps, penalty_coef):
     """WGAN-GP's ascent step by autograd: the input gradient kept in the graph, then backward."""
+    B = rows.shape[1] // 3
+    x, y = rows[:, :B], rows[:, B : 2 * B]
     import torch
 
     with torch.enable_grad():
@@ -31,7 +33,7 @@ def autograd_ascent(self, x, y, eps, penalty_coef):
         gap = self(x).mean(1) - self(y).mean(1)
         self.zero_grad()
         (penalty_coef * penalty - gap).sum().backward()
-    return gap.detach(), penalty.detach()
+    return penalty.detach()
 
 
 def train(script: str, env_id: str, steps: int, autograd: bool):
