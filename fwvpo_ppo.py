@@ -31,7 +31,7 @@ from torch.distributions.categorical import Categorical
 from fwvpo_utils import flags, kernels
 from fwvpo_utils.diagnostics import actor_grad_norms, posterior_diagnostics
 from fwvpo_utils.envs import FiniteObservations, GaussianObsNoise, ObsNormalizer, make_base_env
-from fwvpo_utils.fastpath import linear_layers, mlp_forward
+from fwvpo_utils.fastpath import NormalBuffers, draw_categorical, linear_layers, mlp_forward
 from fwvpo_utils.flags import obs_noise_variances
 from fwvpo_utils.runs import RunArgs, check_stop, cli, episode_returns, start_run
 
@@ -227,18 +227,15 @@ class BayesianLinear(nn.Module):
         """(mu, sigma) of the weight and of the bias, sigma = softplus(rho)."""
         return [(self.weight_mu, F.softplus(self.weight_rho)), (self.bias_mu, F.softplus(self.bias_rho))]
 
-    def draw_noise(self, num_draws: int, device=None):
-        """Standard-normal noise for `num_draws` draws of the weight [N, in, out] and of the bias [N, 1, out]."""
-        return (
-            torch.randn((num_draws,) + self.weight_mu.shape, device=device),
-            torch.randn((num_draws, 1) + self.bias_mu.shape, device=device),
-        )
+    def noise_shapes(self, num_draws: int) -> list:
+        """The shapes of `num_draws` draws' noise: the weight's [N, in, out] and the bias' [N, 1, out]."""
+        return [(num_draws,) + self.weight_mu.shape, (num_draws, 1) + self.bias_mu.shape]
 
     def forward(self, x: torch.Tensor, num_draws: int, mu_sigma=None, tanh: bool = False) -> torch.Tensor:
         """x: [B, in] (shared by all draws) or [N, B, in]; returns [N, B, out], or its tanh if `tanh`, in one kernel.
         `mu_sigma`: `mu_sigma()` computed beforehand (see BNNActor.posterior)."""
         (weight_mu, weight_sigma), (bias_mu, bias_sigma) = self.mu_sigma() if mu_sigma is None else mu_sigma
-        weight_eps, bias_eps = self.draw_noise(num_draws, x.device) if self.noise is None else self.noise
+        weight_eps, bias_eps = self.noise or [torch.randn(shape, device=x.device) for shape in self.noise_shapes(num_draws)]
         weight = torch.addcmul(weight_mu, weight_sigma, weight_eps)
         bias = torch.addcmul(bias_mu, bias_sigma, bias_eps)
         if x.dim() == 2:
@@ -286,16 +283,18 @@ class BNNActor(nn.Module):
         return [p for layer in self.bayesian_layers() for p in (layer.weight_rho, layer.bias_rho)]
 
     def draw_noise(self, num_draws: int, device=None):
-        """The noise of `num_draws` functions, one (weight, bias) pair per Bayesian layer."""
-        return [layer.draw_noise(num_draws, device) for layer in self.bayesian_layers()]
+        """The noise of `num_draws` functions, each Bayesian layer's weight's then bias', layer by layer."""
+        return [
+            torch.randn(shape, device=device) for layer in self.bayesian_layers() for shape in layer.noise_shapes(num_draws)
+        ]
 
     @contextlib.contextmanager
     def fixed_noise(self, noise):
         """Within the block every pass draws its functions from `noise` (from `draw_noise`), so that
         two actors given the same noise make paired functions theta_i and theta_old,i from one eps_i."""
         layers = self.bayesian_layers()
-        for layer, eps in zip(layers, noise):
-            layer.noise = eps
+        for layer, weight_eps, bias_eps in zip(layers, noise[::2], noise[1::2]):
+            layer.noise = weight_eps, bias_eps
         try:
             yield
         finally:
@@ -333,20 +332,22 @@ class Agent(nn.Module):
 
     @torch.no_grad()
     def acting_weights(self):
-        """What `act` reads, taken once a rollout: the actor's `posterior()` and the critic's `linear_layers`."""
-        return self.actor.posterior(), linear_layers(self.critic)
+        """What `act` reads, taken once a rollout: the actor's `posterior()`, one function's noise in buffers each step draws
+        anew (NormalBuffers: the numbers of `actor.draw_noise(1)`) and the critic's `linear_layers`."""
+        noise = NormalBuffers([shape for layer in self.actor.bayesian_layers() for shape in layer.noise_shapes(1)])
+        return self.actor.posterior(), noise, linear_layers(self.critic)
 
     @torch.no_grad()
     def act(self, x, weights):
-        """A rollout step's action from the mixture policy, theta ~ q then a ~ varpi(.|s; theta), and V(s). One
-        draw serves the batch; each row's action is still a draw from pi(.|s). The log-probability of the
-        mixture is not the drawn varpi's: `mixture_log_prob` estimates it. The action is the one
-        `distribution(x).sample()[0]` draws, from the same random stream, without building a distribution
-        object, which costs more than the network at every step. `weights`: `acting_weights()`."""
-        posterior, critic = weights
-        out = self.actor.forward(x, 1, posterior)[0]  # `.forward`: see BNNActor.forward
+        """A rollout step's action from the mixture policy, theta ~ q then a ~ varpi(.|s; theta), and V(s). One draw serves the
+        batch; each row's action is still a draw from pi(.|s) (`mixture_log_prob` estimates the mixture's log-probability,
+        not the drawn varpi's). The action is `distribution(x).sample()[0]`'s, from the same random stream, without a
+        distribution object, which costs more than the network at every step. `weights`: `acting_weights()`."""
+        posterior, noise, critic = weights
+        with self.actor.fixed_noise(noise.draw()):
+            out = self.actor.forward(x, 1, posterior)[0]  # `.forward`: see BNNActor.forward
         probs = (out - out.logsumexp(-1, keepdim=True)).softmax(-1)
-        return torch.multinomial(probs, 1, True).view(-1), mlp_forward(critic, x)
+        return draw_categorical(probs).view(-1), mlp_forward(critic, x)
 
     def draw_log_probs(self, x, action, num_draws):
         """log varpi(a|s; theta_i) and the entropy of varpi(.|s; theta_i), each [num_draws, B], from the
@@ -358,12 +359,12 @@ class Agent(nn.Module):
 
 
 class LipschitzCritics(nn.Module):
-    """The Lipschitz critics of Algorithm 1 (phi~ for q_old, phi' for the prior, phi^ for W_Y) as one
-    batched network: critic k is a two-hidden-layer softplus MLP, as Tran et al. (2022) use, with
-    weights [K, in, width] so that one baddbmm a layer runs all K. A critic reads one function draw's
-    values on the measurement set for one output dimension (shared across dimensions, as Tran et al.);
-    one with fewer inputs (W_Y's, on Y) reads the first `in_dims[k]` of zero-padded inputs: the rows of its
-    first layer past them start at 0 and stay 0 (their gradient is exactly 0, as their inputs are)."""
+    """The Lipschitz critics of Algorithm 1 (phi~ for q_old, phi' for the prior, phi^ for W_Y) as one batched network:
+    critic k is a two-hidden-layer softplus MLP, as Tran et al. (2022) use, with weights [K, in, width] so that one
+    baddbmm a layer runs all K. A critic reads one function draw's values on the measurement set for one output
+    dimension (shared across dimensions, as Tran et al.); one with fewer inputs (W_Y's, on Y) reads the first
+    `in_dims[k]` of zero-padded inputs: the rows of its first layer past them start at 0 and stay 0 (their gradient is
+    exactly 0, as their inputs are)."""
 
     def __init__(self, names: list[str], in_dims: list[int], width: int):
         super().__init__()
@@ -610,10 +611,10 @@ def dual_gap(critics: LipschitzCritics, x: torch.Tensor, y: torch.Tensor) -> tor
 
 
 def train_critics(critics: LipschitzCritics, optimizer, x: torch.Tensor, y: torch.Tensor, steps: int):
-    """`steps` steps of gradient ascent on each critic's dual gap, less GRADIENT_PENALTY times its
-    gradient penalty at fresh random interpolates of paired samples (WGAN-GP), on fixed detached
-    samples x, y [K, B, in] (Algorithm 1, lines 10-12). The critics share no weight, so one optimiser
-    over the batched weights trains each on its own. Returns the last step's penalties, [K]."""
+    """`steps` steps of gradient ascent on each critic's dual gap, less GRADIENT_PENALTY times its gradient penalty at
+    fresh random interpolates of paired samples (WGAN-GP), on fixed detached samples x, y [K, B, in] (Algorithm 1, lines
+    10-12). The critics share no weight, so one optimiser over the batched weights trains each on its own. Returns the
+    last step's penalties, [K]."""
     B = x.shape[1]  # every step reads x's rows, y's, then the interpolates' it writes; and d(-G)/d phi on them
     rows = torch.cat([x, y, y], 1)
     dout = torch.cat([x.new_full((B,), -1 / B), x.new_full((B,), 1 / B), x.new_zeros(B)])[None, :, None]
@@ -625,10 +626,10 @@ def train_critics(critics: LipschitzCritics, optimizer, x: torch.Tensor, y: torc
 
 
 def critic_samples(f, agent, old_actor, ms: MeasurementSet, names, width: int):
-    """Both sides of each named critic's dual, [K, N * D, width] each, given q's draws f(S) [N, |S|, D]:
-    q against q_old ("old"), q against the GP prior ("prior"), and for W_Y ("marginal") q's draws made
-    on S and restricted to Y against N other draws of q made on Y alone (eq. 11; Algorithm 1, lines
-    7-9). q's draws keep their graph if f has one; q_old's and the prior's never do."""
+    """Both sides of each named critic's dual, [K, N * D, width] each, given q's draws f(S) [N, |S|, D]: q against q_old
+    ("old"), q against the GP prior ("prior"), and for W_Y ("marginal") q's draws made on S and restricted to Y against
+    N other draws of q made on Y alone (eq. 11; Algorithm 1, lines 7-9). q's draws keep their graph if f has one;
+    q_old's and the prior's never do."""
     x, y = [], []
     for name in names:
         if name == "old":

@@ -22,7 +22,7 @@ from torch.distributions.normal import Normal
 
 from fwvpo_utils import flags
 from fwvpo_utils.envs import FiniteObservations, GaussianObsNoise, ObsNormalizer, make_base_env
-from fwvpo_utils.fastpath import draw_normal, linear_layers, mlp_forward
+from fwvpo_utils.fastpath import draw_categorical, draw_normal, linear_layers, mlp_forward
 from fwvpo_utils.flags import obs_noise_variances
 from fwvpo_utils.runs import RunArgs, cli, episode_returns, start_run
 
@@ -234,7 +234,7 @@ class Agent(nn.Module):
             logprob = -((action - mean) ** 2) / (2 * std**2) - std.log() - math.log(math.sqrt(2 * math.pi))
             return action, logprob.sum(-1), mlp_forward(critic, x)
         logits = out - out.logsumexp(-1, keepdim=True)
-        action = torch.multinomial(logits.softmax(-1), 1, True).view(-1)
+        action = draw_categorical(logits.softmax(-1)).view(-1)
         return action, logits.gather(-1, action.unsqueeze(-1)).squeeze(-1), mlp_forward(critic, x)
 
     def get_action_and_value(self, x, action=None):

@@ -215,13 +215,14 @@ def test_acting_weights_taken_once_give_the_action_a_fresh_draw_and_the_critic_g
     torch.manual_seed(1)
     assert torch.equal(function, agent.actor(obs, 1))
     torch.manual_seed(1)
-    action, value = agent.act(obs, acting)
+    (action, value), (again, _) = agent.act(obs, acting), agent.act(obs, acting)  # its noise buffers drawn anew
     torch.manual_seed(1)
     with torch.no_grad():
         assert torch.equal(action, agent.distribution(obs, 1).sample()[0])
+        assert torch.equal(again, agent.distribution(obs, 1).sample()[0])
         assert torch.equal(value, agent.critic(obs))
     # it holds sigma = softplus(rho) with no graph behind it, so the rollout keeps none alive
-    posterior, _ = acting
+    posterior, _, _ = acting
     sigmas = [sigma for layer in posterior for _, sigma in layer]
     assert len(sigmas) == 2 * bnn_layers and not any(sigma.requires_grad for sigma in sigmas)
     first = agent.actor.bayesian_layers()[0]

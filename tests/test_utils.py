@@ -315,6 +315,45 @@ def test_draw_normal_is_torch_normal_from_the_same_random_stream(shape):
     assert torch.equal(draw_normal(mean, std), expected)
 
 
+@pytest.mark.parametrize("rows", [1, 5])
+def test_draw_categorical_is_torch_multinomial_from_the_same_random_stream(rows):
+    from fwvpo_utils.fastpath import draw_categorical
+
+    for seed in range(200):
+        probs = torch.randn(rows, 2 + seed % 5).softmax(-1)
+        torch.manual_seed(seed)
+        expected, after = torch.multinomial(probs, 1, True), torch.rand(3)
+        torch.manual_seed(seed)
+        assert torch.equal(draw_categorical(probs), expected) and torch.equal(torch.rand(3), after), seed
+
+
+# A rollout step's Bayesian draws (CartPole, 3 layers; Hopper, 2; Hopper's 3), and sizes under 16 and not of 16
+NOISE_SHAPES = [
+    [(1, 4, 64), (1, 1, 64), (1, 64, 64), (1, 1, 64), (1, 64, 2), (1, 1, 2)],
+    [(1, 64, 64), (1, 1, 64), (1, 64, 3), (1, 1, 3)],
+    [(1, 11, 64), (1, 1, 64), (1, 64, 64), (1, 1, 64), (1, 64, 3), (1, 1, 3)],
+    [(3,), (17,), (32, 2), (5,), (5,), (48,), (20,), (16,)],
+]
+
+
+@pytest.mark.parametrize("shapes", NOISE_SHAPES)
+def test_normal_buffers_draw_what_a_randn_call_per_shape_draws_from_the_same_random_stream(shapes):
+    from fwvpo_utils.fastpath import NormalBuffers
+
+    buffers = NormalBuffers(shapes)
+    torch.manual_seed(4)
+    torch.randn(1)  # a normal that torch's one-at-a-time path keeps for the next draw
+    expected = [[torch.randn(shape) for shape in shapes] for _ in range(3)]
+    after = torch.randn(3)
+    torch.manual_seed(4)
+    torch.randn(1)
+    for draw in expected:
+        got = buffers.draw()
+        assert [g.shape for g in got] == [e.shape for e in draw]
+        assert all(torch.equal(g, e) for g, e in zip(got, draw))
+    assert torch.equal(torch.randn(3), after)
+
+
 @pytest.mark.parametrize("rows", [1, 4])
 def test_observation_statistics_follow_gymnasiums_running_mean_std(rows):
     from gymnasium.wrappers.utils import RunningMeanStd
