@@ -648,7 +648,7 @@ BUDGETS: Dict[str, Budget] = {
             reduced_envs=True,
             note="the classic envs to 3M steps (fig9 to its 2M), Hopper-v4 only of the MuJoCo envs to 1M, 3 seeds "
             "(fig5's PPO and FWVPO 5); "
-            "tens of core-hours per claim (a seed of FWVPO on CartPole-v1 to 3M is about 2.5): run it in the "
+            "tens of core-hours per claim (a seed of FWVPO on CartPole-v1 to 3M is about 2): run it in the "
             "background, or with --ray on a cluster; the 1M and 3M runs of benchmark/learning.py enter it by "
             "benchmark/adopt.py",
         ),
@@ -702,20 +702,20 @@ def envs_of(claim: Claim, budget: Budget) -> Tuple[str, ...]:
 # Core-hours of one run per million steps, at one torch thread on a quiet machine: CPU steps per
 # second of each script beside fwvpo_ppo.py's on CartPole-v1 (benchmark/results/README.md, "Cost,
 # quiet machine"), scaled so that it is the 1 core-hour per 1M steps its long runs took; then each
-# divided by its whole-process speed-up from the update's kernels (same README, "The update's kernels":
-# fwvpo_ppo.py 1.22, bnn_kl_ppo.py 1.19 and fbnn_kl_ppo.py 1.26 on CartPole-v1, fwvpo_continuous.py 1.05
-# and bnn_kl_ppo.py 1.18 on Hopper-v4; ppo.py's code is unchanged, fbnn_kl_ppo.py's Hopper-v4 cost not
-# re-measured), fbnn_kl_ppo.py's on CartPole-v1 again by 1/0.955 for its SSGE at the samples (same README,
-# "SSGE at the samples"). A loaded machine takes up to twice as long.
+# divided by its whole-process speed-up since issue 42 was filed (a368f9b), measured with nothing else
+# running (same README, "Issue 42 after the critics' and the rollout's trims": fwvpo_ppo.py 1.46,
+# bnn_kl_ppo.py 1.72 and fbnn_kl_ppo.py 1.32 on CartPole-v1, fwvpo_continuous.py 1.08 on Hopper-v4; on
+# Hopper-v4 bnn_kl_ppo.py's 1.18 from a loaded machine, fbnn_kl_ppo.py's not re-measured, ppo.py's code
+# unchanged). A loaded machine takes up to twice as long.
 CORE_HOURS_PER_MILLION = {
     ("classic", "ppo.py"): 0.32,
-    ("classic", "bnn_kl_ppo.py"): 0.65,
-    ("classic", "fbnn_kl_ppo.py"): 0.98,
-    ("classic", "fwvpo_ppo.py"): 0.82,
+    ("classic", "bnn_kl_ppo.py"): 0.45,
+    ("classic", "fbnn_kl_ppo.py"): 0.89,
+    ("classic", "fwvpo_ppo.py"): 0.68,
     ("mujoco", "ppo.py"): 0.23,
     ("mujoco", "bnn_kl_ppo.py"): 0.25,
     ("mujoco", "fbnn_kl_ppo.py"): 0.31,
-    ("mujoco", "fwvpo_continuous.py"): 0.31,
+    ("mujoco", "fwvpo_continuous.py"): 0.30,
 }
 
 
