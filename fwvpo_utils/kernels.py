@@ -6,6 +6,11 @@ plain op); none changes what the algorithm does. The scripts call them where the
 
 import ctypes
 import ctypes.util
+import functools
+import hashlib
+import os
+import subprocess
+import tempfile
 
 import torch
 import torch.nn as nn
@@ -17,12 +22,63 @@ SMALL = 4096
 NARROW = 8
 
 
+@functools.cache
+def compiled_tanh():
+    """tanh.c's `tanh_f32(x, y, n)`, y = tanh(x) over n float32s, built once a machine with the C compiler
+    (`$CC`, else `cc`) into `$XDG_CACHE_HOME/fwvpo` (else ~/.cache/fwvpo), under a name that hashes its
+    source and flags, by an atomic rename (runs started together do not race); None where that fails (no
+    compiler), and then `tanh` is 2 sigmoid(2x) - 1. ~0.7 of ATen's sigmoid on [10, 2000, 64] here, with no
+    affine pass after it (docs/benchmarks.md, "The update's kernels")."""
+    source = os.path.join(os.path.dirname(os.path.abspath(__file__)), "tanh.c")
+    flags = ["-O3", "-ffp-contract=off", "-fno-trapping-math", "-fPIC", "-shared"]
+    if torch.backends.cpu.get_cpu_capability() in ("AVX2", "AVX512"):
+        flags.append("-mavx2")  # 8 floats an instruction; the floats are the same without it
+    compiler = os.environ.get("CC") or "cc"
+    try:
+        with open(source, "rb") as f:
+            key = hashlib.sha256(f.read() + " ".join([compiler, *flags]).encode()).hexdigest()[:16]
+        folder = os.path.join(os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "fwvpo")
+        path = os.path.join(folder, f"tanh-{key}.so")
+        if not os.path.exists(path):
+            os.makedirs(folder, exist_ok=True)
+            fd, partial = tempfile.mkstemp(suffix=".so", dir=folder)
+            os.close(fd)
+            try:
+                subprocess.run([compiler, *flags, "-o", partial, source], check=True, capture_output=True, timeout=120)
+                os.replace(partial, path)
+            finally:
+                if os.path.exists(partial):
+                    os.remove(partial)
+        fn = ctypes.CDLL(path).tanh_f32
+    except (OSError, subprocess.SubprocessError):
+        return None
+    fn.argtypes, fn.restype = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_longlong], None
+    return fn
+
+
+def _tanh_into(x: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+    """tanh(x) written into `out` (x itself for in place), both contiguous float32 on the CPU: by
+    `compiled_tanh`, or where there is none as 2 sigmoid(2x) - 1."""
+    fn = compiled_tanh()
+    if fn is None:
+        return torch.sigmoid(x * 2, out=out).mul_(2).sub_(1)
+    fn(x.data_ptr(), out.data_ptr(), x.numel())
+    return out
+
+
+def _tanh_forward(x: torch.Tensor) -> torch.Tensor:
+    if x.dtype != torch.float32 or x.device.type != "cpu":
+        return torch.tanh(x)
+    x = x.contiguous()
+    return _tanh_into(x, torch.empty_like(x))
+
+
 class _Tanh(torch.autograd.Function):
     """tanh with its output saved for the backward, d tanh(x)/dx = 1 - tanh(x)^2, as torch's own."""
 
     @staticmethod
     def forward(ctx, x):
-        y = torch.sigmoid_(x * 2).mul_(2).sub_(1)
+        y = _tanh_forward(x)
         ctx.save_for_backward(y)
         return y
 
@@ -33,13 +89,14 @@ class _Tanh(torch.autograd.Function):
 
 
 def tanh(x: torch.Tensor) -> torch.Tensor:
-    """`torch.tanh(x)`, computed as 2 sigmoid(2x) - 1. ATen's vectorised tanh costs several times its
-    sigmoid on this CPU (AVX2), and the actor's hidden layers take a tanh of every draw's every row;
-    the two agree to within ~2e-7 (absolute, tanh's range is [-1, 1]), and the backward is torch's."""
+    """`torch.tanh(x)`, by `compiled_tanh`'s rational function (within ~4e-7 of tanh, absolute; ATen's own
+    is within ~3e-8), or as 2 sigmoid(2x) - 1 (within ~2e-7) where no C compiler works. ATen's vectorised
+    tanh costs several times its sigmoid on this CPU (AVX2), and the actor's hidden layers take a tanh of
+    every draw's every row; the backward is torch's, from the output."""
     if x.numel() < SMALL:
         return torch.tanh(x)
     if not (torch.is_grad_enabled() and x.requires_grad):
-        return torch.sigmoid_(x * 2).mul_(2).sub_(1)
+        return _tanh_forward(x)
     return _Tanh.apply(x)
 
 
@@ -91,15 +148,23 @@ def baddbmm(bias: torch.Tensor, x: torch.Tensor, weight: torch.Tensor) -> torch.
     return _NarrowBaddbmm.apply(bias, x, weight)
 
 
+def _tanh_of_baddbmm(bias: torch.Tensor, x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """tanh(bias + x @ weight), the tanh in place on the product's own output. Without `compiled_tanh` it is
+    2 sigmoid(2 bias + x @ (2 weight)) - 1: the 2 goes into the bias and weight [N, in, out], which scales
+    every product and sum by a power of two, without rounding."""
+    if compiled_tanh() is None:
+        return torch.sigmoid_(torch.baddbmm(bias * 2, x, weight * 2)).mul_(2).sub_(1)
+    out = torch.baddbmm(bias, x, weight)
+    return _tanh_into(out, out)
+
+
 class _TanhBaddbmm(torch.autograd.Function):
-    """tanh(bias + x @ weight) as 2 sigmoid(2 bias + x @ (2 weight)) - 1: the 2 goes into the bias and weight
-    [N, in, out], which scales every product and sum by a power of two, without rounding, and the sigmoid
-    runs in place on the product's own output. The backward is tanh's (torch's, from the output), then
-    the three products autograd takes for baddbmm."""
+    """tanh(bias + x @ weight) in one pass over the output (`_tanh_of_baddbmm`). The backward is tanh's
+    (torch's, from the output), then the three products autograd takes for baddbmm."""
 
     @staticmethod
     def forward(ctx, bias, x, weight):
-        y = torch.sigmoid_(torch.baddbmm(bias * 2, x, weight * 2)).mul_(2).sub_(1)
+        y = _tanh_of_baddbmm(bias, x, weight)
         ctx.save_for_backward(x, weight, y)
         return y
 
@@ -115,13 +180,14 @@ class _TanhBaddbmm(torch.autograd.Function):
 
 def tanh_baddbmm(bias: torch.Tensor, x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
     """`tanh(baddbmm(bias, x, weight))` (this module's two), a hidden Bayesian layer's output: the same
-    numbers, bit for bit, with one pass fewer over the [N, B, out] output, as the pre-activation is never
-    doubled apart (its forward ~1.1-1.4x on the updates' shapes, its backward the same ops). Where either
-    op would take another path (a narrow output, a rollout step's few elements) it is those two ops."""
-    if weight.shape[-1] <= NARROW or x.shape[0] * x.shape[1] * weight.shape[-1] < SMALL:
+    numbers, bit for bit, with no pass over the [N, B, out] output but the tanh (its backward the same
+    ops). Where either op would take another path (a narrow output, a rollout step's few elements, a
+    tensor off the CPU or not float32) it is those two ops."""
+    small = x.shape[0] * x.shape[1] * weight.shape[-1] < SMALL
+    if weight.shape[-1] <= NARROW or small or x.dtype != torch.float32 or x.device.type != "cpu":
         return tanh(baddbmm(bias, x, weight))
     if not (torch.is_grad_enabled() and (bias.requires_grad or x.requires_grad or weight.requires_grad)):
-        return torch.sigmoid_(torch.baddbmm(bias * 2, x, weight * 2)).mul_(2).sub_(1)
+        return _tanh_of_baddbmm(bias, x, weight)
     return _TanhBaddbmm.apply(bias, x, weight)
 
 
