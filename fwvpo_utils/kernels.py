@@ -22,6 +22,17 @@ SMALL = 4096
 NARROW = 8
 
 
+TANH_SOURCE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "tanh.c")
+
+
+def tanh_flags() -> list:
+    """The C compiler's flags for tanh.c: no fused multiply-adds, so that each step rounds once as written."""
+    flags = ["-O3", "-ffp-contract=off", "-fno-trapping-math", "-fPIC", "-shared"]
+    if torch.backends.cpu.get_cpu_capability() in ("AVX2", "AVX512"):
+        flags.append("-mavx2")  # 8 floats an instruction; the floats are the same without it
+    return flags
+
+
 @functools.cache
 def compiled_tanh():
     """tanh.c's `tanh_f32(x, y, n)`, y = tanh(x) over n float32s, built once a machine with the C compiler
@@ -29,10 +40,7 @@ def compiled_tanh():
     source and flags, by an atomic rename (runs started together do not race); None where that fails (no
     compiler), and then `tanh` is 2 sigmoid(2x) - 1. ~0.7 of ATen's sigmoid on [10, 2000, 64] here, with no
     affine pass after it (docs/benchmarks.md, "The update's kernels")."""
-    source = os.path.join(os.path.dirname(os.path.abspath(__file__)), "tanh.c")
-    flags = ["-O3", "-ffp-contract=off", "-fno-trapping-math", "-fPIC", "-shared"]
-    if torch.backends.cpu.get_cpu_capability() in ("AVX2", "AVX512"):
-        flags.append("-mavx2")  # 8 floats an instruction; the floats are the same without it
+    source, flags = TANH_SOURCE, tanh_flags()
     compiler = os.environ.get("CC") or "cc"
     try:
         with open(source, "rb") as f:

@@ -1,6 +1,10 @@
 """Each kernel of fwvpo_utils.kernels against the plain torch op it stands for: values and gradients,
 on random inputs of the shapes the scripts give it (an update's batch, a rollout's one observation)."""
 
+import os
+import shutil
+import subprocess
+
 import pytest
 import torch
 
@@ -22,6 +26,18 @@ LINEAR_SHAPES = [  # (N, B, in, out)
 ]
 
 
+@pytest.fixture(params=["compiled", "sigmoid"])
+def tanh_backend(request, monkeypatch):
+    """Each tanh test under both of kernels.tanh's ways: the compiled C tanh, and 2 sigmoid(2x) - 1 where
+    there is no C compiler."""
+    if request.param == "compiled":
+        if kernels.compiled_tanh() is None:
+            pytest.skip("no C compiler here")
+    else:
+        monkeypatch.setattr(kernels, "compiled_tanh", lambda: None)
+    return request.param
+
+
 def grads_of(fn, *inputs):
     torch.manual_seed(1)
     inputs = [x.detach().clone().requires_grad_(True) for x in inputs]
@@ -32,7 +48,7 @@ def grads_of(fn, *inputs):
 
 
 @pytest.mark.parametrize("shape", TANH_SHAPES)
-def test_tanh_equals_torch_tanh_in_values_and_gradient(shape):
+def test_tanh_equals_torch_tanh_in_values_and_gradient(shape, tanh_backend):
     torch.manual_seed(0)
     x = torch.randn(shape) * 3
     want, (want_grad,) = grads_of(torch.tanh, x)
@@ -43,7 +59,7 @@ def test_tanh_equals_torch_tanh_in_values_and_gradient(shape):
         torch.testing.assert_close(kernels.tanh(x), want, **TOL)
 
 
-def test_tanh_saturates_and_keeps_its_sign_where_torch_does():
+def test_tanh_saturates_and_keeps_its_sign_where_torch_does(tanh_backend):
     x = torch.tensor([-1e4, -30.0, -1e-3, 0.0, 1e-3, 30.0, 1e4]).repeat(kernels.SMALL)
     got = kernels.tanh(x)
     torch.testing.assert_close(got, torch.tanh(x), **TOL)
@@ -91,7 +107,7 @@ def tanh_baddbmm_inputs(shape):
 
 
 @pytest.mark.parametrize("shape", LINEAR_SHAPES)
-def test_tanh_baddbmm_equals_torch_tanh_of_baddbmm_in_values_and_gradients(shape):
+def test_tanh_baddbmm_equals_torch_tanh_of_baddbmm_in_values_and_gradients(shape, tanh_backend):
     inputs = tanh_baddbmm_inputs(shape)
     want, want_grads = grads_of(lambda *a: torch.tanh(torch.baddbmm(*a)), *inputs)
     got, got_grads = grads_of(kernels.tanh_baddbmm, *inputs)
@@ -103,9 +119,9 @@ def test_tanh_baddbmm_equals_torch_tanh_of_baddbmm_in_values_and_gradients(shape
 
 
 @pytest.mark.parametrize("shape", LINEAR_SHAPES)
-def test_tanh_baddbmm_is_the_two_kernels_bit_for_bit(shape):
-    """Doubling the bias and the weight doubles every product and sum exactly, so the one kernel changes
-    no float of the two it replaces: the scripts' numbers stay those recorded."""
+def test_tanh_baddbmm_is_the_two_kernels_bit_for_bit(shape, tanh_backend):
+    """The one kernel changes no float of the two it replaces (without a compiler: doubling the bias and the
+    weight doubles every product and sum exactly)."""
     inputs = tanh_baddbmm_inputs(shape)
     want, want_grads = grads_of(lambda *a: kernels.tanh(kernels.baddbmm(*a)), *inputs)
     got, got_grads = grads_of(kernels.tanh_baddbmm, *inputs)
@@ -114,11 +130,88 @@ def test_tanh_baddbmm_is_the_two_kernels_bit_for_bit(shape):
         assert torch.equal(kernels.tanh_baddbmm(*inputs), want)
 
 
-def test_tanh_baddbmm_takes_an_input_shared_by_every_draw():
+def test_tanh_baddbmm_takes_an_input_shared_by_every_draw(tanh_backend):
     torch.manual_seed(0)
     bias, x, weight = torch.randn(10, 1, 64), torch.randn(2000, 4), torch.randn(10, 4, 64)
     got = kernels.tanh_baddbmm(bias, x.expand(10, *x.shape), weight)
     torch.testing.assert_close(got, torch.tanh(torch.baddbmm(bias, x.expand(10, *x.shape), weight)), **TOL)
+
+
+def compiler():
+    return shutil.which(os.environ.get("CC") or "cc")
+
+
+def build_tanh(folder, *isa):
+    """tanh.c built with kernels.compiled_tanh's flags for the instruction sets `isa` (none: x86-64's SSE2)."""
+    path = os.path.join(folder, f"tanh{len(isa)}.so")
+    flags = [f for f in kernels.tanh_flags() if f != "-mavx2"] + list(isa)
+    subprocess.run([compiler(), *flags, "-o", path, kernels.TANH_SOURCE], check=True, capture_output=True)
+    fn = kernels.ctypes.CDLL(path).tanh_f32
+    fn.argtypes = [kernels.ctypes.c_void_p, kernels.ctypes.c_void_p, kernels.ctypes.c_longlong]
+
+    def run(x):
+        y = torch.empty_like(x)
+        fn(x.data_ptr(), y.data_ptr(), x.numel())
+        return y
+
+    return run
+
+
+def every_kind_of_float(n=1 << 20):
+    """Random bit patterns (every exponent, both signs, subnormals, NaNs, infinities), a fine grid over
+    [-12, 12] and the edge cases."""
+    torch.manual_seed(0)
+    bits = torch.randint(-(2**31), 2**31 - 1, (n,), dtype=torch.int32).view(torch.float32)
+    edges = torch.tensor([0.0, -0.0, 1e-45, -1e-45, 3.9e-4, 4.1e-4, 7.9, 9.0, float("inf"), -float("inf"), float("nan")])
+    return torch.cat([bits, torch.linspace(-12, 12, n), edges])
+
+
+def test_compiled_tanh_is_tanh_to_float32_rounding():
+    if compiler() is None:
+        pytest.skip("no C compiler here")
+    tanh = kernels.compiled_tanh()
+    assert tanh is not None, "kernels.compiled_tanh could not build tanh.c with the compiler found"
+    x = every_kind_of_float()
+    y = torch.empty_like(x)
+    tanh(x.data_ptr(), y.data_ptr(), x.numel())
+    want = torch.tanh(x.double())
+    finite = torch.isfinite(x)
+    assert (y[finite].double() - want[finite]).abs().max() <= 5e-7  # ATen's float tanh: 3e-8
+    assert (y[finite].abs() <= 1).all()
+    assert torch.equal(y.isnan(), x.isnan()) and torch.equal(y[x.isinf()], x[x.isinf()].sign())
+    assert torch.equal(torch.signbit(y[finite]), torch.signbit(x[finite]))  # -0 stays -0, odd
+    tiny = finite & (x.abs() < 1e-5)
+    assert torch.equal(y[tiny], x[tiny])  # tanh(x) rounds to x there
+
+
+def test_compiled_tanh_gives_the_same_floats_on_sse2_avx2_and_fma(tmp_path):
+    """Built without fused multiply-adds, every step is one IEEE operation: vectorised 8 floats at a time
+    or 4, on a CPU that fuses or one that does not, the result is the same, so the kernel adds no
+    difference between CPUs."""
+    if compiler() is None:
+        pytest.skip("no C compiler here")
+    if torch.backends.cpu.get_cpu_capability() not in ("AVX2", "AVX512"):
+        pytest.skip("no AVX2 here")
+    x = every_kind_of_float()
+    sse2, avx2, fma = (build_tanh(tmp_path, *isa)(x).view(torch.int32) for isa in [(), ("-mavx2",), ("-mavx2", "-mfma")])
+    assert torch.equal(avx2, sse2) and torch.equal(fma, sse2)  # bit for bit, NaNs too
+
+
+def test_compiled_tanh_is_built_once_and_is_none_without_a_compiler(tmp_path, monkeypatch):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    kernels.compiled_tanh.cache_clear()
+    try:
+        monkeypatch.setenv("CC", str(tmp_path / "no-such-compiler"))
+        assert kernels.compiled_tanh() is None
+        assert os.listdir(tmp_path / "fwvpo") == []  # nothing half-built is left
+        if compiler() is not None:
+            monkeypatch.delenv("CC")
+            kernels.compiled_tanh.cache_clear()
+            assert kernels.compiled_tanh() is not None
+            (built,) = os.listdir(tmp_path / "fwvpo")
+            assert built.startswith("tanh-") and built.endswith(".so")
+    finally:
+        kernels.compiled_tanh.cache_clear()
 
 
 def test_keep_freed_memory_is_taken_by_glibc():
