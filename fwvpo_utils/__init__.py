@@ -13,9 +13,9 @@ algorithm and imports from this package only what acts around it:
 - `diagnostics`: what the updates do to a Bayesian actor's posterior (sigma, the functions' spread, each
   term's pull on q), logged by the four Bayesian scripts.
 - `fastpath`: the rollout's written-out torch calls (the same numbers, without per-call dispatch).
-- `kernels`: faster equivalents of the ops the update spends its time in (tanh, a narrow layer's
-  product, log-softmax over a few actions; each the plain op to float32 rounding), and the
-  allocator setting `start_run` makes.
+- `kernels`: faster equivalents of the ops the update spends its time in (tanh, by `tanh.c` built at
+  first use with the system's C compiler, a narrow layer's product, log-softmax over a few actions;
+  each the plain op to float32 rounding), and the allocator setting `start_run` makes.
 
 It imports nothing from the scripts: a script hands it what it needs (its name, its Args, its agent).
 """
