@@ -706,12 +706,13 @@ def envs_of(claim: Claim, budget: Budget) -> Tuple[str, ...]:
 # running (same README, "Issue 42 after the critics' and the rollout's trims": fwvpo_ppo.py 1.46,
 # bnn_kl_ppo.py 1.72 and fbnn_kl_ppo.py 1.32 on CartPole-v1, fwvpo_continuous.py 1.08 on Hopper-v4; on
 # Hopper-v4 bnn_kl_ppo.py's 1.18 from a loaded machine, fbnn_kl_ppo.py's not re-measured, ppo.py's code
-# unchanged). A loaded machine takes up to twice as long.
+# unchanged), and then by the C tanh's (same README, "The C tanh": 1.04, 1.02 and 1.07 on CartPole-v1,
+# 1.00 on Hopper-v4). A loaded machine takes up to twice as long.
 CORE_HOURS_PER_MILLION = {
     ("classic", "ppo.py"): 0.32,
-    ("classic", "bnn_kl_ppo.py"): 0.45,
-    ("classic", "fbnn_kl_ppo.py"): 0.89,
-    ("classic", "fwvpo_ppo.py"): 0.68,
+    ("classic", "bnn_kl_ppo.py"): 0.44,
+    ("classic", "fbnn_kl_ppo.py"): 0.83,
+    ("classic", "fwvpo_ppo.py"): 0.65,
     ("mujoco", "ppo.py"): 0.23,
     ("mujoco", "bnn_kl_ppo.py"): 0.25,
     ("mujoco", "fbnn_kl_ppo.py"): 0.31,
