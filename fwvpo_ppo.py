@@ -231,8 +231,8 @@ class BayesianLinear(nn.Module):
         """The shapes of `num_draws` draws' noise: the weight's [N, in, out] and the bias' [N, 1, out]."""
         return [(num_draws,) + self.weight_mu.shape, (num_draws, 1) + self.bias_mu.shape]
 
-    def forward(self, x: torch.Tensor, num_draws: int, mu_sigma=None, tanh: bool = False) -> torch.Tensor:
-        """x: [B, in] (shared by all draws) or [N, B, in]; returns [N, B, out], or its tanh if `tanh`, in one kernel.
+    def forward(self, x: torch.Tensor, num_draws: int, mu_sigma=None) -> torch.Tensor:
+        """x: [B, in] (shared by all draws) or [N, B, in]; returns [N, B, out].
         `mu_sigma`: `mu_sigma()` computed beforehand (see BNNActor.posterior)."""
         (weight_mu, weight_sigma), (bias_mu, bias_sigma) = self.mu_sigma() if mu_sigma is None else mu_sigma
         weight_eps, bias_eps = self.noise or [torch.randn(shape, device=x.device) for shape in self.noise_shapes(num_draws)]
@@ -240,7 +240,7 @@ class BayesianLinear(nn.Module):
         bias = torch.addcmul(bias_mu, bias_sigma, bias_eps)
         if x.dim() == 2:
             x = x.expand(num_draws, *x.shape)
-        return (kernels.tanh_baddbmm if tanh else kernels.baddbmm)(bias, x, weight)
+        return kernels.baddbmm(bias, x, weight)
 
 
 class BNNActor(nn.Module):
@@ -265,8 +265,8 @@ class BNNActor(nn.Module):
             # `.forward`, not the call: no hooks are set, and nn.Module's per-call dispatch costs a
             # rollout step, on one observation, as much as the arithmetic
             bayesian, hidden = isinstance(layer, BayesianLinear), k < len(self.layers) - 1
-            x = layer.forward(x, num_draws, next(mu_sigmas, None), tanh=hidden) if bayesian else layer.forward(x)
-            x = kernels.tanh(x) if hidden and not bayesian else x  # a Bayesian layer's tanh is in its kernel
+            x = layer.forward(x, num_draws, next(mu_sigmas, None)) if bayesian else layer.forward(x)
+            x = kernels.tanh(x) if hidden else x
         return x
 
     def bayesian_layers(self):

@@ -65,7 +65,7 @@ def compiled_tanh():
 
 
 def _tanh_into(x: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
-    """tanh(x) written into `out` (x itself for in place), both contiguous float32 on the CPU: by
+    """tanh(x) written into `out`, both contiguous float32 on the CPU: by
     `compiled_tanh`, or where there is none as 2 sigmoid(2x) - 1."""
     fn = compiled_tanh()
     if fn is None:
@@ -154,49 +154,6 @@ def baddbmm(bias: torch.Tensor, x: torch.Tensor, weight: torch.Tensor) -> torch.
     if weight.shape[-1] > NARROW or x.numel() < SMALL:
         return torch.baddbmm(bias, x, weight)
     return _NarrowBaddbmm.apply(bias, x, weight)
-
-
-def _tanh_of_baddbmm(bias: torch.Tensor, x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
-    """tanh(bias + x @ weight), the tanh in place on the product's own output. Without `compiled_tanh` it is
-    2 sigmoid(2 bias + x @ (2 weight)) - 1: the 2 goes into the bias and weight [N, in, out], which scales
-    every product and sum by a power of two, without rounding."""
-    if compiled_tanh() is None:
-        return torch.sigmoid_(torch.baddbmm(bias * 2, x, weight * 2)).mul_(2).sub_(1)
-    out = torch.baddbmm(bias, x, weight)
-    return _tanh_into(out, out)
-
-
-class _TanhBaddbmm(torch.autograd.Function):
-    """tanh(bias + x @ weight) in one pass over the output (`_tanh_of_baddbmm`). The backward is tanh's
-    (torch's, from the output), then the three products autograd takes for baddbmm."""
-
-    @staticmethod
-    def forward(ctx, bias, x, weight):
-        y = _tanh_of_baddbmm(bias, x, weight)
-        ctx.save_for_backward(x, weight, y)
-        return y
-
-    @staticmethod
-    def backward(ctx, grad):
-        x, weight, y = ctx.saved_tensors
-        grad = torch.ops.aten.tanh_backward(grad, y)
-        grad_bias = grad.sum(1, keepdim=True) if ctx.needs_input_grad[0] else None
-        grad_x = grad.bmm(weight.mT) if ctx.needs_input_grad[1] else None
-        grad_weight = x.mT.bmm(grad) if ctx.needs_input_grad[2] else None
-        return grad_bias, grad_x, grad_weight
-
-
-def tanh_baddbmm(bias: torch.Tensor, x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
-    """`tanh(baddbmm(bias, x, weight))` (this module's two), a hidden Bayesian layer's output: the same
-    numbers, bit for bit, with no pass over the [N, B, out] output but the tanh (its backward the same
-    ops). Where either op would take another path (a narrow output, a rollout step's few elements, a
-    tensor off the CPU or not float32) it is those two ops."""
-    small = x.shape[0] * x.shape[1] * weight.shape[-1] < SMALL
-    if weight.shape[-1] <= NARROW or small or x.dtype != torch.float32 or x.device.type != "cpu":
-        return tanh(baddbmm(bias, x, weight))
-    if not (torch.is_grad_enabled() and (bias.requires_grad or x.requires_grad or weight.requires_grad)):
-        return _tanh_of_baddbmm(bias, x, weight)
-    return _TanhBaddbmm.apply(bias, x, weight)
 
 
 # glibc's mallopt parameters (malloc.h).

@@ -100,43 +100,6 @@ def test_baddbmm_takes_an_input_shared_by_every_draw():
     torch.testing.assert_close(got, torch.baddbmm(bias, x.expand(10, *x.shape), weight), **TOL)
 
 
-def tanh_baddbmm_inputs(shape):
-    n, b, i, o = shape
-    torch.manual_seed(0)
-    return torch.randn(n, 1, o), torch.randn(n, b, i), torch.randn(n, i, o) * 2 / i**0.5
-
-
-@pytest.mark.parametrize("shape", LINEAR_SHAPES)
-def test_tanh_baddbmm_equals_torch_tanh_of_baddbmm_in_values_and_gradients(shape, tanh_backend):
-    inputs = tanh_baddbmm_inputs(shape)
-    want, want_grads = grads_of(lambda *a: torch.tanh(torch.baddbmm(*a)), *inputs)
-    got, got_grads = grads_of(kernels.tanh_baddbmm, *inputs)
-    torch.testing.assert_close(got, want, **TOL)
-    for g, w in zip(got_grads, want_grads):  # a sum over B rows, each with tanh's rounding: to its scale
-        torch.testing.assert_close(g, w, rtol=1e-5, atol=1e-6 * w.abs().max().item())
-    with torch.no_grad():
-        torch.testing.assert_close(kernels.tanh_baddbmm(*inputs), want, **TOL)
-
-
-@pytest.mark.parametrize("shape", LINEAR_SHAPES)
-def test_tanh_baddbmm_is_the_two_kernels_bit_for_bit(shape, tanh_backend):
-    """The one kernel changes no float of the two it replaces (without a compiler: doubling the bias and the
-    weight doubles every product and sum exactly)."""
-    inputs = tanh_baddbmm_inputs(shape)
-    want, want_grads = grads_of(lambda *a: kernels.tanh(kernels.baddbmm(*a)), *inputs)
-    got, got_grads = grads_of(kernels.tanh_baddbmm, *inputs)
-    assert torch.equal(got, want) and all(torch.equal(g, w) for g, w in zip(got_grads, want_grads))
-    with torch.no_grad():
-        assert torch.equal(kernels.tanh_baddbmm(*inputs), want)
-
-
-def test_tanh_baddbmm_takes_an_input_shared_by_every_draw(tanh_backend):
-    torch.manual_seed(0)
-    bias, x, weight = torch.randn(10, 1, 64), torch.randn(2000, 4), torch.randn(10, 4, 64)
-    got = kernels.tanh_baddbmm(bias, x.expand(10, *x.shape), weight)
-    torch.testing.assert_close(got, torch.tanh(torch.baddbmm(bias, x.expand(10, *x.shape), weight)), **TOL)
-
-
 def compiler():
     return shutil.which(os.environ.get("CC") or "cc")
 

@@ -1,8 +1,7 @@
-"""Each kernel of fwvpo_utils/kernels.py against the plain op it stands for (tanh_baddbmm: against
-kernels.tanh of kernels.baddbmm), on the shapes of the updates it serves: the median time of a call
-(forward, and forward with backward), one torch thread and glibc set as the scripts' start-up sets it,
-and the minor page faults an epoch of fwvpo_ppo.py's update on CartPole-v1 with glibc's defaults and with
-`keep_freed_memory` (each a fresh process, one iteration).
+"""Each kernel of fwvpo_utils/kernels.py against the plain op it stands for, on the shapes of the updates it
+serves: the median time of a call (forward, and forward with backward), one torch thread and glibc set as the
+scripts' start-up sets it, and the minor page faults an epoch of fwvpo_ppo.py's update on CartPole-v1 with
+glibc's defaults and with `keep_freed_memory` (each a fresh process, one iteration).
 
     python benchmark/cost/kernel_speed.py
 
@@ -48,17 +47,10 @@ def rows():
     hidden = torch.randn(N, B, 64)
     bias, weight = torch.randn(N, 1, 2), torch.randn(N, 64, 2)
     logits = torch.randn(N, B, 2)
-    hidden_bias, hidden_weight = torch.randn(N, 1, 64), torch.randn(N, 64, 64) / 8
     cases = [
         ("tanh [10, 2000, 64]", (torch.tanh, kernels.tanh), (hidden,)),
         ("narrow baddbmm [10, 2000, 64] -> 2", (torch.baddbmm, kernels.baddbmm), (bias, hidden, weight)),
         ("log_softmax [10, 2000, 2]", (lambda x: x.log_softmax(-1), kernels.log_softmax), (logits,)),
-        # against the two kernels it replaces, whose numbers it gives bit for bit
-        (
-            "tanh_baddbmm [10, 2000, 64] -> 64",
-            (lambda *a: kernels.tanh(kernels.baddbmm(*a)), kernels.tanh_baddbmm),
-            (hidden_bias, hidden, hidden_weight),
-        ),
     ]
     for name, (plain, kernel), inputs in cases:
         plain_f, kernel_f = median_ms(lambda: plain(*inputs)), median_ms(lambda: kernel(*inputs))
