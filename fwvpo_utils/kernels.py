@@ -38,8 +38,8 @@ def compiled_tanh():
     """tanh.c's `tanh_f32(x, y, n)`, y = tanh(x) over n float32s, built once a machine with the C compiler
     (`$CC`, else `cc`) into `$XDG_CACHE_HOME/fwvpo` (else ~/.cache/fwvpo), under a name that hashes its
     source and flags, by an atomic rename (runs started together do not race); None where that fails (no
-    compiler), and then `tanh` is 2 sigmoid(2x) - 1. ~0.7 of ATen's sigmoid on [10, 2000, 64] here, with no
-    affine pass after it (docs/benchmarks.md, "The update's kernels")."""
+    compiler), and then `tanh` is 2 sigmoid(2x) - 1, slower by its two affine passes (docs/benchmarks.md,
+    "The update's kernels")."""
     source, flags = TANH_SOURCE, tanh_flags()
     compiler = os.environ.get("CC") or "cc"
     try:
@@ -64,21 +64,18 @@ def compiled_tanh():
     return fn
 
 
-def _tanh_into(x: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
-    """tanh(x) written into `out`, both contiguous float32 on the CPU: by
-    `compiled_tanh`, or where there is none as 2 sigmoid(2x) - 1."""
-    fn = compiled_tanh()
-    if fn is None:
-        return torch.sigmoid(x * 2, out=out).mul_(2).sub_(1)
-    fn(x.data_ptr(), out.data_ptr(), x.numel())
-    return out
-
-
 def _tanh_forward(x: torch.Tensor) -> torch.Tensor:
+    """tanh(x) into a new tensor: by `compiled_tanh` on contiguous float32 on the CPU, or where there is none
+    as 2 sigmoid(2x) - 1; torch.tanh for any other tensor."""
     if x.dtype != torch.float32 or x.device.type != "cpu":
         return torch.tanh(x)
+    fn = compiled_tanh()
+    if fn is None:
+        return torch.sigmoid(x * 2).mul_(2).sub_(1)
     x = x.contiguous()
-    return _tanh_into(x, torch.empty_like(x))
+    y = torch.empty_like(x)
+    fn(x.data_ptr(), y.data_ptr(), x.numel())
+    return y
 
 
 class _Tanh(torch.autograd.Function):

@@ -1,8 +1,8 @@
-/* tanh over a float32 array, for fwvpo_utils/kernels.py (compiled at first use; see _compiled_tanh there).
+/* tanh over a float32 array, for fwvpo_utils/kernels.py (compiled at first use; see compiled_tanh there).
 
    tanh(x) ~ p(x) / q(x), the 13/6-degree rational interpolant on [-9, 9] of Eigen's fast float tanh
-   (generic_fast_tanh_float, after Gonnet and Guennebaud): p odd, q even, in x^2 by Horner's rule. Outside
-   [-9, 9] float32's tanh is +-1, and the clamp gives that; below 4e-4 in magnitude tanh(x) rounds to x.
+   (generic_fast_tanh_float, after Gonnet and Guennebaud): p odd, q even, in x^2 by Horner's rule. Beyond
+   +-7.905 the clamp holds p/q at +-1 (tanh is within 3e-7 of it there); below 4e-4 in magnitude tanh(x) rounds to x.
    Every step is one IEEE operation (built with -ffp-contract=off: no fused multiply-adds), so the result
    is the same on every CPU, vectorised or not; the branches are selects, which -fno-trapping-math lets
    the compiler vectorise. NaN stays NaN. */
