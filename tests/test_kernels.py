@@ -21,6 +21,9 @@ LINEAR_SHAPES = [  # (N, B, in, out)
     (10, 2000, 4, 64),
     (10, 10240, 64, 3),
     (10, 10240, 11, 64),
+    (10, 10240, 64, 64),
+    (3, kernels.ROWS, kernels.WIDE, kernels.WIDE),  # the least that oneDNN takes
+    (3, 2000, kernels.INNER, 64),
     (1, 1, 64, 2),
     (3, 128, 64, 3),
 ]
@@ -98,6 +101,52 @@ def test_baddbmm_takes_an_input_shared_by_every_draw():
     bias, x, weight = torch.randn(10, 1, 2), torch.randn(2000, 64), torch.randn(10, 64, 2)
     got = kernels.baddbmm(bias, x.expand(10, *x.shape), weight)
     torch.testing.assert_close(got, torch.baddbmm(bias, x.expand(10, *x.shape), weight), **TOL)
+
+
+@pytest.fixture
+def no_onednn(monkeypatch):
+    """kernels as on a build of torch without oneDNN."""
+    monkeypatch.setattr(kernels, "onednn_linear", lambda: None)
+
+
+def test_baddbmm_takes_a_wide_product_on_a_batch_by_onednn():
+    """The hidden layers' products on an update's batch go to oneDNN (the test above checks its values and
+    gradients), the first layer's few inputs, a narrow output and a rollout's one row do not."""
+    if kernels.onednn_linear() is None:
+        pytest.skip("no oneDNN in this build of torch")
+
+    def kind(n, b, i, o):
+        bias, x, weight = torch.randn(n, 1, o), torch.randn(n, b, i), torch.randn(n, i, o, requires_grad=True)
+        return type(kernels.baddbmm(bias, x, weight).grad_fn).__name__
+
+    assert kind(10, 2000, 64, 64) == kind(10, 10240, 64, 64) == "_WideBaddbmmBackward"
+    assert (
+        kind(10, 2000, 4, 64)
+        == kind(10, kernels.ROWS - 1, 64, 64)
+        == kind(10, 2000, kernels.INNER + 1, 64)
+        == "BaddbmmBackward0"
+    )
+    assert kind(1, 1, 64, 64) == "BaddbmmBackward0" and kind(10, 2000, 64, 2) == "_NarrowBaddbmmBackward"
+
+
+@pytest.mark.parametrize("shape", [(10, 2000, 64, 64), (10, 2000, 4, 64)])
+def test_baddbmm_is_torch_baddbmm_without_onednn(shape, no_onednn):
+    n, b, i, o = shape
+    torch.manual_seed(0)
+    bias, x, weight = torch.randn(n, 1, o), torch.randn(n, b, i), torch.randn(n, i, o) / i**0.5
+    got, got_grads = grads_of(kernels.baddbmm, bias, x, weight)
+    want, want_grads = grads_of(torch.baddbmm, bias, x, weight)
+    assert torch.equal(got, want) and all(torch.equal(g, w) for g, w in zip(got_grads, want_grads))
+
+
+def test_wide_baddbmm_takes_an_input_shared_by_every_draw():
+    """A wide product of one [B, in] batch expanded over the draws, its gradient summed back over them."""
+    torch.manual_seed(0)
+    bias, weight = torch.randn(10, 1, 64), torch.randn(10, 64, 64) / 8
+    x = torch.randn(2000, 64)
+    _, (got,) = grads_of(lambda t: kernels.baddbmm(bias, t.expand(10, *t.shape), weight), x)
+    _, (want,) = grads_of(lambda t: torch.baddbmm(bias, t.expand(10, *t.shape), weight), x)
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
 
 
 def compiler():

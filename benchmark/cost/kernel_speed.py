@@ -46,10 +46,12 @@ def rows():
     torch.manual_seed(0)
     hidden = torch.randn(N, B, 64)
     bias, weight = torch.randn(N, 1, 2), torch.randn(N, 64, 2)
+    wide_bias, wide_weight = torch.randn(N, 1, 64), torch.randn(N, 64, 64) / 8
     logits = torch.randn(N, B, 2)
     cases = [
         ("tanh [10, 2000, 64]", (torch.tanh, kernels.tanh), (hidden,)),
         ("narrow baddbmm [10, 2000, 64] -> 2", (torch.baddbmm, kernels.baddbmm), (bias, hidden, weight)),
+        ("wide baddbmm [10, 2000, 64] -> 64", (torch.baddbmm, kernels.baddbmm), (wide_bias, hidden, wide_weight)),
         ("log_softmax [10, 2000, 2]", (lambda x: x.log_softmax(-1), kernels.log_softmax), (logits,)),
     ]
     for name, (plain, kernel), inputs in cases:
