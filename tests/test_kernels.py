@@ -129,6 +129,19 @@ def test_baddbmm_takes_a_wide_product_on_a_batch_by_onednn():
     assert kind(1, 1, 64, 64) == "BaddbmmBackward0" and kind(10, 2000, 64, 2) == "_NarrowBaddbmmBackward"
 
 
+def test_onednn_is_taken_only_where_the_cpu_has_avx512(monkeypatch):
+    """On AVX2 oneDNN's product is no faster than MKL's (docs/benchmarks.md)."""
+    kernels.onednn_linear.cache_clear()
+    try:
+        monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda: "AVX2")
+        assert kernels.onednn_linear() is None and not kernels.wide(2000, 64, 64)
+        monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda: "AVX512")
+        kernels.onednn_linear.cache_clear()
+        assert (kernels.onednn_linear() is not None) == torch.backends.mkldnn.is_available()
+    finally:
+        kernels.onednn_linear.cache_clear()
+
+
 @pytest.mark.parametrize("shape", [(10, 2000, 64, 64), (10, 2000, 4, 64)])
 def test_baddbmm_is_torch_baddbmm_without_onednn(shape, no_onednn):
     n, b, i, o = shape
