@@ -29,23 +29,32 @@ import torch
 
 from benchmark.runner import ROOT, load_script, script_args, split_at_dashes
 
-MATMULS = ("aten::mm", "aten::bmm", "aten::addmm", "aten::baddbmm")
+# oneDNN's linear: kernels.baddbmm's wide products, a draw at a call.
+ONEDNN_LINEAR = "mkldnn::_linear_pointwise"
+MATMULS = ("aten::mm", "aten::bmm", "aten::addmm", "aten::baddbmm", ONEDNN_LINEAR)
 # The update's phases, module-level functions of the scripts (those a script has), and torch's own.
 UPDATE = ("mixture_log_prob", "ppo_loss", "functional_regulariser")
 
 
 def flops(name, shapes):
     """Floating-point operations of one product: 2 m k n per matrix (a multiply and an add)."""
+    if name == ONEDNN_LINEAR:  # x [m, k] by a weight [n, k]
+        return 2 * shapes[0][0] * shapes[0][1] * shapes[1][0]
     a, b = (shapes[0], shapes[1]) if name in ("aten::mm", "aten::bmm") else (shapes[1], shapes[2])
     batch = a[0] if len(a) == 3 else 1
     return 2 * batch * a[-2] * a[-1] * b[-1]
 
 
 def replay_seconds(name, shapes, repeats):
-    """CPU seconds of one call of the product alone, on fresh tensors of its shapes."""
-    args = [torch.randn(s) if len(s) else 1.0 for s in shapes]
-    op = getattr(torch, name.split("::")[1])
-    tensors = [a for a in args if isinstance(a, torch.Tensor)]
+    """CPU seconds of one call of the product alone, on fresh tensors of its shapes, by the library that ran it."""
+    if name == ONEDNN_LINEAR:
+        x, weight, bias = (torch.randn(s) if len(s) else None for s in shapes[:3])
+        tensors = [x, weight, bias, "none", [], ""]
+        op = torch.ops.mkldnn._linear_pointwise
+    else:
+        args = [torch.randn(s) if len(s) else 1.0 for s in shapes]
+        op = getattr(torch, name.split("::")[1])
+        tensors = [a for a in args if isinstance(a, torch.Tensor)]
     for _ in range(3):
         op(*tensors)
     t = time.thread_time()
