@@ -89,7 +89,7 @@ def main():
     parser.add_argument("--fingerprint", nargs=2, metavar=("ROOT", "CASE"), help=argparse.SUPPRESS)
     opts = parser.parse_args()
     if opts.rows < 0:
-        raise SystemExit("error: --rows must be positive")
+        raise SystemExit("error: --rows must not be negative")
     if opts.fingerprint:
         print(json.dumps(fingerprint(*opts.fingerprint, opts.rows)))
         return
