@@ -27,12 +27,15 @@ ROWS, WIDE, INNER = 1024, 32, 128
 TANH_SOURCE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "tanh.c")
 
 
+# tanh.c's vector instructions by torch's CPU capability: 16 floats an instruction (~1.7x AVX2's on this CPU) or
+# 8, else x86-64's SSE2 (4); the floats are the same with each (benchmark/cost/tanh_builds.py compares them all).
+TANH_ISA = {"AVX512": ["-mavx512f", "-mprefer-vector-width=512"], "AVX2": ["-mavx2"], "DEFAULT": []}
+
+
 def tanh_flags() -> list:
     """The C compiler's flags for tanh.c: no fused multiply-adds, so that each step rounds once as written."""
     flags = ["-O3", "-ffp-contract=off", "-fno-trapping-math", "-fPIC", "-shared"]
-    if torch.backends.cpu.get_cpu_capability() in ("AVX2", "AVX512"):
-        flags.append("-mavx2")  # 8 floats an instruction; the floats are the same without it
-    return flags
+    return flags + TANH_ISA.get(torch.backends.cpu.get_cpu_capability(), [])
 
 
 @functools.cache
@@ -54,14 +57,24 @@ def compiled_tanh():
             fd, partial = tempfile.mkstemp(suffix=".so", dir=folder)
             os.close(fd)
             try:
-                subprocess.run([compiler, *flags, "-o", partial, source], check=True, capture_output=True, timeout=120)
+                build_tanh(partial, flags, compiler)
                 os.replace(partial, path)
             finally:
                 if os.path.exists(partial):
                     os.remove(partial)
-        fn = ctypes.CDLL(path).tanh_f32
+        return load_tanh(path)
     except (OSError, subprocess.SubprocessError):
         return None
+
+
+def build_tanh(path: str, flags: list, compiler: str) -> None:
+    """tanh.c compiled by `compiler` with `flags` into the shared library `path`."""
+    subprocess.run([compiler, *flags, "-o", path, TANH_SOURCE], check=True, capture_output=True, timeout=120)
+
+
+def load_tanh(path: str):
+    """`tanh_f32(x, y, n)` of a library tanh.c was built into, for pointers to n float32s."""
+    fn = ctypes.CDLL(path).tanh_f32
     fn.argtypes, fn.restype = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_longlong], None
     return fn
 

@@ -3,7 +3,6 @@ on random inputs of the shapes the scripts give it (an update's batch, a rollout
 
 import os
 import shutil
-import subprocess
 
 import pytest
 import torch
@@ -168,11 +167,12 @@ def compiler():
 
 def build_tanh(folder, *isa):
     """tanh.c built with kernels.compiled_tanh's flags for the instruction sets `isa` (none: x86-64's SSE2)."""
-    path = os.path.join(folder, f"tanh{len(isa)}.so")
-    flags = [f for f in kernels.tanh_flags() if f != "-mavx2"] + list(isa)
-    subprocess.run([compiler(), *flags, "-o", path, kernels.TANH_SOURCE], check=True, capture_output=True)
-    fn = kernels.ctypes.CDLL(path).tanh_f32
-    fn.argtypes = [kernels.ctypes.c_void_p, kernels.ctypes.c_void_p, kernels.ctypes.c_longlong]
+    path = os.path.join(
+        folder, "tanh-" + ("".join(isa).replace("-", "_") or "sse2") + ".so"
+    )  # one file an ISA: dlopen reuses a loaded name
+    flags = [f for f in kernels.tanh_flags() if not f.startswith("-m")] + list(isa)
+    kernels.build_tanh(path, flags, compiler())
+    fn = kernels.load_tanh(path)
 
     def run(x):
         y = torch.empty_like(x)
@@ -209,17 +209,35 @@ def test_compiled_tanh_is_tanh_to_float32_rounding():
     assert torch.equal(y[tiny], x[tiny])  # tanh(x) rounds to x there
 
 
-def test_compiled_tanh_gives_the_same_floats_on_sse2_avx2_and_fma(tmp_path):
-    """Built without fused multiply-adds, every step is one IEEE operation: vectorised 8 floats at a time
-    or 4, on a CPU that fuses or one that does not, the result is the same, so the kernel adds no
+def test_compiled_tanh_gives_the_same_floats_on_sse2_avx2_fma_and_avx512(tmp_path):
+    """Built without fused multiply-adds, every step is one IEEE operation: vectorised 16 floats at a time,
+    8 or 4, on a CPU that fuses or one that does not, the result is the same, so the kernel adds no
     difference between CPUs."""
     if compiler() is None:
         pytest.skip("no C compiler here")
-    if torch.backends.cpu.get_cpu_capability() not in ("AVX2", "AVX512"):
+    capability = torch.backends.cpu.get_cpu_capability()
+    if capability not in ("AVX2", "AVX512"):
         pytest.skip("no AVX2 here")
+    isas = [(), ("-mavx2",), ("-mavx2", "-mfma")]
+    if capability == "AVX512":
+        isas.append(tuple(kernels.TANH_ISA["AVX512"]))
     x = every_kind_of_float()
-    sse2, avx2, fma = (build_tanh(tmp_path, *isa)(x).view(torch.int32) for isa in [(), ("-mavx2",), ("-mavx2", "-mfma")])
-    assert torch.equal(avx2, sse2) and torch.equal(fma, sse2)  # bit for bit, NaNs too
+    sse2, *others = (build_tanh(tmp_path, *isa)(x).view(torch.int32) for isa in isas)
+    for isa, other in zip(isas[1:], others):
+        assert torch.equal(other, sse2), isa  # bit for bit, NaNs too
+
+
+def test_compiled_tanh_is_built_for_the_widest_vectors_the_cpu_has(monkeypatch):
+    """AVX-512 code only where torch finds AVX-512 (elsewhere it would stop the process on an illegal
+    instruction), AVX2 code only where it finds AVX2 or more, and plain x86-64 code otherwise."""
+    for capability, wanted, refused in [
+        ("AVX512", {"-mavx512f"}, set()),
+        ("AVX2", {"-mavx2"}, {"-mavx512f"}),
+        ("DEFAULT", set(), {"-mavx2", "-mavx512f"}),
+    ]:
+        monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda: capability)
+        flags = set(kernels.tanh_flags())
+        assert wanted <= flags and not refused & flags, (capability, flags)
 
 
 def test_compiled_tanh_is_built_once_and_is_none_without_a_compiler(tmp_path, monkeypatch):
