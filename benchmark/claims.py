@@ -708,13 +708,15 @@ def envs_of(claim: Claim, budget: Budget) -> Tuple[str, ...]:
 # Hopper-v4 bnn_kl_ppo.py's 1.18 from a loaded machine, fbnn_kl_ppo.py's not re-measured, ppo.py's code
 # unchanged), and then by the C tanh's (same README, "The C tanh": 1.04, 1.02 and 1.07 on CartPole-v1,
 # 1.00 on Hopper-v4), and then by oneDNN's products' (same README, "oneDNN's products": 0.934 of the CPU
-# time for fwvpo_ppo.py and bnn_kl_ppo.py on CartPole-v1; the others' rounds straddle 1, so as they were).
+# time for fwvpo_ppo.py and bnn_kl_ppo.py on CartPole-v1; the others' rounds straddle 1, so as they were), and then
+# by tanh.c's AVX-512 build's (same README, "tanh.c for AVX-512": two runs' mean, 0.95 for bnn_kl_ppo.py and
+# fwvpo_ppo.py, 0.96 for fbnn_kl_ppo.py on CartPole-v1; nothing measurable on Hopper-v4).
 # A loaded machine takes up to twice as long.
 CORE_HOURS_PER_MILLION = {
     ("classic", "ppo.py"): 0.32,
-    ("classic", "bnn_kl_ppo.py"): 0.41,
-    ("classic", "fbnn_kl_ppo.py"): 0.83,
-    ("classic", "fwvpo_ppo.py"): 0.61,
+    ("classic", "bnn_kl_ppo.py"): 0.39,
+    ("classic", "fbnn_kl_ppo.py"): 0.80,
+    ("classic", "fwvpo_ppo.py"): 0.58,
     ("mujoco", "ppo.py"): 0.23,
     ("mujoco", "bnn_kl_ppo.py"): 0.25,
     ("mujoco", "fbnn_kl_ppo.py"): 0.31,
