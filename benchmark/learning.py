@@ -88,13 +88,14 @@ def main():
         write_summary(path, opts, extra, runs, complete=False)
     # A SIGTERM ends this driver as Ctrl-C does (its runs are stopped, and what finished is written),
     # and it exits as the training scripts do, 128 + the signal's number.
-    stopped_by = [signal.SIGINT]
+    stopped_by = [None]
 
     def stop(signum, frame):
         stopped_by[0] = signum
         raise KeyboardInterrupt
 
-    signal.signal(signal.SIGTERM, stop)
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, stop)
     failure, last_report = None, time.time()
     try:
         while (pending or running) and failure is None:
@@ -110,6 +111,8 @@ def main():
                         cmd, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT, preexec_fn=die_with_parent()
                     )
                 running.append((seed, proc, log_path))
+                if stopped_by[0] is not None:  # it came during the fork: raised in an at-fork hook, Python ignores it
+                    raise KeyboardInterrupt
                 print(f"started seed {seed} (log {os.path.relpath(log_path, ROOT)}):", " ".join(cmd), flush=True)
             time.sleep(5)
             if time.time() - last_report > 60:
@@ -148,7 +151,7 @@ def main():
                     print(f"seed {seed}: no episode ended in its {opts.total_timesteps} steps", flush=True)
                 write_summary(path, opts, extra, runs, complete=not pending and not running)
     except KeyboardInterrupt:
-        failure = signal.Signals(stopped_by[0])
+        failure = signal.Signals(stopped_by[0] or signal.SIGINT)
     finally:
         for seed, proc, _ in running:  # no run outlives its driver
             proc.terminate()

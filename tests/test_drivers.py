@@ -207,6 +207,42 @@ def test_learning_stopped_by_sigterm_exits_143_with_its_stop_line(tag):
     assert "stopped by SIGTERM: " in out and "the same command goes on with the others" in out
 
 
+# learning.py with its first run's start met by a SIGTERM, as the test above can meet it: the signal comes while
+# subprocess.Popen forks, the handler's KeyboardInterrupt is raised inside an at-fork hook (logging's), and Python
+# prints "Exception ignored" and goes on.
+SIGTERM_IN_THE_FORK = """
+import os, runpy, signal, subprocess, sys
+real = subprocess.Popen
+class Popen(real):
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        try:
+            os.kill(os.getpid(), signal.SIGTERM)
+            for _ in range(10**6):  # the handler runs at the next bytecode
+                pass
+        except KeyboardInterrupt:
+            pass
+subprocess.Popen = Popen
+sys.argv = sys.argv[1:]
+runpy.run_path(sys.argv[0], run_name="__main__")
+"""
+
+
+def test_learning_keeps_a_sigterm_that_came_while_it_started_a_run(tag):
+    cmd = ["benchmark/learning.py", "--script", "ppo.py", "--total-timesteps", "1000000", "--seeds", "1", "--tag", tag]
+    out = subprocess.run(
+        [sys.executable, "-c", SIGTERM_IN_THE_FORK, *cmd, "--", *TRAIN],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        env=ENV,
+        timeout=60,  # the run it started would go on for minutes
+    )
+    assert out.returncode == 143, out.stdout + out.stderr
+    assert "stopped by SIGTERM: " in out.stdout
+    assert not glob.glob(os.path.join(RESULTS, f"ppo_CartPole-v1_{tag}.json"))  # no seed finished
+
+
 def test_learning_killed_hard_takes_its_runs_with_it(tag):
     _killed_hard_takes_its_run_with_it(_learning_driver(tag))
 
