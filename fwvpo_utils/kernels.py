@@ -27,7 +27,7 @@ ROWS, WIDE, INNER = 1024, 32, 128
 TANH_SOURCE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "tanh.c")
 
 
-# tanh.c's vector instructions by torch's CPU capability: 16 floats an instruction (~1.7x AVX2's on this CPU) or
+# tanh.c's vector instructions by torch's CPU capability: 16 floats an instruction (~1.9x AVX2's on this CPU) or
 # 8, else x86-64's SSE2 (4); the floats are the same with each (benchmark/cost/tanh_builds.py compares them all).
 TANH_ISA = {"AVX512": ["-mavx512f", "-mprefer-vector-width=512"], "AVX2": ["-mavx2"], "DEFAULT": []}
 
