@@ -514,14 +514,18 @@ def ssge_score(
     # All draws equal (zero spread) give h = 0; the floor makes that a zero score rather than NaN.
     h2 = sq[..., i, j].median(-1).values.clamp_min(1e-30)[..., None, None]
     gram = sq.div_(-2 * h2).exp_()  # in place: sq is not read again
-    eigvals, eigvecs = torch.linalg.eigh(gram)  # ascending: the largest are at the right end
-    if num_eigs is None:
+
+    def num_kept_of(eigvals):  # all eigenvalues, ascending [..., N]: how many of the largest are kept [...]
+        if num_eigs is not None:
+            return torch.full(eigvals.shape[:-1], min(num_eigs, n))
         descending = eigvals.flip(-1)
         reached = descending.cumsum(-1) / descending.sum(-1, keepdim=True) >= eig_ratio
-        num_kept = (~reached).sum(-1).add(1).clamp(max=n)
-    else:
-        num_kept = torch.full(eigvals.shape[:-1], min(num_eigs, n), device=samples.device)
-    kept = torch.arange(n - 1, -1, -1, device=samples.device) < num_kept[..., None]  # rank from the top
+        return (~reached).sum(-1).add(1).clamp(max=n)
+
+    # eigh's m largest eigenpairs, ascending, m the most any matrix keeps; the others' eigenvectors are not computed
+    eigvals, eigvecs, num_kept = kernels.largest_eigh(gram, num_kept_of)
+    m = eigvals.shape[-1]
+    kept = torch.arange(m - 1, -1, -1, device=samples.device) < num_kept[..., None]  # rank from the top
     inv_eigvals = torch.where(kept, 1 / eigvals, torch.zeros_like(eigvals))
     if points is None:  # at the samples gram @ u_j = lambda_j u_j, so psi_j(x_n) = sqrt(N) u_nj (beta_j = 0 if not kept)
         psi = math.sqrt(n) * eigvecs

@@ -12,6 +12,7 @@ import os
 import subprocess
 import tempfile
 
+import numpy as np
 import torch
 import torch.nn as nn
 
@@ -214,6 +215,39 @@ def baddbmm(bias: torch.Tensor, x: torch.Tensor, weight: torch.Tensor) -> torch.
     if wide(rows, inner, out) and bias.shape == (n, 1, out) and x.dim() == 3:
         return _WideBaddbmm.apply(bias, x, weight)
     return torch.baddbmm(bias, x, weight)
+
+
+def largest_eigh(a: torch.Tensor, num_kept_of) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """`torch.linalg.eigh(a)`'s largest eigenpairs only, for symmetric matrices a [..., n, n] read from
+    their lower triangles as eigh reads them. `num_kept_of(eigvals)` gives from all the eigenvalues
+    [..., n], ascending, how many of the largest each matrix keeps [...]. Returns the eigenvalues [..., m]
+    and eigenvectors [..., n, m] of the m largest, ascending, m the most any matrix keeps, and that count.
+    By LAPACK, as eigh, but only the eigenvectors asked for: the reduction to a tridiagonal T = Q^T a Q
+    (?sytrd), all of T's eigenvalues (?sterf), the top m's eigenvectors of T by inverse iteration (?stein,
+    as ?syevx finds a few) and Q applied to them (ormqr), where eigh computes and back-transforms all n.
+    A Gram matrix of 256 function draws keeps ~15-35 (docs/benchmarks.md, "The update's kernels").
+    No gradient: SSGE's score takes none."""
+    import scipy.linalg.lapack  # here, not at the top: its import costs every script's start-up ~0.2 s
+
+    shape, n = a.shape[:-2], a.shape[-1]
+    matrices = a.detach().reshape(-1, n, n).cpu().numpy()
+    names = ("sytrd", "sytrd_lwork", "sterf", "stein")
+    sytrd, sytrd_lwork, sterf, stein = scipy.linalg.lapack.get_lapack_funcs(names, (matrices,))
+    lwork = int(sytrd_lwork(n, lower=1)[0])  # the blocked reduction's workspace (its default, n, is unblocked: ~1.4x slower)
+    # Fortran order, so that the lower triangle LAPACK reads is the matrix's own
+    reduced = [sytrd(np.asfortranarray(matrix), lower=1, lwork=lwork)[:4] for matrix in matrices]
+    all_eigvals = np.stack([sterf(d, e)[0] for _, d, e, _ in reduced])  # ascending
+    num_kept = num_kept_of(torch.from_numpy(all_eigvals).reshape(*shape, n))
+    m = int(num_kept.max())
+    # stein's blocks: T taken whole, as one block of n (the eigenvalues ascending within it)
+    block, split = np.ones(n, dtype=np.int32), np.full(n, n, dtype=np.int32)
+    eigvecs = []
+    for (householder, d, e, tau), eigvals in zip(reduced, all_eigvals):
+        z = torch.from_numpy(np.ascontiguousarray(stein(d, e, eigvals[n - m :], block, split)[0]))
+        # Q = diag(1, Q'), Q' the product of sytrd's reflectors, stored below the subdiagonal as geqrf stores its own
+        eigvecs.append(torch.cat([z[:1], torch.ormqr(torch.from_numpy(householder)[1:, :-1], torch.from_numpy(tau), z[1:])]))
+    eigvals = torch.from_numpy(all_eigvals[:, n - m :].copy()).to(a.device)
+    return eigvals.reshape(*shape, m), torch.stack(eigvecs).to(a.device).reshape(*shape, n, m), num_kept.to(a.device)
 
 
 # glibc's mallopt parameters (malloc.h).

@@ -512,6 +512,9 @@ def start_run(args, Args, script: str, resolve: Callable, make_agent: Callable) 
     torch.manual_seed(args.seed)
     torch.backends.cudnn.deterministic = args.torch_deterministic
     torch.set_num_threads(args.num_threads)
+    # as many for scipy's OpenBLAS (kernels.largest_eigh), which reads this when it loads, later: by default it
+    # takes every core, and at one torch thread its spinning workers doubled the kernel's CPU time
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", str(args.num_threads))
     kernels.keep_freed_memory()
     device = torch.device("cuda" if args.cuda else "cpu")
 

@@ -4,6 +4,10 @@ surrogate's gradient, the measurement sets, the reduction to PPO, smoke training
 import copy
 import glob
 import math
+import os
+import subprocess
+import sys
+import textwrap
 from dataclasses import asdict
 
 import gymnasium as gym
@@ -67,19 +71,19 @@ def test_ssge_with_the_operating_draw_count_has_the_scores_direction_and_magnitu
 
 
 def test_ssge_keeps_the_largest_eigenpairs(monkeypatch):
-    """With 10 eigenpairs kept of 100, the largest carry the score; an eigh that returned its
-    eigenpairs the other way round, so that the smallest were kept, gives no estimate at all."""
+    """With 10 eigenpairs kept of 100, the largest carry the score; a kernel that returned the smallest
+    eigenpairs instead, so that those were kept, gives no estimate at all."""
     x, score = gaussian_samples(5, 100, seed=0)
     right, _ = fbnn_kl_ppo.ssge_score(x, num_eigs=10)
     assert cosine(right, score(x)) > 0.85
 
-    eigh = torch.linalg.eigh
+    def smallest_eigh(a, num_kept_of):
+        values, vectors = torch.linalg.eigh(a)
+        num_kept = num_kept_of(values)
+        m = int(num_kept.max())
+        return values[..., :m], vectors[..., :m], num_kept
 
-    def descending_eigh(a):
-        values, vectors = eigh(a)
-        return values.flip(-1), vectors.flip(-1)
-
-    monkeypatch.setattr(torch.linalg, "eigh", descending_eigh)
+    monkeypatch.setattr(fbnn_kl_ppo.kernels, "largest_eigh", smallest_eigh)
     wrong, _ = fbnn_kl_ppo.ssge_score(x, num_eigs=10)
     assert abs(cosine(wrong, score(x))) < 0.3
 
@@ -426,3 +430,28 @@ def test_bad_flags_give_one_line_errors(flags, message):
 def test_one_function_draw_is_fine_for_the_surrogate_the_kl_has_its_own():
     args = fbnn_kl_ppo.resolve_args(fbnn_kl_ppo.Args(env_id="CartPole-v1", num_function_samples=1))
     assert args.num_function_samples == 1 and args.kl_function_samples >= 2
+
+
+def test_a_run_gives_scipys_openblas_its_torch_threads(tmp_path):
+    """kernels.largest_eigh's LAPACK is scipy's OpenBLAS, which by default starts a thread a core, whose spinning
+    at one torch thread doubled the kernel's CPU time: a run gives it --num-threads before it loads. In a fresh
+    process, where no scipy is loaded, with neither OMP_NUM_THREADS nor OPENBLAS_NUM_THREADS set."""
+    if (os.cpu_count() or 1) < 2:
+        pytest.skip("one core: OpenBLAS takes one thread anyway")
+    code = textwrap.dedent(
+        """
+        import ctypes
+        import fbnn_kl_ppo
+        tiny = dict(total_timesteps=128, num_steps=128, update_epochs=1, measurement_min=8, measurement_max=16)
+        fbnn_kl_ppo.main(fbnn_kl_ppo.Args(env_id="CartPole-v1", eval_episodes=0, checkpoint_every=0, **tiny))
+        (lib,) = {line.split()[-1] for line in open("/proc/self/maps") if "libscipy_openblas" in line and "scipy.libs" in line}
+        print(ctypes.CDLL(lib).scipy_openblas_get_num_threads())
+        """
+    )
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    done = subprocess.run(
+        [sys.executable, "-c", code], cwd=tmp_path, env=dict(env, PYTHONPATH=root), capture_output=True, text=True, timeout=120
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.split()[-1] == "1"

@@ -257,6 +257,68 @@ def test_compiled_tanh_is_built_once_and_is_none_without_a_compiler(tmp_path, mo
         kernels.compiled_tanh.cache_clear()
 
 
+def gram_matrices(batch, n, dim, dtype, seed=0):
+    """RBF Gram matrices of `n` draws in `dim` dimensions that lie near a few directions, as the function
+    draws on a measurement set do: a fast-decaying spectrum, its largest eigenvalues apart."""
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(batch, n, 4, generator=g, dtype=torch.float64) @ torch.randn(4, dim, generator=g, dtype=torch.float64)
+    x = x + 0.1 * torch.randn(batch, n, dim, generator=g, dtype=torch.float64)
+    sq = (x[..., :, None, :] - x[..., None, :, :]).square().sum(-1)
+    return torch.exp(-sq / (2 * sq.flatten(1).median(-1).values[:, None, None])).to(dtype)
+
+
+def top_count(fraction):
+    """A `num_kept_of` that keeps the fewest largest eigenvalues whose sum reaches `fraction` of the whole."""
+
+    def num_kept_of(eigvals):
+        descending = eigvals.flip(-1)
+        return (descending.cumsum(-1) / descending.sum(-1, keepdim=True) < fraction).sum(-1) + 1
+
+    return num_kept_of
+
+
+@pytest.mark.parametrize("batch, n, dim", [(2, 256, 64), (1, 256, 256), (3, 50, 5), (1, 8, 2)])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_largest_eigh_is_eighs_largest_eigenpairs(batch, n, dim, dtype):
+    """The eigenvalues and eigenvectors of the largest (up to each vector's sign), and the count of
+    `num_kept_of` on all eigenvalues, against torch.linalg.eigh on the shapes SSGE gives it (two outputs'
+    256 x 256 Gram matrices), one matrix, and small ones."""
+    a = gram_matrices(batch, n, dim, dtype)
+    values, vectors = torch.linalg.eigh(a)
+    num_kept_of = top_count(0.99)
+    eigvals, eigvecs, num_kept = kernels.largest_eigh(a, num_kept_of)
+    m = int(num_kept_of(values).max())
+    assert torch.equal(num_kept, num_kept_of(values))
+    if n == 256:
+        assert m < 64  # the case it is for: few pairs of many
+    assert eigvals.shape == (batch, m) and eigvecs.shape == (batch, n, m) and eigvals.dtype == dtype
+    scale = values.abs().amax(-1, keepdim=True)
+    tol = 1e-12 if dtype == torch.float64 else 2e-5
+    torch.testing.assert_close(eigvals / scale, values[..., -m:] / scale, rtol=0, atol=tol)
+    sign = (eigvecs * vectors[..., -m:]).sum(-2, keepdim=True).sign()
+    torch.testing.assert_close(eigvecs * sign, vectors[..., -m:], rtol=0, atol=1e3 * tol)
+    torch.testing.assert_close(a @ eigvecs, eigvecs * eigvals[..., None, :], rtol=0, atol=10 * tol * n)
+
+
+def test_largest_eigh_reads_the_lower_triangle_as_eigh_does():
+    """A matrix whose upper triangle is noise: eigh reads the lower one only, and so must this."""
+    a = gram_matrices(1, 40, 3, torch.float64)
+    noisy = a + torch.randn(1, 40, 40, dtype=torch.float64).triu(1)
+    values, vectors = torch.linalg.eigh(noisy)
+    eigvals, eigvecs, _ = kernels.largest_eigh(noisy, lambda eigvals: torch.full(eigvals.shape[:-1], 5))
+    torch.testing.assert_close(eigvals, values[..., -5:], rtol=0, atol=1e-12)
+    torch.testing.assert_close(eigvecs.abs(), vectors[..., -5:].abs(), rtol=0, atol=1e-10)
+
+
+def test_largest_eigh_takes_each_matrixs_count_and_the_most_of_them():
+    """Each matrix keeps its own count; the pairs returned are the top of the most any keeps."""
+    a = gram_matrices(3, 60, 4, torch.float64)
+    counts = torch.tensor([2, 9, 5])
+    eigvals, eigvecs, num_kept = kernels.largest_eigh(a, lambda eigvals: counts)
+    assert torch.equal(num_kept, counts) and eigvals.shape == (3, 9) and eigvecs.shape == (3, 60, 9)
+    torch.testing.assert_close(eigvals, torch.linalg.eigvalsh(a)[..., -9:], rtol=0, atol=1e-12)
+
+
 def test_keep_freed_memory_is_taken_by_glibc():
     assert kernels.keep_freed_memory()
 
