@@ -11,6 +11,7 @@ import hashlib
 import os
 import subprocess
 import tempfile
+from typing import Optional
 
 import numpy as np
 import torch
@@ -26,6 +27,7 @@ ROWS, WIDE, INNER = 1024, 32, 128
 
 
 TANH_SOURCE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "tanh.c")
+BMM64_SOURCE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "bmm64.c")
 
 
 # tanh.c's vector instructions by torch's CPU capability: 16 floats an instruction (~1.9x AVX2's on this CPU) or
@@ -39,38 +41,49 @@ def tanh_flags() -> list:
     return flags + TANH_ISA.get(torch.backends.cpu.get_cpu_capability(), [])
 
 
+def cached_library(source: str, flags: list) -> str:
+    """The shared library of the C file `source` built with `flags` by the C compiler (`$CC`, else `cc`), once a
+    machine, into `$XDG_CACHE_HOME/fwvpo` (else ~/.cache/fwvpo), under a name that hashes the source and the
+    flags, by an atomic rename (runs started together do not race). Raises OSError or SubprocessError where it
+    cannot be built (no compiler)."""
+    compiler = os.environ.get("CC") or "cc"
+    with open(source, "rb") as f:
+        key = hashlib.sha256(f.read() + " ".join([compiler, *flags]).encode()).hexdigest()[:16]
+    folder = os.path.join(os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "fwvpo")
+    name = os.path.splitext(os.path.basename(source))[0]
+    path = os.path.join(folder, f"{name}-{key}.so")
+    if not os.path.exists(path):
+        os.makedirs(folder, exist_ok=True)
+        fd, partial = tempfile.mkstemp(suffix=".so", dir=folder)
+        os.close(fd)
+        try:
+            build_library(source, partial, flags, compiler)
+            os.replace(partial, path)
+        finally:
+            if os.path.exists(partial):
+                os.remove(partial)
+    return path
+
+
+def build_library(source: str, path: str, flags: list, compiler: str) -> None:
+    """The C file `source` compiled by `compiler` with `flags` into the shared library `path`."""
+    subprocess.run([compiler, *flags, "-o", path, source], check=True, capture_output=True, timeout=120)
+
+
 @functools.cache
 def compiled_tanh():
-    """tanh.c's `tanh_f32(x, y, n)`, y = tanh(x) over n float32s, built once a machine with the C compiler
-    (`$CC`, else `cc`) into `$XDG_CACHE_HOME/fwvpo` (else ~/.cache/fwvpo), under a name that hashes its
-    source and flags, by an atomic rename (runs started together do not race); None where that fails (no
-    compiler), and then `tanh` is 2 sigmoid(2x) - 1, slower by its two affine passes (docs/benchmarks.md,
-    "The update's kernels")."""
-    source, flags = TANH_SOURCE, tanh_flags()
-    compiler = os.environ.get("CC") or "cc"
+    """tanh.c's `tanh_f32(x, y, n)`, y = tanh(x) over n float32s, built once a machine (`cached_library`); None
+    where that fails (no compiler), and then `tanh` is 2 sigmoid(2x) - 1, slower by its two affine passes
+    (docs/benchmarks.md, "The update's kernels")."""
     try:
-        with open(source, "rb") as f:
-            key = hashlib.sha256(f.read() + " ".join([compiler, *flags]).encode()).hexdigest()[:16]
-        folder = os.path.join(os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "fwvpo")
-        path = os.path.join(folder, f"tanh-{key}.so")
-        if not os.path.exists(path):
-            os.makedirs(folder, exist_ok=True)
-            fd, partial = tempfile.mkstemp(suffix=".so", dir=folder)
-            os.close(fd)
-            try:
-                build_tanh(partial, flags, compiler)
-                os.replace(partial, path)
-            finally:
-                if os.path.exists(partial):
-                    os.remove(partial)
-        return load_tanh(path)
+        return load_tanh(cached_library(TANH_SOURCE, tanh_flags()))
     except (OSError, subprocess.SubprocessError):
         return None
 
 
 def build_tanh(path: str, flags: list, compiler: str) -> None:
     """tanh.c compiled by `compiler` with `flags` into the shared library `path`."""
-    subprocess.run([compiler, *flags, "-o", path, TANH_SOURCE], check=True, capture_output=True, timeout=120)
+    build_library(TANH_SOURCE, path, flags, compiler)
 
 
 def load_tanh(path: str):
@@ -198,7 +211,85 @@ class _WideBaddbmm(torch.autograd.Function):
         grad_x = (
             torch.stack([linear(grad[i], weight[i], None) for i in range(len(weight))]) if ctx.needs_input_grad[1] else None
         )
-        grad_weight = torch.bmm(x.mT, grad) if ctx.needs_input_grad[2] else None
+        grad_weight = None
+        if ctx.needs_input_grad[2]:
+            grad_weight = bmm64(None, x.mT, grad) if weight.shape[2] == 64 and takes_bmm64(x) else torch.bmm(x.mT, grad)
+        return grad_bias, grad_x, grad_weight
+
+
+# bmm64.c's flags: AVX-512 (with its fused multiply-adds), the only build that beats MKL on this CPU; each output's
+# sum is fused multiply-adds in order and nothing else, so no flag or vector width moves a float.
+BMM64_FLAGS = ["-O3", "-ffp-contract=off", "-fno-math-errno", "-fPIC", "-shared", "-mavx512f", "-mprefer-vector-width=512"]
+
+
+@functools.cache
+def compiled_bmm64():
+    """bmm64.c's `bmm64`, built once a machine (`cached_library`), where torch's CPU capability is AVX512; else None
+    (no compiler, or a CPU without AVX-512: built for AVX2, its blocks spill from the 16 registers and it is
+    slower than MKL)."""
+    if torch.backends.cpu.get_cpu_capability() != "AVX512":
+        return None
+    try:
+        fn = ctypes.CDLL(cached_library(BMM64_SOURCE, BMM64_FLAGS)).bmm64
+    except (OSError, subprocess.SubprocessError):
+        return None
+    n, p = ctypes.c_long, ctypes.c_void_p
+    fn.argtypes, fn.restype = [n, n, n, p, n, n, n, p, n, n, p, n, p], None
+    return fn
+
+
+def takes_bmm64(x: torch.Tensor) -> bool:
+    """Whether `bmm64` takes a product of x: float32 on the CPU, at one torch thread (bmm64 runs one, as the scripts
+    do; MKL would use the others), where it is built."""
+    return (
+        x.dtype == torch.float32 and x.device.type == "cpu" and torch.get_num_threads() == 1 and compiled_bmm64() is not None
+    )
+
+
+def bmm64(bias: Optional[torch.Tensor], a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """`torch.baddbmm(bias, a, b)` (`torch.bmm(a, b)` for no bias) by `compiled_bmm64`, for float32 a [N, M, K] at
+    any strides (a stride of 0 too: an input shared by every draw), b [N, K, 64] and bias [N, 1, 64]: [N, M, 64],
+    contiguous."""
+    b = b if b.stride(-1) == 1 else b.contiguous()
+    if bias is not None:
+        bias = bias if bias.stride(-1) == 1 else bias.contiguous()
+    n, m, k = a.shape
+    out = torch.empty(n, m, 64)
+    compiled_bmm64()(
+        n,
+        m,
+        k,
+        a.data_ptr(),
+        *a.stride(),
+        b.data_ptr(),
+        b.stride(0),
+        b.stride(1),
+        None if bias is None else bias.data_ptr(),
+        0 if bias is None else bias.stride(0),
+        out.data_ptr(),
+    )
+    return out
+
+
+class _Bmm64Baddbmm(torch.autograd.Function):
+    """bias + x @ weight for a weight [N, in, 64], a hidden layer's, by `bmm64`: the forward, the weight's gradient
+    x^T g, and the input's g weight^T where the input is 64 wide too (the first layer's, 4 or 11 wide, is MKL's).
+    MKL's batched products run at ~50-65 GFLOP/s on this CPU (its AVX2 path), bmm64 at ~110-170."""
+
+    @staticmethod
+    def forward(ctx, bias, x, weight):
+        ctx.save_for_backward(x, weight)
+        return bmm64(bias, x, weight)
+
+    @staticmethod
+    def backward(ctx, grad):
+        x, weight = ctx.saved_tensors
+        grad = grad.contiguous()
+        grad_bias = grad.sum(1, keepdim=True) if ctx.needs_input_grad[0] else None
+        grad_x = None
+        if ctx.needs_input_grad[1]:
+            grad_x = bmm64(None, grad, weight.mT.contiguous()) if weight.shape[1] == 64 else torch.bmm(grad, weight.mT)
+        grad_weight = bmm64(None, x.mT, grad) if ctx.needs_input_grad[2] else None
         return grad_bias, grad_x, grad_weight
 
 
@@ -214,6 +305,8 @@ def baddbmm(bias: torch.Tensor, x: torch.Tensor, weight: torch.Tensor) -> torch.
         return _NarrowBaddbmm.apply(bias, x, weight)
     if wide(rows, inner, out) and bias.shape == (n, 1, out) and x.dim() == 3:
         return _WideBaddbmm.apply(bias, x, weight)
+    if out == 64 and x.numel() >= SMALL and bias.shape == (n, 1, out) and x.dim() == 3 and takes_bmm64(x):
+        return _Bmm64Baddbmm.apply(bias, x, weight)
     return torch.baddbmm(bias, x, weight)
 
 

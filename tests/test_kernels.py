@@ -77,8 +77,8 @@ def test_baddbmm_equals_torch_baddbmm_in_values_and_gradients(shape):
     got, got_grads = grads_of(kernels.baddbmm, bias, x, weight)
     torch.testing.assert_close(got, want, **TOL)
     assert got.stride() == want.stride()  # a draw shaped like it (randn_like) fills it in the same order
-    for g, w in zip(got_grads, want_grads):
-        torch.testing.assert_close(g, w, rtol=1e-5, atol=1e-5)
+    for g, w in zip(got_grads, want_grads):  # a weight's gradient sums B rows, in another order: within 1e-5 of its largest
+        torch.testing.assert_close(g, w, rtol=1e-5, atol=1e-5 * max(1.0, w.abs().max().item()))
 
 
 @pytest.mark.parametrize("shape", LINEAR_SHAPES)
@@ -103,9 +103,10 @@ def test_baddbmm_takes_an_input_shared_by_every_draw():
 
 
 @pytest.fixture
-def no_onednn(monkeypatch):
-    """kernels as on a build of torch without oneDNN."""
+def plain(monkeypatch):
+    """kernels as on a build of torch without oneDNN and a machine without AVX-512 or a C compiler (no bmm64)."""
     monkeypatch.setattr(kernels, "onednn_linear", lambda: None)
+    monkeypatch.setattr(kernels, "compiled_bmm64", lambda: None)
 
 
 def test_baddbmm_takes_a_wide_product_on_a_batch_by_onednn():
@@ -119,12 +120,15 @@ def test_baddbmm_takes_a_wide_product_on_a_batch_by_onednn():
         return type(kernels.baddbmm(bias, x, weight).grad_fn).__name__
 
     assert kind(10, 2000, 64, 64) == kind(10, 10240, 64, 64) == "_WideBaddbmmBackward"
+    plain_or_bmm64 = "_Bmm64BaddbmmBackward" if kernels.compiled_bmm64() is not None else "BaddbmmBackward0"
     assert (
         kind(10, 2000, 4, 64)
         == kind(10, kernels.ROWS - 1, 64, 64)
         == kind(10, 2000, kernels.INNER + 1, 64)
-        == "BaddbmmBackward0"
+        == kind(256, 40, 64, 64)  # fbnn_kl_ppo.py's functional KL: 256 draws on a measurement set
+        == plain_or_bmm64
     )
+    assert kind(256, 40, 64, 16) == "BaddbmmBackward0"  # bmm64's outputs are 64 wide
     assert kind(1, 1, 64, 64) == "BaddbmmBackward0" and kind(10, 2000, 64, 2) == "_NarrowBaddbmmBackward"
 
 
@@ -141,8 +145,8 @@ def test_onednn_is_taken_only_where_the_cpu_has_avx512(monkeypatch):
         kernels.onednn_linear.cache_clear()
 
 
-@pytest.mark.parametrize("shape", [(10, 2000, 64, 64), (10, 2000, 4, 64)])
-def test_baddbmm_is_torch_baddbmm_without_onednn(shape, no_onednn):
+@pytest.mark.parametrize("shape", [(10, 2000, 64, 64), (10, 2000, 4, 64), (256, 40, 64, 64)])
+def test_baddbmm_is_torch_baddbmm_without_onednn_or_bmm64(shape, plain):
     n, b, i, o = shape
     torch.manual_seed(0)
     bias, x, weight = torch.randn(n, 1, o), torch.randn(n, b, i), torch.randn(n, i, o) / i**0.5
@@ -159,6 +163,66 @@ def test_wide_baddbmm_takes_an_input_shared_by_every_draw():
     _, (got,) = grads_of(lambda t: kernels.baddbmm(bias, t.expand(10, *t.shape), weight), x)
     _, (want,) = grads_of(lambda t: torch.baddbmm(bias, t.expand(10, *t.shape), weight), x)
     torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+
+
+@pytest.fixture
+def bmm64():
+    if kernels.compiled_bmm64() is None:
+        pytest.skip("no bmm64 here: a CPU without AVX-512, or no C compiler")
+
+
+# (N, M, K): the functional KL's 256 draws on measurement sets of a few to 256 states, an update's hidden layer
+# and its weight's gradient over 2,000 and 10,240 rows, a first layer's 4 inputs, and row counts no multiple of
+# bmm64's blocks of 6 (1 to 5 rows left).
+BMM64_SHAPES = [(256, 42, 64), (256, 161, 64), (256, 64, 4), (10, 2000, 64), (10, 64, 2000), (2, 64, 10240), (3, 7, 64)]
+BMM64_SHAPES += [(2, m, 64) for m in (1, 2, 3, 4, 5)]
+
+
+@pytest.mark.parametrize("n, m, k", BMM64_SHAPES)
+def test_bmm64_is_as_exact_as_torch_baddbmm(n, m, k, bmm64):
+    """Against float64, bmm64's error is no larger than MKL's (its sums over a long k are chunked as a blocked
+    product's; summed in one run over 10,240 rows, its largest error was 11x MKL's), on A in both layouts the
+    scripts give it: x, and x^T for a weight's gradient."""
+    g = torch.Generator().manual_seed(0)
+    bias, b = torch.randn(n, 1, 64, generator=g), torch.randn(n, k, 64, generator=g)
+    for a in (torch.randn(n, m, k, generator=g), torch.randn(n, k, m, generator=g).mT):
+        exact = torch.baddbmm(bias.double(), a.double(), b.double())
+        mkl_error = (torch.baddbmm(bias, a, b).double() - exact).abs().max()
+        got = kernels.bmm64(bias, a, b)
+        assert got.shape == (n, m, 64) and got.is_contiguous()
+        assert (got.double() - exact).abs().max() <= 1.5 * mkl_error + 1e-6 * exact.abs().max()
+        torch.testing.assert_close(kernels.bmm64(None, a, b), torch.bmm(a, b), rtol=1e-5, atol=1e-5 * k**0.5)
+
+
+def test_bmm64_takes_an_input_shared_by_every_draw_and_gives_its_gradients(bmm64):
+    """The functional KL's first layer: one [|S|, 4] batch expanded over 256 draws (a stride of 0), values and
+    gradients, the input's summed back over the draws."""
+    torch.manual_seed(0)
+    bias, weight = torch.randn(256, 1, 64), torch.randn(256, 4, 64) / 2
+    x = torch.randn(40, 4)
+    got, got_grads = grads_of(lambda t, b, w: kernels.baddbmm(b, t.expand(256, *t.shape), w), x, bias, weight)
+    want, want_grads = grads_of(lambda t, b, w: torch.baddbmm(b, t.expand(256, *t.shape), w), x, bias, weight)
+    torch.testing.assert_close(got, want, **TOL)
+    for g, w in zip(got_grads, want_grads):
+        torch.testing.assert_close(g, w, rtol=1e-5, atol=1e-5 * max(1.0, w.abs().max().item()))
+
+
+def test_bmm64_is_taken_only_where_the_cpu_has_avx512_and_at_one_thread(monkeypatch):
+    """Built for AVX2 it spills its blocks from the 16 registers and is slower than MKL; and it runs one thread."""
+    kernels.compiled_bmm64.cache_clear()
+    try:
+        monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda: "AVX2")
+        assert kernels.compiled_bmm64() is None and not kernels.takes_bmm64(torch.zeros(1))
+    finally:
+        kernels.compiled_bmm64.cache_clear()
+    if kernels.compiled_bmm64() is not None:
+        threads = torch.get_num_threads()
+        try:
+            torch.set_num_threads(2)
+            assert not kernels.takes_bmm64(torch.zeros(1))
+        finally:
+            torch.set_num_threads(threads)
+        assert kernels.takes_bmm64(torch.zeros(1)) and not kernels.takes_bmm64(torch.zeros(1, dtype=torch.float64))
 
 
 def compiler():
