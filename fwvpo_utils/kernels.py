@@ -22,8 +22,6 @@ import torch.nn as nn
 SMALL = 4096
 # An output this narrow (a BNN's last layer: 2 logits, 3 action means) is computed transposed.
 NARROW = 8
-# Where oneDNN's product pays (`wide`): rows, the least width, the most inner width.
-ROWS, WIDE, INNER = 1024, 32, 128
 
 
 TANH_SOURCE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "tanh.c")
@@ -171,52 +169,6 @@ class _NarrowBaddbmm(torch.autograd.Function):
         return grad_bias, grad_x, grad_weight
 
 
-@functools.cache
-def onednn_linear():
-    """oneDNN's `linear(x, weight, bias)` (x @ weight^T + bias, as F.linear) where this build of torch has oneDNN
-    and the CPU AVX-512; else None. On AVX-512 its matmul ran at ~1.9x MKL's on this AMD CPU, for which MKL takes
-    its AVX2 path; held to AVX2 (ONEDNN_MAX_CPU_ISA=AVX2) it gave MKL's floats, ~10 % slower."""
-    if not torch.backends.mkldnn.is_available() or torch.backends.cpu.get_cpu_capability() != "AVX512":
-        return None
-    linear = torch.ops.mkldnn._linear_pointwise
-    return lambda x, weight, bias: linear(x, weight, bias, "none", [], "")
-
-
-def wide(rows: int, inner: int, out: int) -> bool:
-    """Whether oneDNN takes a product of `rows` rows by a [inner, out] weight faster than MKL: past its
-    per-call cost (~30 us) on ROWS or more rows, with both dimensions WIDE or more (on fewer inputs, a
-    first layer's, MKL is the faster), and the inner one at most INNER, over which both libraries gave the
-    same floats on this machine, each output summed in order in one pass (docs/benchmarks.md, "The update's
-    kernels")."""
-    return rows >= ROWS and WIDE <= inner <= INNER and out >= WIDE and onednn_linear() is not None
-
-
-class _WideBaddbmm(torch.autograd.Function):
-    """bias + x @ weight for a wide weight [N, in, out], each draw's product, and the input's gradient
-    g weight^T, by oneDNN (`onednn_linear`). The weight's gradient, x^T g, a sum over the rows, stays MKL's:
-    oneDNN's sums it in another order, and on transposed copies gains little."""
-
-    @staticmethod
-    def forward(ctx, bias, x, weight):
-        ctx.save_for_backward(x, weight)
-        linear = onednn_linear()
-        return torch.stack([linear(x[i], weight[i].t(), bias[i, 0]) for i in range(len(weight))])
-
-    @staticmethod
-    def backward(ctx, grad):
-        x, weight = ctx.saved_tensors
-        grad = grad.contiguous()
-        linear = onednn_linear()
-        grad_bias = grad.sum(1, keepdim=True) if ctx.needs_input_grad[0] else None
-        grad_x = (
-            torch.stack([linear(grad[i], weight[i], None) for i in range(len(weight))]) if ctx.needs_input_grad[1] else None
-        )
-        grad_weight = None
-        if ctx.needs_input_grad[2]:
-            grad_weight = bmm64(None, x.mT, grad) if weight.shape[2] == 64 and takes_bmm64(x) else torch.bmm(x.mT, grad)
-        return grad_bias, grad_x, grad_weight
-
-
 # bmm64.c's flags: AVX-512 (with its fused multiply-adds), the only build that beats MKL on this CPU; each output's
 # sum is fused multiply-adds in order and nothing else, so no flag or vector width moves a float.
 BMM64_FLAGS = ["-O3", "-ffp-contract=off", "-fno-math-errno", "-fPIC", "-shared", "-mavx512f", "-mprefer-vector-width=512"]
@@ -274,7 +226,8 @@ def bmm64(bias: Optional[torch.Tensor], a: torch.Tensor, b: torch.Tensor) -> tor
 class _Bmm64Baddbmm(torch.autograd.Function):
     """bias + x @ weight for a weight [N, in, 64], a hidden layer's, by `bmm64`: the forward, the weight's gradient
     x^T g, and the input's g weight^T where the input is 64 wide too (the first layer's, 4 or 11 wide, is MKL's).
-    MKL's batched products run at ~50-65 GFLOP/s on this CPU (its AVX2 path), bmm64 at ~110-170."""
+    MKL's batched products run at ~50-65 GFLOP/s on this CPU (its AVX2 path), bmm64 at ~110-170; it also beat
+    oneDNN's AVX-512 matmul, a draw at a time, by ~1.3x on [10, 2000, 64] -> 64, with the same floats."""
 
     @staticmethod
     def forward(ctx, bias, x, weight):
@@ -298,13 +251,12 @@ def baddbmm(bias: torch.Tensor, x: torch.Tensor, weight: torch.Tensor) -> torch.
     output of at most NARROW columns MKL takes the product, and autograd's product for the weight's
     gradient, at a small fraction of its speed on the transposed ones (few rows, B columns); this
     takes each transposed (~2-7x on [10, 2000, 64] -> 2), and returns contiguous tensors as torch
-    does (a draw shaped like the output, randn_like, fills it in the same order). For a `wide` one,
-    a hidden layer's on an update's batch, oneDNN takes the products (~1.9x on [10, 2000, 64] -> 64)."""
-    n, rows, inner, out = weight.shape[0], x.shape[-2], *weight.shape[-2:]
+    does (a draw shaped like the output, randn_like, fills it in the same order). For a hidden layer's 64
+    outputs `bmm64` takes the products where it is built (~2.5-3.5x MKL's on an update's [10, 2000, 64] -> 64
+    and on the functional KL's 256 draws on a measurement set)."""
+    n, out = weight.shape[0], weight.shape[-1]
     if out <= NARROW and x.numel() >= SMALL:
         return _NarrowBaddbmm.apply(bias, x, weight)
-    if wide(rows, inner, out) and bias.shape == (n, 1, out) and x.dim() == 3:
-        return _WideBaddbmm.apply(bias, x, weight)
     if out == 64 and x.numel() >= SMALL and bias.shape == (n, 1, out) and x.dim() == 3 and takes_bmm64(x):
         return _Bmm64Baddbmm.apply(bias, x, weight)
     return torch.baddbmm(bias, x, weight)

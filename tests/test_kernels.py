@@ -21,8 +21,9 @@ LINEAR_SHAPES = [  # (N, B, in, out)
     (10, 10240, 64, 3),
     (10, 10240, 11, 64),
     (10, 10240, 64, 64),
-    (3, kernels.ROWS, kernels.WIDE, kernels.WIDE),  # the least that oneDNN takes
-    (3, 2000, kernels.INNER, 64),
+    (3, 1000, 32, 32),
+    (3, 2000, 128, 64),
+    (256, 40, 64, 64),  # fbnn_kl_ppo.py's functional KL: 256 draws on a measurement set
     (1, 1, 64, 2),
     (3, 128, 64, 3),
 ]
@@ -104,65 +105,34 @@ def test_baddbmm_takes_an_input_shared_by_every_draw():
 
 @pytest.fixture
 def plain(monkeypatch):
-    """kernels as on a build of torch without oneDNN and a machine without AVX-512 or a C compiler (no bmm64)."""
-    monkeypatch.setattr(kernels, "onednn_linear", lambda: None)
+    """kernels as on a machine without AVX-512 or a C compiler (no bmm64)."""
     monkeypatch.setattr(kernels, "compiled_bmm64", lambda: None)
 
 
-def test_baddbmm_takes_a_wide_product_on_a_batch_by_onednn():
-    """The hidden layers' products on an update's batch go to oneDNN (the test above checks its values and
-    gradients), the first layer's few inputs, a narrow output and a rollout's one row do not."""
-    if kernels.onednn_linear() is None:
-        pytest.skip("no oneDNN in this build of torch")
+def test_baddbmm_takes_each_shape_by_its_path():
+    """A hidden layer's 64 outputs go to bmm64 where it is built (the tests above check its values and gradients),
+    a narrow output is taken transposed, and another width or a rollout's one row is torch's own."""
 
     def kind(n, b, i, o):
         bias, x, weight = torch.randn(n, 1, o), torch.randn(n, b, i), torch.randn(n, i, o, requires_grad=True)
         return type(kernels.baddbmm(bias, x, weight).grad_fn).__name__
 
-    assert kind(10, 2000, 64, 64) == kind(10, 10240, 64, 64) == "_WideBaddbmmBackward"
     plain_or_bmm64 = "_Bmm64BaddbmmBackward" if kernels.compiled_bmm64() is not None else "BaddbmmBackward0"
     assert (
-        kind(10, 2000, 4, 64)
-        == kind(10, kernels.ROWS - 1, 64, 64)
-        == kind(10, 2000, kernels.INNER + 1, 64)
-        == kind(256, 40, 64, 64)  # fbnn_kl_ppo.py's functional KL: 256 draws on a measurement set
-        == plain_or_bmm64
+        kind(10, 2000, 64, 64) == kind(10, 10240, 64, 64) == kind(10, 2000, 4, 64) == kind(256, 40, 64, 64) == plain_or_bmm64
     )
-    assert kind(256, 40, 64, 16) == "BaddbmmBackward0"  # bmm64's outputs are 64 wide
+    assert kind(256, 40, 64, 16) == kind(10, 2000, 64, 128) == "BaddbmmBackward0"  # bmm64's outputs are 64 wide
     assert kind(1, 1, 64, 64) == "BaddbmmBackward0" and kind(10, 2000, 64, 2) == "_NarrowBaddbmmBackward"
 
 
-def test_onednn_is_taken_only_where_the_cpu_has_avx512(monkeypatch):
-    """On AVX2 oneDNN's product is no faster than MKL's (docs/benchmarks.md)."""
-    kernels.onednn_linear.cache_clear()
-    try:
-        monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda: "AVX2")
-        assert kernels.onednn_linear() is None and not kernels.wide(2000, 64, 64)
-        monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda: "AVX512")
-        kernels.onednn_linear.cache_clear()
-        assert (kernels.onednn_linear() is not None) == torch.backends.mkldnn.is_available()
-    finally:
-        kernels.onednn_linear.cache_clear()
-
-
 @pytest.mark.parametrize("shape", [(10, 2000, 64, 64), (10, 2000, 4, 64), (256, 40, 64, 64)])
-def test_baddbmm_is_torch_baddbmm_without_onednn_or_bmm64(shape, plain):
+def test_baddbmm_is_torch_baddbmm_without_bmm64(shape, plain):
     n, b, i, o = shape
     torch.manual_seed(0)
     bias, x, weight = torch.randn(n, 1, o), torch.randn(n, b, i), torch.randn(n, i, o) / i**0.5
     got, got_grads = grads_of(kernels.baddbmm, bias, x, weight)
     want, want_grads = grads_of(torch.baddbmm, bias, x, weight)
     assert torch.equal(got, want) and all(torch.equal(g, w) for g, w in zip(got_grads, want_grads))
-
-
-def test_wide_baddbmm_takes_an_input_shared_by_every_draw():
-    """A wide product of one [B, in] batch expanded over the draws, its gradient summed back over them."""
-    torch.manual_seed(0)
-    bias, weight = torch.randn(10, 1, 64), torch.randn(10, 64, 64) / 8
-    x = torch.randn(2000, 64)
-    _, (got,) = grads_of(lambda t: kernels.baddbmm(bias, t.expand(10, *t.shape), weight), x)
-    _, (want,) = grads_of(lambda t: torch.baddbmm(bias, t.expand(10, *t.shape), weight), x)
-    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
 
 
 @pytest.fixture

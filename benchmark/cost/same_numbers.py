@@ -10,8 +10,8 @@ and every final weight tensor, every logged scalar series (SPS and the wall-cloc
 out), the files each run writes, the contents of its JSON files and what its model file holds beside
 the weights (the args it was trained with) are compared exactly. A refactor must leave all of them
 identical. The test's cases train on 128 rows an update; `--rows N` trains each on one iteration of N rows
-instead (one env, N steps), so that what acts only on an update's whole batch, as `kernels.baddbmm`'s wide
-products (`kernels.ROWS`), acts too.
+instead (one env, N steps), so that what acts only on an update's whole batch, as `kernels.bmm64`'s chunked
+sums of a weight's gradient over more than 128 rows, acts too.
 tests/test_same_numbers.py compares against recorded values to a tolerance, since another CPU rounds
 in another order; here both sides run on one machine, so nothing short of equality passes.
 """

@@ -29,28 +29,32 @@ import torch
 
 from benchmark.runner import ROOT, load_script, script_args, split_at_dashes
 
-# oneDNN's linear: kernels.baddbmm's wide products, a draw at a call.
-ONEDNN_LINEAR = "mkldnn::_linear_pointwise"
-MATMULS = ("aten::mm", "aten::bmm", "aten::addmm", "aten::baddbmm", ONEDNN_LINEAR)
+MATMULS = ("aten::mm", "aten::bmm", "aten::addmm", "aten::baddbmm")
+# kernels.bmm64's products (a C function the profiler does not see: counted by a wrapper), each as
+# (a's shape, b's shape, with a bias, a given transposed).
+BMM64 = "kernels.bmm64"
 # The update's phases, module-level functions of the scripts (those a script has), and torch's own.
 UPDATE = ("mixture_log_prob", "ppo_loss", "functional_regulariser")
 
 
 def flops(name, shapes):
     """Floating-point operations of one product: 2 m k n per matrix (a multiply and an add)."""
-    if name == ONEDNN_LINEAR:  # x [m, k] by a weight [n, k]
-        return 2 * shapes[0][0] * shapes[0][1] * shapes[1][0]
+    if name == BMM64:  # a [n, m, k] by b [n, k, 64]
+        (n, m, k), _, _, _ = shapes
+        return 2 * n * m * k * 64
     a, b = (shapes[0], shapes[1]) if name in ("aten::mm", "aten::bmm") else (shapes[1], shapes[2])
     batch = a[0] if len(a) == 3 else 1
     return 2 * batch * a[-2] * a[-1] * b[-1]
 
 
-def replay_seconds(name, shapes, repeats):
-    """CPU seconds of one call of the product alone, on fresh tensors of its shapes, by the library that ran it."""
-    if name == ONEDNN_LINEAR:
-        x, weight, bias = (torch.randn(s) if len(s) else None for s in shapes[:3])
-        tensors = [x, weight, bias, "none", [], ""]
-        op = torch.ops.mkldnn._linear_pointwise
+def replay_seconds(name, shapes, repeats, bmm64=None):
+    """CPU seconds of one call of the product alone, on fresh tensors of its shapes, by the library that ran it
+    (`bmm64`: the kernel, for BMM64's)."""
+    if name == BMM64:
+        (n, m, k), b_shape, with_bias, transposed = shapes
+        a = torch.randn(n, k, m).mT if transposed else torch.randn(n, m, k)
+        tensors = [torch.randn(n, 1, 64) if with_bias else None, a, torch.randn(b_shape)]
+        op = bmm64
     else:
         args = [torch.randn(s) if len(s) else 1.0 for s in shapes]
         op = getattr(torch, name.split("::")[1])
@@ -132,9 +136,20 @@ def main():
 
     # 2. The products one update runs: those on the batch's rows (acting runs one row at a time).
     module = load_script(os.path.join(ROOT, opts.script))
+    calls, others = collections.Counter(), collections.Counter()
+    kernels = module.kernels
+    bmm64 = kernels.bmm64
+
+    def counted_bmm64(bias, a, b):
+        if batch in a.shape:  # on the batch's rows: a's rows, or its k for a weight's gradient
+            transposed = a.stride(-2) == 1 and a.stride(-1) != 1
+            calls[(BMM64, (tuple(a.shape), tuple(b.shape), bias is not None, transposed))] += 1
+        return bmm64(bias, a, b)
+
+    kernels.bmm64 = counted_bmm64
     with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU], record_shapes=True) as prof:
         module.main(script_args(module, [*flags, "--total-timesteps", str(batch)]))
-    calls, others = collections.Counter(), collections.Counter()
+    kernels.bmm64 = bmm64
     for event in prof.events():
         shapes = [tuple(s) for s in event.input_shapes]
         if any(batch in s for s in shapes):
@@ -147,8 +162,8 @@ def main():
     matmul_s = total_flops = 0.0
     rows = []
     for (name, shapes), n in calls.most_common():
-        s = replay_seconds(name, shapes, repeats=20)
-        f = flops(name, [x for x in shapes if x])
+        s = replay_seconds(name, shapes, repeats=20, bmm64=bmm64)
+        f = flops(name, shapes if name == BMM64 else [x for x in shapes if x])
         matmul_s += n * s
         total_flops += n * f
         rows.append((n * s, name, shapes, n, f / s / 1e9))
