@@ -206,7 +206,7 @@ def bmm64(bias: Optional[torch.Tensor], a: torch.Tensor, b: torch.Tensor) -> tor
     if bias is not None:
         bias = bias if bias.stride(-1) == 1 else bias.contiguous()
     n, m, k = a.shape
-    out = torch.empty(n, m, 64)
+    out = torch.empty(n, m, 64, dtype=torch.float32)
     compiled_bmm64()(
         n,
         m,
