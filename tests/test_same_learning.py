@@ -38,3 +38,16 @@ def test_summaries_of_two_experiments_are_refused(tmp_path):
     after = summary(tmp_path, "a.json", [1, 2, 3], script="bnn_kl_ppo.py")
     with pytest.raises(SystemExit, match="differ in script"):
         same_learning.main([before, after])
+
+
+def test_seeds_compares_those_seeds_of_summaries_that_hold_more(tmp_path, capsys):
+    """Ten seeds before, five after: --seeds 1-5 compares five against five (the other five, far below, left out);
+    a seed a summary lacks is refused."""
+    before = summary(tmp_path, "b.json", [300, 350, 400, 450, 500, 0, 0, 0, 0, 0])
+    after = summary(tmp_path, "a.json", [300, 350, 400, 450, 500])
+    with pytest.raises(SystemExit, match="other seeds"):
+        same_learning.main([before, after, "--reps", "500"])
+    assert same_learning.main([before, after, "--reps", "500", "--seeds", "1", "2", "3", "4", "5"]) == 0
+    assert "P(after > before) = 0.50" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="holds no seed 6"):
+        same_learning.main([before, after, "--seeds", "5", "6"])

@@ -9,6 +9,7 @@ moves floats within rounding makes another run of the same seed.
     python benchmark/cost/same_learning.py benchmark/results/fwvpo_ppo_CartPole-v1_speed_before.json \\
         benchmark/results/fwvpo_ppo_CartPole-v1_speed_after.json
 
+`--seeds 1 2 3 4 5` compares those seeds of two summaries that hold more (the same seeds on both sides).
 The learning is the same when both intervals contain 0.5; the command exits 1 when one does not, or
 when the two summaries are not of the same experiment.
 """
@@ -57,8 +58,15 @@ def main(argv=None) -> int:
     parser.add_argument("before", help="the summary made at the checkout before the change")
     parser.add_argument("after", help="the summary made after it")
     parser.add_argument("--reps", type=int, default=10_000, help="bootstrap resamples")
+    parser.add_argument("--seeds", type=int, nargs="+", help="compare these seeds of both summaries only (default: all)")
     opts = parser.parse_args(argv)
     before, after = read(opts.before), read(opts.after)
+    if opts.seeds:
+        for path, summary in ((opts.before, before), (opts.after, after)):
+            missing = sorted({str(s) for s in opts.seeds} - set(summary["seeds"]), key=int)
+            if missing:
+                raise SystemExit(f"error: {path} holds no seed {', '.join(missing)}")
+            summary["seeds"] = {seed: summary["seeds"][seed] for seed in map(str, opts.seeds)}
     for key in ("script", "env_id", "total_timesteps", "extra"):
         if before.get(key) != after.get(key):
             raise SystemExit(
