@@ -29,20 +29,18 @@ static inline __attribute__((always_inline)) void add_product(
     }
 }
 
+/* One chunk k0..k1 of R (or fewer) rows of C: C = bias + the chunk's sum for the first, C += it for the others. */
 static inline __attribute__((always_inline)) void block(
-    const int rows, long k_size, const float *a, long a_row, long a_col, const float *b, long b_row,
+    const int rows, long k0, long k1, const float *a, long a_row, long a_col, const float *b, long b_row,
     const float *bias, float *c) {
     float acc[R][COLUMNS];
-    for (long k0 = 0; k0 < k_size || k0 == 0; k0 += CHUNK) {
-        for (int r = 0; r < rows; r++)
-            for (int n = 0; n < COLUMNS; n++) acc[r][n] = 0.0f;
-        add_product(rows, k0, k0 + CHUNK < k_size ? k0 + CHUNK : k_size, a, a_row, a_col, b, b_row, acc);
-        /* C = bias + the first chunk's sum, then each further chunk's added */
-        const float *base = k0 == 0 ? bias : c;
-        for (int r = 0; r < rows; r++)
-            for (int n = 0; n < COLUMNS; n++)
-                c[r * COLUMNS + n] = base ? base[(k0 == 0 ? 0 : r * COLUMNS) + n] + acc[r][n] : acc[r][n];
-    }
+    for (int r = 0; r < rows; r++)
+        for (int n = 0; n < COLUMNS; n++) acc[r][n] = 0.0f;
+    add_product(rows, k0, k1, a, a_row, a_col, b, b_row, acc);
+    const float *base = k0 == 0 ? bias : c;
+    for (int r = 0; r < rows; r++)
+        for (int n = 0; n < COLUMNS; n++)
+            c[r * COLUMNS + n] = base ? base[(k0 == 0 ? 0 : r * COLUMNS) + n] + acc[r][n] : acc[r][n];
 }
 
 void bmm64(long batch, long m_size, long k_size, const float *a, long a_batch, long a_row, long a_col,
@@ -50,14 +48,21 @@ void bmm64(long batch, long m_size, long k_size, const float *a, long a_batch, l
     for (long i = 0; i < batch; i++) {
         const float *a_i = a + i * a_batch, *b_i = b + i * b_batch, *bias_i = bias ? bias + i * bias_batch : 0;
         float *c_i = c + i * m_size * COLUMNS;
-        long m = 0;
-        for (; m + R <= m_size; m += R)
-            block(R, k_size, a_i + m * a_row, a_row, a_col, b_i, b_row, bias_i, c_i + m * COLUMNS);
-        const int rest = (int)(m_size - m);  /* one call a size, so that each is unrolled as R's is */
-        if (rest == 1) block(1, k_size, a_i + m * a_row, a_row, a_col, b_i, b_row, bias_i, c_i + m * COLUMNS);
-        if (rest == 2) block(2, k_size, a_i + m * a_row, a_row, a_col, b_i, b_row, bias_i, c_i + m * COLUMNS);
-        if (rest == 3) block(3, k_size, a_i + m * a_row, a_row, a_col, b_i, b_row, bias_i, c_i + m * COLUMNS);
-        if (rest == 4) block(4, k_size, a_i + m * a_row, a_row, a_col, b_i, b_row, bias_i, c_i + m * COLUMNS);
-        if (rest == 5) block(5, k_size, a_i + m * a_row, a_row, a_col, b_i, b_row, bias_i, c_i + m * COLUMNS);
+        /* chunks of k outermost: a chunk of B's rows stays in cache while every block of C's rows reads it (a
+           weight's gradient over 10,240 rows re-read all of B for each block otherwise) */
+        for (long k0 = 0; k0 < k_size || k0 == 0; k0 += CHUNK) {
+            const long k1 = k0 + CHUNK < k_size ? k0 + CHUNK : k_size;
+            long m = 0;
+            for (; m + R <= m_size; m += R)
+                block(R, k0, k1, a_i + m * a_row, a_row, a_col, b_i, b_row, bias_i, c_i + m * COLUMNS);
+            const int rest = (int)(m_size - m); /* one call a size, so that each is unrolled as R's is */
+            const float *a_m = a_i + m * a_row;
+            float *c_m = c_i + m * COLUMNS;
+            if (rest == 1) block(1, k0, k1, a_m, a_row, a_col, b_i, b_row, bias_i, c_m);
+            if (rest == 2) block(2, k0, k1, a_m, a_row, a_col, b_i, b_row, bias_i, c_m);
+            if (rest == 3) block(3, k0, k1, a_m, a_row, a_col, b_i, b_row, bias_i, c_m);
+            if (rest == 4) block(4, k0, k1, a_m, a_row, a_col, b_i, b_row, bias_i, c_m);
+            if (rest == 5) block(5, k0, k1, a_m, a_row, a_col, b_i, b_row, bias_i, c_m);
+        }
     }
 }
