@@ -710,13 +710,15 @@ def envs_of(claim: Claim, budget: Budget) -> Tuple[str, ...]:
 # 1.00 on Hopper-v4), and then by oneDNN's products' (same README, "oneDNN's products": 0.934 of the CPU
 # time for fwvpo_ppo.py and bnn_kl_ppo.py on CartPole-v1; the others' rounds straddle 1, so as they were), and then
 # by tanh.c's AVX-512 build's (same README, "tanh.c for AVX-512": two runs' mean, 0.95 for bnn_kl_ppo.py and
-# fwvpo_ppo.py, 0.96 for fbnn_kl_ppo.py on CartPole-v1; nothing measurable on Hopper-v4).
+# fwvpo_ppo.py, 0.96 for fbnn_kl_ppo.py on CartPole-v1; nothing measurable on Hopper-v4), and then by
+# largest_eigh's and bmm64's (same README, "SSGE's largest eigenpairs and a C product for 64-wide layers": 0.784
+# for fbnn_kl_ppo.py, 0.815 for bnn_kl_ppo.py, 0.941 for fwvpo_ppo.py on CartPole-v1; nothing measurable on Hopper-v4).
 # A loaded machine takes up to twice as long.
 CORE_HOURS_PER_MILLION = {
     ("classic", "ppo.py"): 0.32,
-    ("classic", "bnn_kl_ppo.py"): 0.39,
-    ("classic", "fbnn_kl_ppo.py"): 0.80,
-    ("classic", "fwvpo_ppo.py"): 0.58,
+    ("classic", "bnn_kl_ppo.py"): 0.32,
+    ("classic", "fbnn_kl_ppo.py"): 0.63,
+    ("classic", "fwvpo_ppo.py"): 0.55,
     ("mujoco", "ppo.py"): 0.23,
     ("mujoco", "bnn_kl_ppo.py"): 0.25,
     ("mujoco", "fbnn_kl_ppo.py"): 0.31,
