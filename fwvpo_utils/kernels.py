@@ -79,11 +79,6 @@ def compiled_tanh():
         return None
 
 
-def build_tanh(path: str, flags: list, compiler: str) -> None:
-    """tanh.c compiled by `compiler` with `flags` into the shared library `path`."""
-    build_library(TANH_SOURCE, path, flags, compiler)
-
-
 def load_tanh(path: str):
     """`tanh_f32(x, y, n)` of a library tanh.c was built into, for pointers to n float32s."""
     fn = ctypes.CDLL(path).tanh_f32
@@ -202,6 +197,8 @@ def bmm64(bias: Optional[torch.Tensor], a: torch.Tensor, b: torch.Tensor) -> tor
     """`torch.baddbmm(bias, a, b)` (`torch.bmm(a, b)` for no bias) by `compiled_bmm64`, for float32 a [N, M, K] at
     any strides (a stride of 0 too: an input shared by every draw), b [N, K, 64] and bias [N, 1, 64]: [N, M, 64],
     contiguous."""
+    if a.dim() != 3 or b.shape != (a.shape[0], a.shape[2], 64) or a.dtype != torch.float32 or b.dtype != torch.float32:
+        raise ValueError(f"bmm64 takes float32 a [N, M, K] and b [N, K, 64], not {tuple(a.shape)} and {tuple(b.shape)}")
     b = b if b.stride(-1) == 1 else b.contiguous()
     if bias is not None:
         bias = bias if bias.stride(-1) == 1 else bias.contiguous()

@@ -164,6 +164,18 @@ def test_bmm64_is_as_exact_as_torch_baddbmm(n, m, k, bmm64):
         torch.testing.assert_close(kernels.bmm64(None, a, b), torch.bmm(a, b), rtol=1e-5, atol=1e-5 * k**0.5)
 
 
+def test_bmm64_refuses_shapes_its_c_function_would_read_past(bmm64):
+    """The C function reads 64 columns of b and K of a: any other shape or dtype is refused, not read out of bounds."""
+    for a, b in [
+        (torch.randn(2, 5, 64), torch.randn(2, 64, 32)),
+        (torch.randn(2, 5, 63), torch.randn(2, 64, 64)),
+        (torch.randn(2, 5, 64), torch.randn(3, 64, 64)),
+        (torch.randn(2, 5, 64, dtype=torch.float64), torch.randn(2, 64, 64)),
+    ]:
+        with pytest.raises(ValueError, match="bmm64 takes"):
+            kernels.bmm64(None, a, b)
+
+
 def test_bmm64_takes_an_input_shared_by_every_draw_and_gives_its_gradients(bmm64):
     """The functional KL's first layer: one [|S|, 4] batch expanded over 256 draws (a stride of 0), values and
     gradients, the input's summed back over the draws."""
@@ -205,7 +217,7 @@ def build_tanh(folder, *isa):
         folder, "tanh-" + ("".join(isa).replace("-", "_") or "sse2") + ".so"
     )  # one file an ISA: dlopen reuses a loaded name
     flags = [f for f in kernels.tanh_flags() if not f.startswith("-m")] + list(isa)
-    kernels.build_tanh(path, flags, compiler())
+    kernels.build_library(kernels.TANH_SOURCE, path, flags, compiler())
     fn = kernels.load_tanh(path)
 
     def run(x):

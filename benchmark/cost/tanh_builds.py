@@ -41,7 +41,7 @@ def main():
     builds = {}
     for name in names:
         path = os.path.join(folder, f"tanh-{name}.so")
-        kernels.build_tanh(path, base + kernels.TANH_ISA[name], compiler)
+        kernels.build_library(kernels.TANH_SOURCE, path, base + kernels.TANH_ISA[name], compiler)
         builds[name] = kernels.load_tanh(path)
     print(f"torch's CPU capability {capability}; kernels.tanh_flags() {' '.join(kernels.tanh_flags())}")
 
