@@ -1,8 +1,8 @@
 """The benchmark drivers (benchmark/learning.py, benchmark/reproduce.py, benchmark/tune.py) on what goes
 wrong around them: a tag reused with other flags, a run that ends no episode, a signal or SIGKILL to the
 driver, two drivers on one claim, an address where no Ray cluster answers, a results file cut short,
-and the same stored results reported twice; and how the timing drivers (cost/throughput.py, phase_times.py,
-update_arithmetic.py, before_after.py) load a script."""
+and the same stored results reported twice; how the timing drivers (cost/throughput.py, phase_times.py,
+update_arithmetic.py, before_after.py) load a script; and update_arithmetic.py's pairs."""
 
 import contextlib
 import dataclasses
@@ -11,6 +11,7 @@ import hashlib
 import io
 import json
 import os
+import re
 import shutil
 import signal
 import socket
@@ -490,3 +491,17 @@ def test_a_drivers_command_line_splits_at_its_first_double_dash():
         ["--base", "paper", "--", "x"],
     )
     assert runner.split_at_dashes(["--seeds", "1"]) == (["--seeds", "1"], [])
+
+
+def test_update_arithmetic_pairs_each_iterations_update_with_its_products_replayed_after_it():
+    # the machine's speed drifts within minutes: a ratio is only fair between an update and products timed together
+    cmd = [sys.executable, "benchmark/cost/update_arithmetic.py", "--script", "ppo.py", "--iterations", "3"]
+    out = subprocess.run(
+        [*cmd, "--", "--num-steps", "128", "--update-epochs", "2"], cwd=ROOT, env=ENV, capture_output=True, text=True
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    line = next(line for line in out.stdout.splitlines() if "update / products" in line)
+    pairs = re.findall(r"([0-9.]+) / ([0-9.]+) = ([0-9.]+)", line)
+    assert len(pairs) == 3  # one an iteration, not one over the run
+    ratios = sorted(float(r) for _, _, r in pairs)
+    assert float(line.split()[3]) == pytest.approx(ratios[1], abs=0.006)  # the median pair's

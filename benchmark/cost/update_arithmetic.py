@@ -5,6 +5,10 @@ machine's measured speed. The products and their shapes are those the update ran
 profiler, one iteration); each is then replayed alone on fresh tensors of its shapes, so the
 figure is what this CPU needs for the update's floating-point work, with nothing around it.
 
+This machine's speed drifts by 2x within minutes, so update and products are measured in pairs: after each
+timed iteration's update its products are replayed at once, call for call, and the ratio is each pair's, the
+median reported with the range.
+
     python benchmark/cost/update_arithmetic.py --script bnn_kl_ppo.py --env-id CartPole-v1
     python benchmark/cost/update_arithmetic.py --script ppo.py --env-id Hopper-v4 -- --base cleanrl
     python benchmark/cost/update_arithmetic.py --script bnn_kl_ppo.py --env-id CartPole-v1 --compile
@@ -20,6 +24,7 @@ the script go after `--`.
 import argparse
 import collections
 import os
+import statistics
 import sys
 import tempfile
 import time
@@ -42,29 +47,34 @@ def flops(name, shapes):
     if name == BMM64:  # a [n, m, k] by b [n, k, 64]
         (n, m, k), _, _, _ = shapes
         return 2 * n * m * k * 64
+    shapes = [s for s in shapes if s]  # baddbmm's and addmm's beta and alpha are scalars
     a, b = (shapes[0], shapes[1]) if name in ("aten::mm", "aten::bmm") else (shapes[1], shapes[2])
     batch = a[0] if len(a) == 3 else 1
     return 2 * batch * a[-2] * a[-1] * b[-1]
 
 
-def replay_seconds(name, shapes, repeats, bmm64=None):
-    """CPU seconds of one call of the product alone, on fresh tensors of its shapes, by the library that ran it
-    (`bmm64`: the kernel, for BMM64's)."""
+def replay_tensors(name, shapes):
+    """Fresh tensors of one product's shapes, the arguments of its op (BMM64's: bias or None, a, b)."""
     if name == BMM64:
         (n, m, k), b_shape, with_bias, transposed = shapes
         a = torch.randn(n, k, m).mT if transposed else torch.randn(n, m, k)
-        tensors = [torch.randn(n, 1, 64) if with_bias else None, a, torch.randn(b_shape)]
-        op = bmm64
-    else:
-        args = [torch.randn(s) if len(s) else 1.0 for s in shapes]
-        op = getattr(torch, name.split("::")[1])
-        tensors = [a for a in args if isinstance(a, torch.Tensor)]
-    for _ in range(3):
+        return [torch.randn(n, 1, 64) if with_bias else None, a, torch.randn(b_shape)]
+    return [torch.randn(s) for s in shapes if len(s)]
+
+
+def replay_seconds(calls, bmm64):
+    """CPU seconds of each product of `calls` ({(name, shapes): count}) replayed alone, as many times as the update
+    made it, on fresh tensors of its shapes, by the library that ran it (`bmm64`: the kernel, for BMM64's)."""
+    seconds = {}
+    for (name, shapes), n in calls.items():
+        op = bmm64 if name == BMM64 else getattr(torch, name.split("::")[1])
+        tensors = replay_tensors(name, shapes)
         op(*tensors)
-    t = time.thread_time()
-    for _ in range(repeats):
-        op(*tensors)
-    return (time.thread_time() - t) / repeats
+        t = time.thread_time()
+        for _ in range(n):
+            op(*tensors)
+        seconds[(name, shapes)] = time.thread_time() - t
+    return seconds
 
 
 def main():
@@ -75,7 +85,9 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--script", default="bnn_kl_ppo.py")
     parser.add_argument("--env-id", default="CartPole-v1")
-    parser.add_argument("--iterations", type=int, default=3, help="iterations timed (one more is profiled)")
+    parser.add_argument(
+        "--iterations", type=int, default=3, help="iterations timed, each a pair with its products (one more is profiled)"
+    )
     parser.add_argument("--compile", action="store_true", help="the loss under torch.compile, its compile time apart")
     opts = parser.parse_args(argv)
     if opts.iterations <= 0:
@@ -89,9 +101,43 @@ def main():
     args = module.resolve_args(script_args(module, flags))
     batch = args.num_steps * args.num_envs
 
-    # 1. The update's time: its phases timed as benchmark/cost/phase_times.py times them.
+    # 1. The products one update runs: those on the batch's rows (acting runs one row at a time).
+    calls, others = collections.Counter(), collections.Counter()
+    kernels = getattr(module, "kernels", None)  # ppo.py has none: MKL takes all its products
+    bmm64 = kernels.bmm64 if kernels else None
+
+    def counted_bmm64(bias, a, b):
+        if batch in a.shape:  # on the batch's rows: a's rows, or its k for a weight's gradient
+            transposed = a.stride(-2) == 1 and a.stride(-1) != 1
+            calls[(BMM64, (tuple(a.shape), tuple(b.shape), bias is not None, transposed))] += 1
+        return bmm64(bias, a, b)
+
+    if kernels:
+        kernels.bmm64 = counted_bmm64
+    with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU], record_shapes=True) as prof:
+        module.main(script_args(module, [*flags, "--total-timesteps", str(batch)]))
+    if kernels:
+        kernels.bmm64 = bmm64
+    for event in prof.events():
+        shapes = [tuple(s) for s in event.input_shapes]
+        if any(batch in s for s in shapes):
+            if event.name in MATMULS:
+                calls[(event.name, tuple(shapes))] += 1
+            else:  # self time under the profiler, which adds its own cost to every call: a ranking
+                others[event.name] += event.self_cpu_time_total / 1e6
+
+    # 2. Each iteration's update, its phases timed as benchmark/cost/phase_times.py times them, and right after
+    # it (at the next iteration's advantages, or the run's end) its products replayed alone: one pair.
+    module = load_script(os.path.join(ROOT, opts.script))
     durations, walls = collections.defaultdict(list), collections.defaultdict(list)
     running = 0
+    pairs = []  # (each phase's seconds, each product's seconds) per iteration
+    marks = collections.Counter()  # each phase's calls up to the last pair's end
+
+    def close_pair():
+        phases = {name: sum(d[marks[name] :]) for name, d in durations.items()}
+        marks.update({name: len(d) - marks[name] for name, d in durations.items()})
+        pairs.append((phases, replay_seconds(calls, bmm64)))
 
     def timed(name, fn):
         def wrapper(*a, **k):
@@ -109,6 +155,14 @@ def main():
 
         return wrapper
 
+    def pair_ending(fn):
+        def wrapper(*a, **k):
+            if durations:  # an update has run since the last pair
+                close_pair()
+            return fn(*a, **k)
+
+        return wrapper
+
     if opts.compile:
         from torch._functorch import config as functorch_config
         from torch._inductor import config as inductor_config
@@ -120,68 +174,51 @@ def main():
     for name in UPDATE:
         if hasattr(module, name):
             setattr(module, name, timed(name, getattr(module, name)))
+    module.advantages_and_returns = pair_ending(module.advantages_and_returns)
     backward, step = torch.Tensor.backward, torch.optim.Adam.step
     torch.Tensor.backward = timed("backward", backward)
     torch.optim.Adam.step = timed("optimizer", step)
     torch.optim.Adam([torch.zeros(1, requires_grad=True)])  # torch._dynamo's import, start-up
     module.main(script_args(module, [*flags, "--total-timesteps", str(opts.iterations * batch)]))
     torch.Tensor.backward, torch.optim.Adam.step = backward, step
-    seconds = {name: sum(d) for name, d in durations.items()}
+    close_pair()
     compile_s = 0.0
     if opts.compile:  # the first call of each compiles: its time over the others' median is the compile
         for name in ("ppo_loss", "backward"):
-            seconds[name] -= durations[name][0] - sorted(durations[name])[len(durations[name]) // 2]
-            compile_s += walls[name][0] - sorted(walls[name])[len(walls[name]) // 2]  # its workers' time too
-    update = sum(seconds.values()) / opts.iterations
+            pairs[0][0][name] -= durations[name][0] - statistics.median(durations[name])
+            compile_s += walls[name][0] - statistics.median(walls[name])  # its workers' time too
 
-    # 2. The products one update runs: those on the batch's rows (acting runs one row at a time).
-    module = load_script(os.path.join(ROOT, opts.script))
-    calls, others = collections.Counter(), collections.Counter()
-    kernels = module.kernels
-    bmm64 = kernels.bmm64
-
-    def counted_bmm64(bias, a, b):
-        if batch in a.shape:  # on the batch's rows: a's rows, or its k for a weight's gradient
-            transposed = a.stride(-2) == 1 and a.stride(-1) != 1
-            calls[(BMM64, (tuple(a.shape), tuple(b.shape), bias is not None, transposed))] += 1
-        return bmm64(bias, a, b)
-
-    kernels.bmm64 = counted_bmm64
-    with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU], record_shapes=True) as prof:
-        module.main(script_args(module, [*flags, "--total-timesteps", str(batch)]))
-    kernels.bmm64 = bmm64
-    for event in prof.events():
-        shapes = [tuple(s) for s in event.input_shapes]
-        if any(batch in s for s in shapes):
-            if event.name in MATMULS:
-                calls[(event.name, tuple(shapes))] += 1
-            else:  # self time under the profiler, which adds its own cost to every call: a ranking
-                others[event.name] += event.self_cpu_time_total / 1e6
-
-    # 3. Those products alone, at this machine's speed.
-    matmul_s = total_flops = 0.0
-    rows = []
-    for (name, shapes), n in calls.most_common():
-        s = replay_seconds(name, shapes, repeats=20, bmm64=bmm64)
-        f = flops(name, shapes if name == BMM64 else [x for x in shapes if x])
-        matmul_s += n * s
-        total_flops += n * f
-        rows.append((n * s, name, shapes, n, f / s / 1e9))
+    updates = [sum(phases.values()) for phases, _ in pairs]
+    products = [sum(replayed.values()) for _, replayed in pairs]
+    ratios = [u / p for u, p in zip(updates, products)]
     print(
         f"\n{opts.script} on {opts.env_id}: an update of {batch} rows, {args.update_epochs} epochs of {args.num_minibatches} minibatches"
     )
     print(
-        f"  the update                 {update:7.3f} s  ({', '.join(f'{k} {v / opts.iterations:.3f}' for k, v in seconds.items())})"
+        f"  the update                 {statistics.median(updates):7.3f} s  (median of {len(pairs)}; "
+        + ", ".join(f"{name} {statistics.median(p[name] for p, _ in pairs):.3f}" for name in pairs[0][0])
+        + ")"
     )
     if opts.compile:
         print(
             f"  compiling the loss         {compile_s:7.3f} s  wall (its first call and backward over their median; not in the update's time)"
         )
+    total_flops = sum(n * flops(name, shapes) for (name, shapes), n in calls.items())
     print(
-        f"  its matrix products alone  {matmul_s:7.3f} s  ({sum(calls.values())} products, {total_flops / 1e9:.1f} GFLOP, {total_flops / matmul_s / 1e9:.1f} GFLOP/s)"
+        f"  its matrix products alone  {statistics.median(products):7.3f} s  ({sum(calls.values())} products, {total_flops / 1e9:.1f} GFLOP, "
+        f"{total_flops / statistics.median(products) / 1e9:.1f} GFLOP/s)"
     )
-    print(f"  update / products          {update / matmul_s:7.2f}")
-    print("  the costliest products (seconds an update, op, shapes, calls, GFLOP/s):")
+    print(
+        f"  update / products          {statistics.median(ratios):7.2f}  (each pair: "
+        + ", ".join(f"{u:.3f} / {p:.3f} = {r:.2f}" for u, p, r in zip(updates, products, ratios))
+        + ")"
+    )
+    print("  the costliest products (seconds an update, median over the pairs; op, shapes, calls, GFLOP/s):")
+    rows = []
+    for key, n in calls.items():
+        secs = statistics.median(replayed[key] for _, replayed in pairs)
+        name, shapes = key
+        rows.append((secs, name, shapes, n, n * flops(name, shapes) / secs / 1e9))
     for secs, name, shapes, n, rate in sorted(rows, reverse=True)[:6]:
         print(f"    {secs:6.3f} s  {name:13s} {shapes}  x{n}  {rate:.1f}")
     print("  the costliest other operations on the batch's rows (self seconds under the profiler):")
