@@ -161,7 +161,10 @@ def main():
                 figures[s].append(train_cost(os.path.join(ROOT, script), opts.env_id, opts.steps, opts.seed, [*extra, *own]))
             f = figures[s][-1]
             own_sps = "" if f["sps"] is None else f"{f['sps']:.0f} SPS, "
-            print(f"  round {round_ + 1}: {s}: {own_sps}{f['wall']:.0f} wall, {f['cpu']:.0f} cpu", flush=True)
+            print(
+                f"  round {round_ + 1}: {s}: {own_sps}{f['wall']:.0f} wall, {f['cpu']:.0f} cpu, peak {f['mem']:.0f} MiB",
+                flush=True,
+            )
     print(f"random actions through the same wrappers: {statistics.median(rand):.0f} SPS (median)")
     print(
         f"{'script':<40}{'SPS':>7}{'/ random':>9}{'wall':>7}{'cpu':>7}{'wall / first':>13}{'cpu / first':>12}{'peak MiB':>9}"
