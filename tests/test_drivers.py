@@ -493,13 +493,16 @@ def test_a_drivers_command_line_splits_at_its_first_double_dash():
     assert runner.split_at_dashes(["--seeds", "1"]) == (["--seeds", "1"], [])
 
 
-def test_update_arithmetic_pairs_each_iterations_update_with_its_products_replayed_after_it():
+def test_update_arithmetic_counts_the_updates_products_and_pairs_each_with_its_update():
     # the machine's speed drifts within minutes: a ratio is only fair between an update and products timed together
     cmd = [sys.executable, "benchmark/cost/update_arithmetic.py", "--script", "ppo.py", "--iterations", "3"]
     out = subprocess.run(
         [*cmd, "--", "--num-steps", "128", "--update-epochs", "2"], cwd=ROOT, env=ENV, capture_output=True, text=True
     )
     assert out.returncode == 0, out.stderr[-2000:]
+    # ppo.py's epoch: 6 forward products and 10 backward (the first layers' inputs take no gradient); none of the
+    # rollout's 128 single-row steps
+    assert "(32 products," in out.stdout
     line = next(line for line in out.stdout.splitlines() if "update / products" in line)
     pairs = re.findall(r"([0-9.]+) / ([0-9.]+) = ([0-9.]+)", line)
     assert len(pairs) == 3  # one an iteration, not one over the run

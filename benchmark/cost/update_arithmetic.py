@@ -2,7 +2,7 @@
 (every pass over the batch: the loss, its backward, the optimiser's step, and under `--ratio mixture`
 the per-update log-probabilities of q_old), and compares it with the time its matrix products alone take at this
 machine's measured speed. The products and their shapes are those the update ran (torch's
-profiler, one iteration); each is then replayed alone on fresh tensors of its shapes, so the
+profiler, one iteration: every product inside its phases, the regulariser's too); each is then replayed alone on fresh tensors of its shapes, so the
 figure is what this CPU needs for the update's floating-point work, with nothing around it.
 
 This machine's speed drifts by 2x within minutes, so update and products are measured in pairs: after each
@@ -22,6 +22,7 @@ the script go after `--`.
 """
 
 import argparse
+import bisect
 import collections
 import os
 import statistics
@@ -40,6 +41,7 @@ MATMULS = ("aten::mm", "aten::bmm", "aten::addmm", "aten::baddbmm")
 BMM64 = "kernels.bmm64"
 # The update's phases, module-level functions of the scripts (those a script has), and torch's own.
 UPDATE = ("mixture_log_prob", "ppo_loss", "functional_regulariser")
+PHASE = "update phase"  # the profiler's mark around each
 
 
 def flops(name, shapes):
@@ -101,30 +103,56 @@ def main():
     args = module.resolve_args(script_args(module, flags))
     batch = args.num_steps * args.num_envs
 
-    # 1. The products one update runs: those on the batch's rows (acting runs one row at a time).
+    # 1. The products one update runs: every product made inside its phases (the loss, the regulariser, the
+    # backward passes, the optimiser's steps), whatever its rows, and nothing of the rollout's.
     calls, others = collections.Counter(), collections.Counter()
     kernels = getattr(module, "kernels", None)  # ppo.py has none: MKL takes all its products
     bmm64 = kernels.bmm64 if kernels else None
+    inside = 0  # the update's phases now running
 
     def counted_bmm64(bias, a, b):
-        if batch in a.shape:  # on the batch's rows: a's rows, or its k for a weight's gradient
+        if inside:
             transposed = a.stride(-2) == 1 and a.stride(-1) != 1
             calls[(BMM64, (tuple(a.shape), tuple(b.shape), bias is not None, transposed))] += 1
         return bmm64(bias, a, b)
 
+    def marked(fn):
+        def wrapper(*a, **k):
+            nonlocal inside
+            inside += 1
+            try:
+                if inside > 1:
+                    return fn(*a, **k)
+                with torch.profiler.record_function(PHASE):
+                    return fn(*a, **k)
+            finally:
+                inside -= 1
+
+        return wrapper
+
+    for name in UPDATE:
+        if hasattr(module, name):
+            setattr(module, name, marked(getattr(module, name)))
+    backward, step = torch.Tensor.backward, torch.optim.Adam.step
+    torch.Tensor.backward, torch.optim.Adam.step = marked(backward), marked(step)
     if kernels:
         kernels.bmm64 = counted_bmm64
     with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU], record_shapes=True) as prof:
         module.main(script_args(module, [*flags, "--total-timesteps", str(batch)]))
     if kernels:
         kernels.bmm64 = bmm64
-    for event in prof.events():
-        shapes = [tuple(s) for s in event.input_shapes]
-        if any(batch in s for s in shapes):
-            if event.name in MATMULS:
-                calls[(event.name, tuple(shapes))] += 1
-            else:  # self time under the profiler, which adds its own cost to every call: a ranking
-                others[event.name] += event.self_cpu_time_total / 1e6
+    torch.Tensor.backward, torch.optim.Adam.step = backward, step
+    events = prof.events()
+    phases = sorted((e.time_range.start, e.time_range.end) for e in events if e.name == PHASE)
+    starts = [start for start, _ in phases]
+    for event in events:
+        i = bisect.bisect_right(starts, event.time_range.start) - 1
+        if event.name == PHASE or i < 0 or event.time_range.start > phases[i][1]:
+            continue
+        if event.name in MATMULS:
+            calls[(event.name, tuple(tuple(s) for s in event.input_shapes))] += 1
+        else:  # self time under the profiler, which adds its own cost to every call: a ranking
+            others[event.name] += event.self_cpu_time_total / 1e6
 
     # 2. Each iteration's update, its phases timed as benchmark/cost/phase_times.py times them, and right after
     # it (at the next iteration's advantages, or the run's end) its products replayed alone: one pair.
@@ -221,7 +249,7 @@ def main():
         rows.append((secs, name, shapes, n, n * flops(name, shapes) / secs / 1e9))
     for secs, name, shapes, n, rate in sorted(rows, reverse=True)[:6]:
         print(f"    {secs:6.3f} s  {name:13s} {shapes}  x{n}  {rate:.1f}")
-    print("  the costliest other operations on the batch's rows (self seconds under the profiler):")
+    print("  the costliest other operations (self seconds under the profiler):")
     for name, secs in others.most_common(8):
         print(f"    {secs:6.3f} s  {name}")
 
