@@ -1,9 +1,9 @@
 """A script's update against the arithmetic it has to do: trains a few iterations, times the update
 (every pass over the batch: the loss, its backward, the optimiser's step, and under `--ratio mixture`
 the per-update log-probabilities of q_old), and compares it with the time its matrix products alone take at this
-machine's measured speed. The products and their shapes are those the update ran (torch's
-profiler, one iteration: every product inside its phases, the regulariser's too); each is then replayed alone on fresh tensors of its shapes, so the
-figure is what this CPU needs for the update's floating-point work, with nothing around it.
+machine's measured speed. The products and their shapes are those the update ran (torch's profiler, one
+iteration: every product inside its phases, the regulariser's too); each is then replayed alone on fresh tensors
+of its shapes, so the figure is what this CPU needs for the update's floating-point work, with nothing around it.
 
 This machine's speed drifts by 2x within minutes, so update and products are measured in pairs: after each
 timed iteration's update its products are replayed at once, call for call, and the ratio is each pair's, the
@@ -79,6 +79,21 @@ def replay_seconds(calls, bmm64):
     return seconds
 
 
+def wrap_phases(module, wrap):
+    """Puts `wrap(name, fn)` in place of each phase of the update: UPDATE's functions of the script (those it has),
+    `Tensor.backward` ("backward") and `Adam.step` ("optimizer"). Returns a function that puts torch's two back."""
+    for name in UPDATE:
+        if hasattr(module, name):
+            setattr(module, name, wrap(name, getattr(module, name)))
+    backward, step = torch.Tensor.backward, torch.optim.Adam.step
+    torch.Tensor.backward, torch.optim.Adam.step = wrap("backward", backward), wrap("optimizer", step)
+
+    def restore():
+        torch.Tensor.backward, torch.optim.Adam.step = backward, step
+
+    return restore
+
+
 def main():
     # gymnasium warns at every make of an older env version; the scripts say it once, plainly
     warnings.filterwarnings("ignore", message=".*is out of date.*", category=DeprecationWarning)
@@ -116,7 +131,7 @@ def main():
             calls[(BMM64, (tuple(a.shape), tuple(b.shape), bias is not None, transposed))] += 1
         return bmm64(bias, a, b)
 
-    def marked(fn):
+    def marked(name, fn):
         def wrapper(*a, **k):
             nonlocal inside
             inside += 1
@@ -130,18 +145,14 @@ def main():
 
         return wrapper
 
-    for name in UPDATE:
-        if hasattr(module, name):
-            setattr(module, name, marked(getattr(module, name)))
-    backward, step = torch.Tensor.backward, torch.optim.Adam.step
-    torch.Tensor.backward, torch.optim.Adam.step = marked(backward), marked(step)
+    restore = wrap_phases(module, marked)
     if kernels:
         kernels.bmm64 = counted_bmm64
     with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU], record_shapes=True) as prof:
         module.main(script_args(module, [*flags, "--total-timesteps", str(batch)]))
     if kernels:
         kernels.bmm64 = bmm64
-    torch.Tensor.backward, torch.optim.Adam.step = backward, step
+    restore()
     events = prof.events()
     phases = sorted((e.time_range.start, e.time_range.end) for e in events if e.name == PHASE)
     starts = [start for start, _ in phases]
@@ -199,16 +210,11 @@ def main():
         functorch_config.donated_buffer = False  # the gradient norms' logging differentiates the loss twice
         os.environ["TORCHINDUCTOR_CACHE_DIR"] = tempfile.mkdtemp()  # a cold compile, as a first run has it
         module.ppo_loss = torch.compile(module.ppo_loss)
-    for name in UPDATE:
-        if hasattr(module, name):
-            setattr(module, name, timed(name, getattr(module, name)))
+    restore = wrap_phases(module, timed)
     module.advantages_and_returns = pair_ending(module.advantages_and_returns)
-    backward, step = torch.Tensor.backward, torch.optim.Adam.step
-    torch.Tensor.backward = timed("backward", backward)
-    torch.optim.Adam.step = timed("optimizer", step)
     torch.optim.Adam([torch.zeros(1, requires_grad=True)])  # torch._dynamo's import, start-up
     module.main(script_args(module, [*flags, "--total-timesteps", str(opts.iterations * batch)]))
-    torch.Tensor.backward, torch.optim.Adam.step = backward, step
+    restore()
     close_pair()
     compile_s = 0.0
     if opts.compile:  # the first call of each compiles: its time over the others' median is the compile
